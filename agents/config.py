@@ -1,0 +1,246 @@
+"""The agent's resolved slice of the scenario: frozen, documented, validated at construction."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+from network.config import check
+from plant.model import NX, Airframe
+
+TriggerKind = Literal["event", "periodic"]
+Padding = Literal["hold", "velocity", "path"]
+FrameSource = Literal["broadcast", "path", "neighbour"]
+ReferenceSource = Literal["broadcast", "path"]
+ConsistencyWindow = Literal["overlap", "full"]
+
+
+@dataclass(frozen=True)
+class LeaderPath:
+    """The leader's predefined reference path of Section 5.
+
+    x = A (sin ωt − sin³ ωt), y = A (cos ωt − cos³ ωt), z = z0 + Az sin ωt, ψ = 0.
+
+    Attributes:
+        amplitude_m: A (m).
+        rate_radps: ω (rad/s).
+        altitude_m: z0 (m).
+        altitude_amplitude_m: Az (m).
+    """
+
+    amplitude_m: float = 10.0
+    rate_radps: float = 0.1
+    altitude_m: float = 5.0
+    altitude_amplitude_m: float = 1.0
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """NLP solver behind the OCP.
+
+    Attributes:
+        name: ``ipopt`` (interior point through ``nlpsol``).
+        max_iter: iteration limit per solve.
+        tol: convergence tolerance.
+        warm_start: start from the shifted previous solution (primal and dual).
+    """
+
+    name: Literal["ipopt"] = "ipopt"
+    max_iter: int = 200
+    tol: float = 1e-6
+    warm_start: bool = True
+
+    def __post_init__(self) -> None:
+        check(self.max_iter >= 1, "max_iter", f"must be >= 1, got {self.max_iter}")
+        check(self.tol > 0, "tol", f"must be positive, got {self.tol}")
+
+
+@dataclass(frozen=True)
+class OcpConfig:
+    """The local optimal control problem K_i(t_k), (9)-(10).
+
+    Attributes:
+        horizon_steps: N, prediction steps of dt (T = N dt).
+        q_diag: diagonal of Q, stage weight on the tracking error ξ − ξ_r (12 entries).
+        p_diag: diagonal of P, stage weight on the thrust deviation F − m g / 4 (4 entries, 1/N²).
+        terminal_weight: ``riccati`` (discrete Riccati solution of the hover linearisation) or ``q``.
+        terminal_set_eps: ε of Ω_ε and of the decaying bound ‖e(s)‖ ≤ εT/(s − t_k) (norm of the 12-state error).
+        terminal_set_penalty: exact-penalty weight on the violation of Ω_ε (per unit of squared norm).
+        decay_bound_penalty: exact-penalty weight on violations of the decaying bound.
+        consistency_bound_m: Δ_i of (10), bound on the distance between the new and the previous broadcast plan (m).
+        consistency_window: ``overlap`` (only where the previous broadcast is a genuine prediction) or ``full``.
+        consistency_penalty: exact-penalty weight of the slack that relaxes (10) when it is infeasible.
+        slack_tolerance: a slack above this counts as used.
+        solver: the NLP solver.
+    """
+
+    horizon_steps: int = 25
+    q_diag: tuple[float, ...] = (100.0, 1.0, 100.0, 1.0, 100.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
+    p_diag: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)
+    terminal_weight: Literal["riccati", "q"] = "riccati"
+    terminal_set_eps: float = 1.0
+    terminal_set_penalty: float = 100.0
+    decay_bound_penalty: float = 100.0
+    consistency_bound_m: float = 3.58
+    consistency_window: ConsistencyWindow = "overlap"
+    consistency_penalty: float = 1.0e4
+    slack_tolerance: float = 1.0e-4
+    solver: SolverConfig = field(default_factory=SolverConfig)
+
+    def __post_init__(self) -> None:
+        check(self.horizon_steps >= 2, "horizon_steps", f"must be >= 2, got {self.horizon_steps}")
+        check(len(self.q_diag) == NX, "q_diag", f"needs {NX} entries, got {len(self.q_diag)}")
+        check(all(q >= 0 for q in self.q_diag), "q_diag", "entries must be >= 0")
+        check(len(self.p_diag) == 4, "p_diag", f"needs 4 entries, got {len(self.p_diag)}")
+        check(all(p > 0 for p in self.p_diag), "p_diag", "entries must be > 0")
+        check(self.terminal_set_eps > 0, "terminal_set_eps", f"must be positive, got {self.terminal_set_eps}")
+        check(self.consistency_bound_m > 0, "consistency_bound_m", f"must be positive, got {self.consistency_bound_m}")
+        for name in ("terminal_set_penalty", "decay_bound_penalty", "consistency_penalty"):
+            check(getattr(self, name) >= 0, name, f"must be >= 0, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class TriggerConfig:
+    """The event trigger (7)-(8).
+
+    Attributes:
+        kind: ``event`` (7)-(8), or ``periodic`` (solve every step: the DMPC baseline).
+        zeta: ζ ∈ (0, 1), the adjustment parameter of the trigger level.
+        lipschitz: L_p of Assumption 3 (1/s); the paper gives none, SPEC derives it from Δ_i = O L_p^(T−ζT).
+        disturbance_bound: ω̄, the bound of ‖ω‖ assumed by the trigger.
+        min_interval_steps: the paper's "minimum interval time" between two solves (steps).
+        max_interval_steps: H_max, the longest open-loop run on a stored plan (steps); at most N.
+    """
+
+    kind: TriggerKind = "event"
+    zeta: float = 0.4
+    lipschitz: float = 1.645
+    disturbance_bound: float = 0.015
+    min_interval_steps: int = 1
+    max_interval_steps: int = 7
+
+    def __post_init__(self) -> None:
+        check(0 < self.zeta < 1, "zeta", f"must lie in (0, 1), got {self.zeta}")
+        check(self.lipschitz >= 0, "lipschitz", f"must be >= 0, got {self.lipschitz}")
+        check(self.disturbance_bound >= 0, "disturbance_bound", f"must be >= 0, got {self.disturbance_bound}")
+        check(self.min_interval_steps >= 1, "min_interval_steps", f"must be >= 1, got {self.min_interval_steps}")
+        check(
+            self.max_interval_steps >= self.min_interval_steps,
+            "max_interval_steps",
+            f"must be >= min_interval_steps = {self.min_interval_steps}, got {self.max_interval_steps}",
+        )
+
+    def threshold(self, horizon_s: float) -> float:
+        """Trigger level O = ω̄ ζ T e^(L_p ζ T) of (7)."""
+        zt = self.zeta * horizon_s
+        return self.disturbance_bound * zt * math.exp(self.lipschitz * zt)
+
+
+@dataclass(frozen=True)
+class BroadcastConfig:
+    """The broadcast (5).
+
+    Attributes:
+        enabled: whether the agent broadcasts its plan at all (the decoupled control does not).
+        padding: how the plan is extended past t_k + T: ``hold`` the terminal state (5), ``velocity``
+            (extrapolate with the terminal velocity), ``path`` (follow the formation reference path's shape).
+        pad_steps: samples appended past the genuine prediction, so the plan covers [t_k, t_(k+1) + τ̄];
+            the orchestrator sets it to H_max + τ̄.
+    """
+
+    enabled: bool = True
+    padding: Padding = "hold"
+    pad_steps: int = 11
+
+    def __post_init__(self) -> None:
+        check(self.pad_steps >= 0, "pad_steps", f"must be >= 0, got {self.pad_steps}")
+
+
+@dataclass(frozen=True)
+class ReferenceConfig:
+    """The reference construction (6).
+
+    Attributes:
+        source: ``broadcast`` (from the in-neighbours' plans, the paper) or ``path`` (the leader's predefined
+            path plus the offset: the decoupled control).
+        frame: formation frame that rotates the offsets: ``broadcast`` (computed by the leader, relayed),
+            ``path`` (of the leader's predefined path), ``neighbour`` (from the neighbour plan's velocity).
+        frame_min_speed_mps: below this horizontal speed the frame is held, not recomputed (m/s).
+    """
+
+    source: ReferenceSource = "broadcast"
+    frame: FrameSource = "broadcast"
+    frame_min_speed_mps: float = 0.1
+
+
+@dataclass(frozen=True)
+class NeighbourSpec:
+    """An in-neighbour j of this agent.
+
+    Attributes:
+        id: vehicle id of j.
+        offset_m: e_j, j's formation offset relative to the leader in the formation frame (m).
+    """
+
+    id: int
+    offset_m: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Everything agent i needs: its slice of the resolved scenario.
+
+    Attributes:
+        id: vehicle id (1 = leader).
+        controller: controller name (``edmpc``, ``dmpc``, ``decoupled``).
+        dt_s: sampling period Δt (s).
+        rk4_substeps: RK4 sub-steps of the nominal model per Δt (the plant uses the same).
+        airframe: the vehicle's airframe.
+        initial_state: ξ_i(0) (12).
+        offset_m: e_i, the formation offset relative to the leader in the formation frame (m).
+        in_neighbours: the agents whose plans build this agent's reference (empty for the leader).
+        out_neighbours: ids of the agents that receive this agent's broadcasts.
+        leader_path: the leader's predefined reference path.
+        ocp: the OCP settings.
+        trigger: the trigger settings.
+        consistency: whether the consistency constraint (10) is imposed.
+        broadcast: broadcast settings.
+        reference: reference settings.
+    """
+
+    id: int
+    controller: str
+    dt_s: float
+    rk4_substeps: int
+    airframe: Airframe
+    initial_state: tuple[float, ...]
+    offset_m: tuple[float, float, float]
+    in_neighbours: tuple[NeighbourSpec, ...]
+    out_neighbours: tuple[int, ...]
+    leader_path: LeaderPath = field(default_factory=LeaderPath)
+    ocp: OcpConfig = field(default_factory=OcpConfig)
+    trigger: TriggerConfig = field(default_factory=TriggerConfig)
+    consistency: bool = True
+    broadcast: BroadcastConfig = field(default_factory=BroadcastConfig)
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+
+    def __post_init__(self) -> None:
+        check(self.dt_s > 0, "dt_s", f"must be positive, got {self.dt_s}")
+        check(self.rk4_substeps >= 1, "rk4_substeps", f"must be >= 1, got {self.rk4_substeps}")
+        check(len(self.initial_state) == NX, "initial_state", f"needs {NX} entries, got {len(self.initial_state)}")
+        check(
+            self.trigger.max_interval_steps <= self.ocp.horizon_steps,
+            "trigger.max_interval_steps",
+            f"must be <= ocp.horizon_steps = {self.ocp.horizon_steps}, got {self.trigger.max_interval_steps}",
+        )
+
+    @property
+    def is_leader(self) -> bool:
+        """The leader tracks the predefined path; it has no in-neighbours."""
+        return not self.in_neighbours
+
+    @property
+    def horizon_s(self) -> float:
+        """T = N Δt (s)."""
+        return self.ocp.horizon_steps * self.dt_s
