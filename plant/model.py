@@ -197,6 +197,6 @@ def hover_linearisation(af: Airframe, dt_s: float, substeps: int) -> tuple[np.nd
     x = ca.SX.sym("xi", NX)
     u = ca.SX.sym("F", NU)
     nxt = rk4_step(x, u, af, dt_s, substeps, _CasadiMath)
-    jac = ca.Function("jac", [x, u], [ca.jacobian(nxt, x), ca.jacobian(nxt, u)])
+    jac = ca.Function("hover_jacobians", [x, u], [ca.jacobian(nxt, x), ca.jacobian(nxt, u)])
     a, b = jac(np.zeros(NX), np.full(NU, af.hover_thrust_n))
     return np.array(a), np.array(b)

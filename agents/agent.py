@@ -1,0 +1,236 @@
+"""One quadrotor's controller: Algorithm 1 of the paper, one step at a time, with no transport.
+
+EDMPC, periodic DMPC and the decoupled control are this one class under different settings (SPEC section 2):
+DMPC triggers every step and drops the consistency constraint; the decoupled control takes its reference from
+the preloaded path and broadcasts nothing.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from agents.config import AgentConfig
+from agents.ocp import LocalOcp, OcpSolution
+from agents.reference import (
+    NeighbourStore,
+    Plan,
+    Reference,
+    formation_reference,
+    frames_along,
+    pad_plan,
+    path_frames,
+    path_reference,
+)
+from agents.trigger import EventTrigger, Reason
+from network import wire
+from plant.model import NU, POS, VEL
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class _StoredPlan:
+    """The optimal solution in force: applied open loop between triggers (Algorithm 1, line 15)."""
+
+    k: int
+    states: np.ndarray  # (N+1, 12)
+    thrusts: np.ndarray  # (N, 4)
+    reference: np.ndarray  # (N+1, 12)
+
+    def predicted(self, k: int) -> np.ndarray | None:
+        j = k - self.k
+        return self.states[j] if 0 <= j < len(self.states) else None
+
+    def thrust(self, k: int, hover: np.ndarray) -> np.ndarray:
+        # Past the horizon the shifted plan (11) has no input: hold hover thrust.
+        j = k - self.k
+        return self.thrusts[j] if 0 <= j < len(self.thrusts) else hover
+
+    def ref(self, k: int) -> np.ndarray:
+        return self.reference[min(k - self.k, len(self.reference) - 1)]
+
+    def shifted(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The warm start for a solve at k: the stored solution shifted by k − t_k, tail held."""
+        j = k - self.k
+        states = np.vstack([self.states[min(j, len(self.states) - 1) :], np.repeat(self.states[-1:], j, axis=0)])
+        thrusts = np.vstack([self.thrusts[min(j, len(self.thrusts) - 1) :], np.repeat(self.thrusts[-1:], j, axis=0)])
+        return states[: len(self.states)], thrusts[: len(self.thrusts)]
+
+
+@dataclass(frozen=True)
+class AgentOutput:
+    """What agent i does at step k.
+
+    Attributes:
+        control: motor thrusts F1..F4 applied over [k, k+1) (N).
+        plan: the broadcast (5) made at this step, or None.
+        telemetry: the agent's account of the step.
+    """
+
+    control: np.ndarray
+    plan: wire.PlanMessage | None
+    telemetry: wire.TelemetryMessage
+
+
+class Agent:
+    """Agent i of the formation: trigger, solve K_i(t_k), broadcast, apply."""
+
+    def __init__(self, cfg: AgentConfig, ocp: LocalOcp | None = None) -> None:
+        self.cfg = cfg
+        self.ocp = ocp or LocalOcp(cfg.ocp, cfg.airframe, cfg.dt_s, cfg.rk4_substeps)
+        self.trigger = EventTrigger(cfg.trigger, cfg.horizon_s)
+        self.store = NeighbourStore(tuple(n.id for n in cfg.in_neighbours))
+        self.hover = np.full(NU, cfg.airframe.hover_thrust_n)
+        self.offset = np.array(cfg.offset_m)
+        self._offsets = {n.id: np.array(n.offset_m) for n in cfg.in_neighbours}
+        self._plan: _StoredPlan | None = None
+        self._last_broadcast: Plan | None = None
+        self._frame = np.eye(3)
+        self._seq = 0
+        self._telemetry_seq = 0
+        self.rejected = 0
+        self.solver_failures = 0
+
+    @property
+    def uses_broadcasts(self) -> bool:
+        """Whether the reference comes from in-neighbour plans (followers of EDMPC and DMPC)."""
+        return not self.cfg.is_leader and self.cfg.reference.source == "broadcast"
+
+    def receive(self, plan: Plan) -> None:
+        """A delivered in-neighbour plan (newest per sender wins; older or duplicate ones are discarded)."""
+        self.store.offer(plan)
+
+    def _reference(self, steps: np.ndarray) -> Reference:
+        cfg = self.cfg
+        rc = cfg.reference
+        if not self.uses_broadcasts:
+            return path_reference(steps, cfg.dt_s, cfg.leader_path, self.offset, rc.frame_min_speed_mps)
+        plans = [(self.store.get(n.id), self._offsets[n.id]) for n in cfg.in_neighbours]
+        pf = path_frames(steps, cfg.dt_s, cfg.leader_path, rc.frame_min_speed_mps) if rc.frame == "path" else None
+        return formation_reference(
+            plans, self.offset, steps, cfg.dt_s, rc.frame, pf, rc.frame_min_speed_mps, self._frame  # type: ignore[arg-type]
+        )
+
+    def _consistency(self, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positions of the own previous broadcast on the horizon, and where (10) applies."""
+        mask = np.zeros(len(steps))
+        if not self.cfg.consistency or self._last_broadcast is None:
+            return np.zeros((len(steps), 3)), mask
+        prev = self._last_broadcast
+        states, _, is_pad = prev.sample(steps)
+        if self.cfg.ocp.consistency_window == "overlap":
+            mask[:] = ~is_pad  # only where the previous broadcast is a genuine prediction
+        else:
+            mask[:] = 1.0
+        mask[0] = 0.0  # the initial state is measured, not decided
+        return states[:, list(POS)], mask
+
+    def _broadcast(self, k: int, sol: OcpSolution, ref: Reference) -> Plan:
+        """The broadcast (5): the prediction, padded past t_k + T, with the formation frame of every sample."""
+        cfg = self.cfg
+        pad = cfg.broadcast.pad_steps
+        steps = np.arange(k, k + len(sol.states) + pad)
+        path_states = None
+        if cfg.broadcast.padding == "path":
+            path_states = path_reference(
+                steps, cfg.dt_s, cfg.leader_path, self.offset, cfg.reference.frame_min_speed_mps
+            ).states
+        states = pad_plan(sol.states, pad, cfg.broadcast.padding, cfg.dt_s, path_states)
+        if cfg.is_leader and cfg.reference.frame != "path":
+            # The leader computes the formation frame from its own plan; followers relay it.
+            frames = frames_along(states[:, list(VEL)], self._frame, cfg.reference.frame_min_speed_mps)
+        elif self.uses_broadcasts and cfg.reference.frame == "broadcast":
+            frames = self.store.get(cfg.in_neighbours[0].id).sample(steps)[1]  # type: ignore[union-attr]
+        elif cfg.reference.frame == "path" or not self.uses_broadcasts:
+            frames = path_frames(steps, cfg.dt_s, cfg.leader_path, cfg.reference.frame_min_speed_mps)
+        else:
+            frames = np.concatenate([ref.frames, np.repeat(ref.frames[-1:], pad, axis=0)])
+        self._frame = frames[min(1, len(frames) - 1)]
+        self._seq += 1
+        return Plan(self.cfg.id, self._seq, k, states, frames, len(sol.states))
+
+    def step(self, k: int, state: np.ndarray) -> AgentOutput:
+        """Algorithm 1 at step k from the measured state ξ̄_i(k)."""
+        cfg = self.cfg
+        waiting = self.uses_broadcasts and not self.store.complete()
+        plan = self._plan
+        if waiting and plan is None:
+            # Start-up rule: hold the start state until every in-neighbour's first plan has arrived.
+            return self._output(k, state, None, None, 0.0, None, None)
+        first: Reason = "first_plan" if self.uses_broadcasts else "initial"
+        decision = self.trigger.decide(
+            k, state, plan.k if plan else None, plan.predicted(k) if plan else None, first
+        )
+        if decision.reason is None:
+            return self._output(k, state, None, None, decision.deviation, None, None)
+        steps = np.arange(k, k + cfg.ocp.horizon_steps + 1)
+        ref = self._reference(steps)
+        prev_pos, mask = self._consistency(steps)
+        guess = plan.shifted(k) if plan is not None else None
+        sol = self.ocp.solve(state, ref.states, prev_pos, mask, guess)
+        broadcast = None
+        if sol.success:
+            self._plan = _StoredPlan(k, sol.states, sol.thrusts, ref.states)
+            self._last_broadcast = self._broadcast(k, sol, ref)
+            broadcast = self._last_broadcast if cfg.broadcast.enabled and cfg.out_neighbours else None
+        else:
+            # A failed solve runs the shifted previous plan (11): counted, never raised.
+            self.solver_failures += 1
+            log.warning("agent %d: solve at step %d failed (%s); running the shifted plan", cfg.id, k, sol.status)
+        return self._output(k, state, decision.reason, sol, decision.deviation, ref, broadcast)
+
+    def _output(
+        self,
+        k: int,
+        state: np.ndarray,
+        reason: Reason | None,
+        sol: OcpSolution | None,
+        deviation: float,
+        ref: Reference | None,
+        broadcast: Plan | None,
+    ) -> AgentOutput:
+        plan = self._plan
+        control = plan.thrust(k, self.hover) if plan is not None else self.hover
+        reference = plan.ref(k) if plan is not None else np.asarray(self.cfg.initial_state, dtype=float)
+        msg = None
+        if broadcast is not None:
+            msg = wire.PlanMessage(
+                id=self.cfg.id,
+                seq=broadcast.seq,
+                k=k,
+                states=broadcast.states,
+                frames=broadcast.frames,
+                genuine=broadcast.genuine,
+            )
+        ages = ref.plan_ages if ref is not None else ()
+        telemetry = wire.TelemetryMessage(
+            id=self.cfg.id,
+            seq=self._telemetry_seq,
+            k=k,
+            triggered=sol is not None,
+            reason=reason or "",
+            reference=reference,
+            thrust=control,
+            solve_ms=sol.solve_ms if sol else 0.0,
+            iterations=sol.iterations if sol else 0,
+            solver_failed=bool(sol is not None and not sol.success),
+            consistency_slack=bool(sol is not None and sol.success and sol.consistency_slack > 0),
+            terminal_violation=bool(sol is not None and sol.success and sol.terminal_violation),
+            plan_age_max=max(ages) if ages else -1,
+            plan_age_mean=float(np.mean(ages)) if ages else -1.0,
+            padding_fraction=ref.padding_fraction if ref is not None else 0.0,
+            broadcast_bytes=len(wire.encode(msg)) if msg is not None else 0,
+            rejected=self.rejected,
+            discarded=self.store.discarded,
+            deviation=deviation if np.isfinite(deviation) else -1.0,
+        )
+        self._telemetry_seq += 1
+        return AgentOutput(control=np.array(control, dtype=float), plan=msg, telemetry=telemetry)
+
+
+def plan_from_message(msg: wire.PlanMessage) -> Plan:
+    """A validated plan message as the receiver holds it."""
+    return Plan(msg.id, msg.seq, msg.k, msg.states, msg.frames, msg.genuine)

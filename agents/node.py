@@ -1,0 +1,101 @@
+"""The agent node: Algorithm 1 over a bus. It waits, in lockstep, for its state and the network's deliveries
+of the step (SPEC section 4), then steps the :class:`Agent` and publishes its plan, control and telemetry."""
+
+from __future__ import annotations
+
+import logging
+
+from agents.agent import Agent, plan_from_message
+from network import wire
+from network.bus import Bus, KeySpace
+
+log = logging.getLogger(__name__)
+
+
+class AgentNode:
+    """Agent i's event handlers over a :class:`Bus`."""
+
+    def __init__(self, agent: Agent, bus: Bus, keys: KeySpace, lockstep: bool = True) -> None:
+        self.agent = agent
+        self.bus = bus
+        self.keys = keys
+        self.lockstep = lockstep
+        self.id = agent.cfg.id
+        self._states: dict[int, wire.StateMessage] = {}
+        self._named: dict[int, set[tuple[int, int]]] = {}
+        self._received: set[tuple[int, int]] = set()
+        self._k = 0
+        bus.subscribe(keys.state(self.id), self._on_state)
+        for n in agent.cfg.in_neighbours:
+            bus.subscribe(keys.rx(self.id, n.id), self._on_plan)
+        if lockstep:
+            bus.subscribe(keys.deliveries(), self._on_deliveries)
+
+    def _reject(self, key: str, exc: Exception) -> None:
+        self.agent.rejected += 1
+        log.debug("rejected on %s: %s", key, exc)
+
+    def _on_state(self, key: str, payload: bytes) -> None:
+        try:
+            msg = wire.decode(payload, wire.StateMessage, sender=self.id)
+        except wire.WireError as exc:
+            self._reject(key, exc)
+            return
+        if msg.k >= self._k:
+            self._states[msg.k] = msg
+            self._advance()
+
+    def _on_plan(self, key: str, payload: bytes) -> None:
+        try:
+            msg = wire.decode(payload, wire.PlanMessage, sender=self.keys.id_from_key(key, -1))
+        except wire.WireError as exc:
+            self._reject(key, exc)
+            return
+        self._received.add((msg.id, msg.seq))
+        self.agent.receive(plan_from_message(msg))
+        self._advance()
+
+    def _on_deliveries(self, key: str, payload: bytes) -> None:
+        try:
+            msg = wire.decode(payload, wire.DeliveriesMessage, sender=0)
+        except wire.WireError as exc:
+            self._reject(key, exc)
+            return
+        self._named[msg.k] = {(int(s), int(q)) for s, d, q in msg.delivered if d == self.id}
+        self._advance()
+
+    def _advance(self) -> None:
+        while self._k in self._states:
+            if self.lockstep:
+                named = self._named.get(self._k)
+                if named is None or not named <= self._received:
+                    return
+                self._named.pop(self._k)
+            state = self._states.pop(self._k)
+            self._step(state)
+            if not self.lockstep:
+                # realtime: only the newest state matters; skip any that queued up behind a slow solve
+                newer = [k for k in self._states if k > state.k]
+                self._k = max(newer) if newer else state.k + 1
+                for k in [k for k in self._states if k < self._k]:
+                    del self._states[k]
+            else:
+                self._k += 1
+
+    def _step(self, state: wire.StateMessage) -> None:
+        out = self.agent.step(state.k, state.state)
+        plan_seq = -1
+        if out.plan is not None:
+            self.bus.publish(self.keys.tx(self.id), wire.encode(out.plan))
+            plan_seq = out.plan.seq
+        self.bus.publish(self.keys.telemetry(self.id), wire.encode(out.telemetry))
+        ctrl = wire.ControlMessage(id=self.id, seq=state.k, k=state.k, thrust=out.control, plan_seq=plan_seq)
+        self.bus.publish(self.keys.ctrl(self.id), wire.encode(ctrl))
+
+    def status(self, state: str = "done") -> wire.StatusMessage:
+        """The node's account (final counters)."""
+        return wire.StatusMessage(
+            id=self.id, seq=0, k=self._k, role="agent", state=state,
+            counters={"rejected": self.agent.rejected, "discarded": self.agent.store.discarded,
+                      "solver_failures": self.agent.solver_failures},
+        )

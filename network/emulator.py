@@ -1,0 +1,188 @@
+"""The network-emulation node: sits on every inter-agent link and delivers each plan after its delay.
+
+In ``lockstep`` the plant's clock message for step k names the plans broadcast at k − 1; the node waits until it
+holds exactly those, hands them to the :class:`DelayScheduler`, forwards the deliveries due at k on
+``rx/<dst>/<src>`` and closes the step with a deliveries message naming them (SPEC section 4). In ``realtime``
+each delivery is released after τ Δt (plus jitter) of wall time. Every delivery and drop is published as a
+link record for the message log. Malformed traffic is dropped and counted, never raised.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import logging
+import time
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from network import wire
+from network.bus import Bus, KeySpace
+from network.profiles import parse_profile
+from network.scheduler import DelayScheduler, LinkRecord
+from network.scheduler import delay_s as delay_s_of
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LinkSpec:
+    """A directed link src → dst with its delay profile.
+
+    Attributes:
+        src: sender id. dst: receiver id. profile: ``LAW[+LOSS]`` (SPEC section 3).
+    """
+
+    src: int
+    dst: int
+    profile: str
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """The network node's slice of the scenario.
+
+    Attributes:
+        clock: ``lockstep`` or ``realtime``.
+        dt_s: sampling period (s); a delay of τ steps is τ Δt of wall time in realtime.
+        steps: number of control steps of the run.
+        seed: the run's seed (one stream per link derives from it).
+        links: every directed link of the topology.
+        realtime_factor: wall-clock speed-up in realtime mode.
+    """
+
+    clock: Literal["lockstep", "realtime"]
+    dt_s: float
+    steps: int
+    seed: int
+    links: tuple[LinkSpec, ...]
+    realtime_factor: float = 1.0
+
+
+class NetworkNode:
+    """The emulator's event handlers over a :class:`Bus`; the process shell only pumps the bus."""
+
+    def __init__(self, cfg: NetworkConfig, bus: Bus, keys: KeySpace) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.keys = keys
+        self.scheduler = DelayScheduler(
+            [(link.src, link.dst, parse_profile(link.profile)) for link in cfg.links], cfg.seed
+        )
+        self.senders = sorted({link.src for link in cfg.links})
+        self.rejected = 0
+        self._plans: dict[tuple[int, int], bytes] = {}  # (src, seq) -> encoded plan, until delivered or dropped
+        self._outstanding: dict[tuple[int, int], int] = {}  # (src, seq) -> deliveries still scheduled
+        self._ticks: dict[int, list[tuple[int, int]]] = {}  # lockstep: step -> plans it names
+        self._record_seq = itertools.count()
+        self._timers: list[tuple[float, int, int, int, int, int]] = []  # realtime heap
+        self._step = 0
+        for src in self.senders:
+            bus.subscribe(keys.tx(src), self._on_plan)
+        if cfg.clock == "lockstep":
+            bus.subscribe(keys.clock(), self._on_clock)
+
+    def _on_plan(self, key: str, payload: bytes) -> None:
+        try:
+            msg = wire.decode(payload, wire.PlanMessage, sender=self.keys.id_from_key(key, -1))
+        except wire.WireError as exc:
+            self.rejected += 1
+            log.debug("rejected on %s: %s", key, exc)
+            return
+        self._plans[(msg.id, msg.seq)] = payload
+        if self.cfg.clock == "lockstep":
+            self._advance()
+        else:
+            self._submit_realtime(msg)
+
+    def _on_clock(self, key: str, payload: bytes) -> None:
+        try:
+            msg = wire.decode(payload, wire.ClockMessage, sender=0)
+        except wire.WireError as exc:
+            self.rejected += 1
+            log.debug("rejected clock: %s", exc)
+            return
+        # plans of agents without out-links have nowhere to go
+        self._ticks[msg.k] = sorted((int(s), int(q)) for s, q in msg.plans if int(s) in self.senders)
+        self._advance()
+
+    def _advance(self) -> None:
+        """Close every step whose named plans are all in hand, in order."""
+        while self._step in self._ticks:
+            named = self._ticks[self._step]
+            if any(p not in self._plans for p in named):
+                return
+            k = self._ticks.pop(self._step)
+            self._close_step(self._step, k)
+            self._step += 1
+
+    def _close_step(self, k: int, named: list[tuple[int, int]]) -> None:
+        for src, seq in named:
+            self._schedule(src, seq, k - 1)
+        delivered = []
+        for d in self.scheduler.due(k):
+            self.bus.publish(self.keys.rx(d.dst, d.src), self._plans[(d.src, d.seq)])
+            self._publish_record(d.src, d.dst, d.seq, d.sent_step, d.delivered_step, 0.0)
+            delivered.append((d.src, d.dst, d.seq))
+            self._delivered(d.src, d.seq)
+        msg = wire.DeliveriesMessage(id=0, seq=k, k=k, delivered=np.array(delivered, dtype=np.int64).reshape(-1, 3))
+        self.bus.publish(self.keys.deliveries(), wire.encode(msg))
+
+    def _schedule(self, src: int, seq: int, sent_step: int) -> list[LinkRecord]:
+        """Hand a plan to the scheduler; drops are recorded at once, deliveries are kept for later."""
+        scheduled = []
+        for rec in self.scheduler.submit(src, seq, sent_step):
+            if rec.delivered_step is None:
+                self._publish_record(rec.src, rec.dst, rec.seq, rec.sent_step, -1, 0.0)
+            else:
+                scheduled.append(rec)
+        if scheduled:
+            self._outstanding[(src, seq)] = len(scheduled)
+        else:
+            self._plans.pop((src, seq), None)
+        return scheduled
+
+    def _delivered(self, src: int, seq: int) -> None:
+        left = self._outstanding[(src, seq)] - 1
+        if left:
+            self._outstanding[(src, seq)] = left
+        else:
+            del self._outstanding[(src, seq)]
+            self._plans.pop((src, seq), None)
+
+    def _publish_record(self, src: int, dst: int, seq: int, sent: int, delivered: int, delay_ms: float) -> None:
+        rec = wire.LinkRecordMessage(
+            id=0, seq=next(self._record_seq), k=max(sent, 0), src=src, dst=dst, plan_seq=seq,
+            sent_step=sent, delivered_step=delivered, delay_ms=delay_ms,
+        )
+        self.bus.publish(self.keys.link_records(), wire.encode(rec))
+
+    # realtime: deliveries are released by the wall clock
+    def _submit_realtime(self, msg: wire.PlanMessage) -> None:
+        now = time.monotonic()
+        for rec in self._schedule(msg.id, msg.seq, msg.k):
+            delay_s = delay_s_of(rec, self.cfg.dt_s) / self.cfg.realtime_factor
+            heapq.heappush(self._timers, (now + delay_s, rec.dst, rec.src, rec.seq, rec.sent_step,
+                                          rec.delivered_step))
+
+    def poll(self) -> float | None:
+        """Realtime: release the deliveries that are due; return seconds until the next one (None if none)."""
+        now = time.monotonic()
+        while self._timers and self._timers[0][0] <= now:
+            due, dst, src, seq, sent, step = heapq.heappop(self._timers)
+            self.bus.publish(self.keys.rx(dst, src), self._plans[(src, seq)])
+            late_ms = (now - due) * 1e3
+            self._publish_record(src, dst, seq, sent, step, (step - sent) * self.cfg.dt_s * 1e3 + late_ms)
+            self._delivered(src, seq)
+        if not self._timers:
+            return None
+        return max(0.0, self._timers[0][0] - now)
+
+    def status(self) -> wire.StatusMessage:
+        """The node's final account."""
+        return wire.StatusMessage(
+            id=0, seq=0, k=self._step, role="network", state="done",
+            counters={"rejected": self.rejected, "pending": len(self._timers)},
+        )

@@ -1,0 +1,68 @@
+"""The in-memory closed loop: the same agent, network and plant nodes as the processes, on an in-memory bus.
+
+Not a second simulator: the nodes here are the ones the processes run (``agents.node``, ``network.emulator``,
+``plant.node``); only the transport differs. A lockstep run through Zenoh must give the same metrics.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+from agents.agent import Agent
+from agents.node import AgentNode
+from network import wire
+from network.bus import Bus, InMemoryBus, KeySpace
+from network.emulator import NetworkNode
+from orchestrator.record import Recording
+from orchestrator.scenario import Resolved
+from plant.node import PlantNode
+from plant.sim import SimPlant
+
+log = logging.getLogger(__name__)
+
+_RECORDED = {
+    "state": wire.StateMessage,
+    "telemetry": wire.TelemetryMessage,
+    "links": wire.LinkRecordMessage,
+    "status": wire.StatusMessage,
+}
+
+
+def attach_recorder(bus: Bus, keys: KeySpace, recording: Recording) -> None:
+    """Record every state, telemetry, link record and status message of the run into ``recording``."""
+
+    def on_message(key: str, payload: bytes) -> None:
+        kind = key.removeprefix(keys.prefix + "/").split("/", 1)[0]
+        try:
+            recording.add(wire.decode(payload, _RECORDED[kind]))
+        except wire.WireError as exc:
+            log.debug("recorder rejected on %s: %s", key, exc)
+
+    for key_expr in (keys.state("*"), keys.telemetry("*"), keys.link_records(), keys.status("*", "*")):
+        bus.subscribe(key_expr, on_message)
+
+
+def run_in_memory(resolved: Resolved, run_id: str = "harness") -> Recording:
+    """Run a lockstep scenario to its end in this process and return the recording."""
+    if resolved.plant.clock != "lockstep" or resolved.plant.backend != "sim":
+        raise ValueError("the in-memory harness runs the sim plant in lockstep only")
+    bus = InMemoryBus()
+    keys = KeySpace(run_id)
+    recording = Recording(resolved.info)
+    attach_recorder(bus, keys, recording)
+    t0 = time.perf_counter()
+    agents = [AgentNode(Agent(cfg), bus, keys) for cfg in resolved.agents]
+    network = NetworkNode(resolved.network, bus, keys)
+    plant = PlantNode(resolved.plant, bus, keys, SimPlant(resolved.plant))
+    t1 = time.perf_counter()
+    plant.start()
+    bus.pump()
+    if not plant.done:
+        raise RuntimeError(f"the in-memory run stalled at step {plant.k}")
+    recording.add(network.status())
+    for node in agents:
+        recording.add(node.status())
+    wall = time.perf_counter() - t1
+    recording.timing.update({"wall_s": wall, "startup_s": t1 - t0, "transport_ms_per_step": 0.0})
+    return recording

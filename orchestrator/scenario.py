@@ -1,0 +1,414 @@
+"""Scenarios: TOML files loaded into frozen dataclasses, overridden with ``--set``, resolved into slices.
+
+A scenario declares the vehicles, the topology (directed edges), the controller presets, the delay profile
+and every parameter of Section 5; ``extends = "NAME"`` inherits another scenario and states only what differs.
+:func:`resolve` turns it into the typed slice each process receives: one :class:`AgentConfig` per vehicle, a
+:class:`PlantConfig`, a :class:`NetworkConfig`, and the :class:`RunInfo` the metrics need.
+"""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+from agents.config import (
+    AgentConfig,
+    BroadcastConfig,
+    ConsistencyWindow,
+    LeaderPath,
+    NeighbourSpec,
+    OcpConfig,
+    Padding,
+    ReferenceConfig,
+    ReferenceSource,
+    TriggerConfig,
+    TriggerKind,
+)
+from network.config import ConfigError, build, check, to_mapping
+from network.emulator import LinkSpec, NetworkConfig
+from network.profiles import parse_profile
+from orchestrator.record import RunInfo
+from plant.config import Backend, Clock, DisturbanceConfig, PlantConfig, Px4Config, VehicleSpec
+from plant.model import NX, load_airframe
+
+CONTROLLERS = ("edmpc", "dmpc", "decoupled")
+
+
+@dataclass(frozen=True)
+class VehicleEntry:
+    """A vehicle of the formation (Table 2).
+
+    Attributes:
+        id: vehicle id (the paper's numbering, 1 = leader).
+        initial_position_m: start position, at rest and level (m, ENU).
+        offset_m: e_i, the position relative to the leader in the formation frame (m).
+    """
+
+    id: int
+    initial_position_m: tuple[float, float, float]
+    offset_m: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class Topology:
+    """The communication graph of Figure 1.
+
+    Attributes:
+        edges: directed edges (src, dst): dst builds its reference (6) from src's broadcast.
+    """
+
+    edges: tuple[tuple[int, int], ...]
+
+
+@dataclass(frozen=True)
+class TriggerSection:
+    """Trigger parameters; ``kind`` comes from the controller preset.
+
+    Attributes:
+        zeta: ζ. lipschitz: L_p (1/s). disturbance_bound: the ω̄ the controller is designed for.
+        min_interval_steps: minimum steps between solves. max_interval_steps: H_max (steps).
+    """
+
+    zeta: float = 0.4
+    lipschitz: float = 1.645
+    disturbance_bound: float = 0.015
+    min_interval_steps: int = 1
+    max_interval_steps: int = 7
+
+
+@dataclass(frozen=True)
+class BroadcastSection:
+    """Broadcast parameters.
+
+    Attributes:
+        padding: ``hold`` | ``velocity`` | ``path`` (SPEC section 2).
+    """
+
+    padding: Padding = "hold"
+
+
+@dataclass(frozen=True)
+class ReferenceSection:
+    """Reference parameters; the source comes from the controller preset.
+
+    Attributes:
+        frame: ``broadcast`` | ``path`` | ``neighbour``. frame_min_speed_mps: frame hold speed (m/s).
+    """
+
+    frame: Literal["broadcast", "path", "neighbour"] = "broadcast"
+    frame_min_speed_mps: float = 0.1
+
+
+@dataclass(frozen=True)
+class LinkOverride:
+    """A per-link delay profile (links may be asymmetric).
+
+    Attributes:
+        src: sender id. dst: receiver id. profile: ``LAW[+LOSS]`` (SPEC section 3).
+    """
+
+    src: int
+    dst: int
+    profile: str
+
+
+@dataclass(frozen=True)
+class NetworkSection:
+    """The emulated network.
+
+    Attributes:
+        profile: the default delay profile of every link (``--delay-profile`` replaces it).
+        links: per-link overrides.
+    """
+
+    profile: str = "uniform:min=1,max=4"
+    links: tuple[LinkOverride, ...] = ()
+
+
+@dataclass(frozen=True)
+class RealtimeSection:
+    """Realtime clock settings.
+
+    Attributes:
+        factor: wall-clock speed-up (1 = real time).
+    """
+
+    factor: float = 1.0
+
+
+@dataclass(frozen=True)
+class ControllerPreset:
+    """What makes EDMPC, DMPC or the decoupled control (one agent, different settings).
+
+    Attributes:
+        trigger: ``event`` (7)-(8) or ``periodic``. consistency: impose (10).
+        reference: ``broadcast`` (6) or ``path`` (no communication). broadcast: send plans.
+    """
+
+    trigger: TriggerKind
+    consistency: bool
+    reference: ReferenceSource
+    broadcast: bool
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A whole scenario file (see ``orchestrator/scenarios/paper.toml`` for every key with its meaning)."""
+
+    name: str
+    vehicles: tuple[VehicleEntry, ...]
+    topology: Topology
+    controllers: dict[str, ControllerPreset]
+    description: str = ""
+    duration_s: float = 60.0
+    dt_s: float = 0.2
+    seed: int = 0
+    controller: str = "edmpc"
+    clock: Clock = "lockstep"
+    plant: Backend = "sim"
+    airframe: str = "paper"
+    rk4_substeps: int = 2
+    keeping_from_s: float = 20.0
+    separation_from_s: float = 5.0
+    collision_distance_m: float = 0.4
+    divergence_m: float = 5.0
+    neighbour_timeout_s: float = 2.0
+    rho: float = 2.449489742783178
+    leader_path: LeaderPath = field(default_factory=LeaderPath)
+    ocp: OcpConfig = field(default_factory=OcpConfig)
+    trigger: TriggerSection = field(default_factory=TriggerSection)
+    broadcast: BroadcastSection = field(default_factory=BroadcastSection)
+    reference: ReferenceSection = field(default_factory=ReferenceSection)
+    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+    network: NetworkSection = field(default_factory=NetworkSection)
+    realtime: RealtimeSection = field(default_factory=RealtimeSection)
+    px4: Px4Config = field(default_factory=Px4Config)
+
+    def __post_init__(self) -> None:
+        check(self.duration_s > 0, "duration_s", f"must be positive, got {self.duration_s}")
+        check(self.dt_s > 0, "dt_s", f"must be positive, got {self.dt_s}")
+        check(self.seed >= 0, "seed", f"must be >= 0, got {self.seed}")
+        ids = [v.id for v in self.vehicles]
+        check(len(ids) >= 1, "vehicles", "needs at least one vehicle")
+        check(len(set(ids)) == len(ids), "vehicles", f"duplicate ids in {ids}")
+        check(all(i >= 1 for i in ids), "vehicles", f"ids must be >= 1, got {ids}")
+        check(self.controller in self.controllers, "controller",
+              f"{self.controller!r} is not a controller of this scenario ({', '.join(self.controllers)})")
+        for n, (src, dst) in enumerate(self.topology.edges):
+            check(src in ids and dst in ids, f"topology.edges.{n}", f"[{src}, {dst}] names an unknown vehicle")
+            check(src != dst, f"topology.edges.{n}", f"[{src}, {dst}] is a self-loop")
+        leaders = [i for i in ids if not any(dst == i for _, dst in self.topology.edges)]
+        check(len(leaders) == 1, "topology.edges", f"exactly one vehicle must have no in-neighbour, got {leaders}")
+        for n, g in enumerate(self.disturbance.gusts):
+            check(g.vehicle in ids, f"disturbance.gusts.{n}.vehicle", f"{g.vehicle} is not a vehicle id")
+        for n, link in enumerate(self.network.links):
+            check((link.src, link.dst) in self.topology.edges, f"network.links.{n}",
+                  f"{link.src}->{link.dst} is not an edge of the topology")
+            parse_profile(link.profile, f"network.links.{n}.profile")
+        parse_profile(self.network.profile)
+        check(self.keeping_from_s >= 0, "keeping_from_s", f"must be >= 0, got {self.keeping_from_s}")
+
+    @property
+    def steps(self) -> int:
+        """Number of control steps K."""
+        return int(round(self.duration_s / self.dt_s))
+
+    @property
+    def leader_id(self) -> int:
+        """The vehicle with no in-neighbour."""
+        return next(v.id for v in self.vehicles if not any(dst == v.id for _, dst in self.topology.edges))
+
+
+def _scenario_text(name_or_path: str) -> tuple[str, str]:
+    path = Path(name_or_path)
+    if path.suffix == ".toml":
+        if not path.exists():
+            raise ConfigError("scenario", f"no such file {name_or_path}")
+        return path.read_text(), str(path)
+    res = resources.files("orchestrator") / "scenarios" / f"{name_or_path}.toml"
+    if not res.is_file():
+        available = sorted(p.name.removesuffix(".toml") for p in (resources.files("orchestrator") / "scenarios").iterdir()
+                           if p.name.endswith(".toml"))
+        raise ConfigError("scenario", f"no scenario {name_or_path!r} (available: {', '.join(available)}, or a .toml path)")
+    return res.read_text(), f"orchestrator/scenarios/{name_or_path}.toml"
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def load_mapping(name_or_path: str, _depth: int = 0) -> dict[str, Any]:
+    """The raw scenario mapping with ``extends`` resolved."""
+    text, where = _scenario_text(name_or_path)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("scenario", f"{where} is not valid TOML: {exc}") from None
+    parent = data.pop("extends", None)
+    if parent is not None:
+        check(isinstance(parent, str), "extends", f"must be a scenario name, got {parent!r}")
+        check(_depth < 8, "extends", "too deep (a cycle?)")
+        data = _merge(load_mapping(parent, _depth + 1), data)
+    return data
+
+
+def parse_override(assignment: str) -> tuple[list[str], Any]:
+    """``dotted.key=VALUE`` with a TOML literal value (a bare word is taken as a string)."""
+    key, sep, raw = assignment.partition("=")
+    check(bool(sep) and bool(key.strip()), "--set", f"{assignment!r} is not dotted.key=value")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        check(raw.strip().replace("-", "").replace("_", "").replace(":", "").replace(",", "").replace("=", "")
+              .replace(".", "").replace("+", "").isalnum(), "--set", f"{assignment!r}: value is not a TOML literal")
+        value = raw.strip()
+    return key.strip().split("."), value
+
+
+def apply_override(data: dict[str, Any], path: list[str], value: Any) -> None:
+    """Set ``data[path] = value``; list elements are addressed by index (``gusts.0.accel_mps2``)."""
+    node: Any = data
+    dotted = ".".join(path)
+    for n, part in enumerate(path):
+        last = n == len(path) - 1
+        if isinstance(node, list):
+            check(part.isdigit() and int(part) < len(node), dotted, f"{part!r} is not an index of a list of {len(node)}")
+            if last:
+                node[int(part)] = value
+            else:
+                node = node[int(part)]
+        elif isinstance(node, dict):
+            if last:
+                node[part] = value
+            else:
+                node = node.setdefault(part, {})
+        else:
+            raise ConfigError(dotted, f"{'.'.join(path[:n])} is not a table or a list")
+
+
+def load_scenario(name_or_path: str = "paper", overrides: tuple[str, ...] = (), delay_profile: str | None = None,
+                  **fields: Any) -> Scenario:
+    """Load, override and validate a scenario.
+
+    Args:
+        name_or_path: a scenario name (``orchestrator/scenarios/NAME.toml``) or a TOML file path.
+        overrides: ``--set`` assignments.
+        delay_profile: ``--delay-profile``: replaces ``network.profile``.
+        **fields: top-level values set by dedicated options (``controller``, ``seed``, ``duration_s``, ...).
+    """
+    data = load_mapping(name_or_path)
+    for key, value in fields.items():
+        if value is not None:
+            data[key] = value
+    if delay_profile is not None:
+        data.setdefault("network", {})["profile"] = delay_profile
+    for assignment in overrides:
+        apply_override(data, *parse_override(assignment))
+    return build(Scenario, data)
+
+
+def scenario_mapping(scenario: Scenario) -> dict[str, Any]:
+    """The fully resolved scenario as a plain mapping (for the manifest and ``up --from``)."""
+    return to_mapping(scenario)
+
+
+@dataclass(frozen=True)
+class Resolved:
+    """A scenario resolved for one controller: the slice of every process.
+
+    Attributes:
+        scenario: the scenario.
+        agents: one agent slice per vehicle, in id order.
+        plant: the plant slice.
+        network: the network slice.
+        info: what the recorder and the metrics need.
+    """
+
+    scenario: Scenario
+    agents: tuple[AgentConfig, ...]
+    plant: PlantConfig
+    network: NetworkConfig
+    info: RunInfo
+
+
+def resolve(sc: Scenario) -> Resolved:
+    """Resolve a scenario into the processes' slices for its ``controller``."""
+    preset = sc.controllers[sc.controller]
+    airframe = load_airframe(sc.airframe)
+    links = tuple(
+        LinkSpec(src, dst, next((o.profile for o in sc.network.links if (o.src, o.dst) == (src, dst)), sc.network.profile))
+        for src, dst in sc.topology.edges
+    )
+    tau_max = max((parse_profile(link.profile).bounds()[1] for link in links), default=1)
+    trigger = TriggerConfig(kind=preset.trigger, **to_mapping(sc.trigger))
+    broadcast = BroadcastConfig(enabled=preset.broadcast, padding=sc.broadcast.padding,
+                                pad_steps=trigger.max_interval_steps + tau_max)
+    reference = ReferenceConfig(source=preset.reference, **to_mapping(sc.reference))
+    offsets = {v.id: v.offset_m for v in sc.vehicles}
+    agents = []
+    for v in sorted(sc.vehicles, key=lambda v: v.id):
+        initial = (v.initial_position_m[0], 0.0, v.initial_position_m[1], 0.0, v.initial_position_m[2]) + (0.0,) * (NX - 5)
+        try:
+            agents.append(AgentConfig(
+                id=v.id,
+                controller=sc.controller,
+                dt_s=sc.dt_s,
+                rk4_substeps=sc.rk4_substeps,
+                airframe=airframe,
+                initial_state=initial,
+                offset_m=v.offset_m,
+                in_neighbours=tuple(NeighbourSpec(src, offsets[src]) for src, dst in sc.topology.edges if dst == v.id),
+                out_neighbours=tuple(dst for src, dst in sc.topology.edges if src == v.id),
+                leader_path=sc.leader_path,
+                ocp=sc.ocp,
+                trigger=trigger,
+                consistency=preset.consistency,
+                broadcast=broadcast,
+                reference=reference,
+            ))
+        except ConfigError as exc:
+            raise ConfigError(exc.field, str(exc).split(": ", 1)[-1]) from None
+    plant = PlantConfig(
+        backend=sc.plant,
+        clock=sc.clock,
+        dt_s=sc.dt_s,
+        steps=sc.steps,
+        rk4_substeps=sc.rk4_substeps,
+        airframe=airframe,
+        vehicles=tuple(VehicleSpec(a.id, a.initial_state) for a in agents),
+        disturbance=sc.disturbance,
+        seed=sc.seed,
+        realtime_factor=sc.realtime.factor,
+        px4=sc.px4,
+    )
+    network = NetworkConfig(clock=sc.clock, dt_s=sc.dt_s, steps=sc.steps, seed=sc.seed, links=links,
+                            realtime_factor=sc.realtime.factor)
+    info = RunInfo(
+        controller=sc.controller,
+        dt_s=sc.dt_s,
+        steps=sc.steps,
+        vehicle_ids=tuple(a.id for a in agents),
+        leader_id=sc.leader_id,
+        offsets_m=offsets,
+        leader_path=sc.leader_path,
+        frame_min_speed_mps=sc.reference.frame_min_speed_mps,
+        links=sc.topology.edges,
+        keeping_from_s=sc.keeping_from_s,
+        separation_from_s=sc.separation_from_s,
+        collision_distance_m=sc.collision_distance_m,
+        divergence_m=sc.divergence_m,
+        neighbour_timeout_s=sc.neighbour_timeout_s,
+        thrust_max_n=airframe.thrust_max_n,
+        thrust_min_n=airframe.thrust_min_n,
+    )
+    return Resolved(sc, tuple(agents), plant, network, info)

@@ -1,0 +1,121 @@
+"""The plant's resolved slice of the scenario."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from network.config import check
+from plant.model import NX, Airframe
+
+Clock = Literal["lockstep", "realtime"]
+Backend = Literal["sim", "px4"]
+
+
+@dataclass(frozen=True)
+class Gust:
+    """A gust unknown to every controller, added to the vehicle's acceleration.
+
+    Attributes:
+        vehicle: vehicle id.
+        t0_s: start time (s).
+        duration_s: duration (s).
+        accel_mps2: acceleration added to (ẍ, ÿ, z̈) while the gust lasts (m/s², world ENU).
+    """
+
+    vehicle: int
+    t0_s: float
+    duration_s: float
+    accel_mps2: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        check(self.duration_s > 0, "duration_s", f"must be positive, got {self.duration_s}")
+
+
+@dataclass(frozen=True)
+class DisturbanceConfig:
+    """The additive disturbance ω of (4), ‖ω‖ ≤ ω̄ (Assumption 2).
+
+    Attributes:
+        bound: ω̄; each step a direction uniform on the unit sphere of the 12-dimensional ξ̇ and a magnitude
+            uniform in [0, ω̄] are drawn and held over the step, one seeded stream per vehicle.
+        gusts: gusts beyond the paper.
+    """
+
+    bound: float = 0.015
+    gusts: tuple[Gust, ...] = ()
+
+    def __post_init__(self) -> None:
+        check(self.bound >= 0, "bound", f"must be >= 0, got {self.bound}")
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    """A vehicle of the plant.
+
+    Attributes:
+        id: vehicle id (1 = leader).
+        initial_state: ξ(0) (12).
+    """
+
+    id: int
+    initial_state: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        check(len(self.initial_state) == NX, "initial_state", f"needs {NX} entries, got {len(self.initial_state)}")
+
+
+@dataclass(frozen=True)
+class Px4Config:
+    """PX4 SITL backend settings (one PX4 instance per vehicle).
+
+    Attributes:
+        system_address_base: MAVSDK address of vehicle 1; vehicle i uses port base + i − 1.
+        mavsdk_server_port_base: gRPC port of the mavsdk_server for vehicle 1 (0: let MAVSDK pick).
+        takeoff_altitude_m: altitude reached by PX4's own takeoff before offboard control starts (m).
+        connect_timeout_s: how long to wait for each vehicle's telemetry to become healthy (s).
+    """
+
+    system_address_base: str = "udp://:14540"
+    mavsdk_server_port_base: int = 50051
+    takeoff_altitude_m: float = 2.0
+    connect_timeout_s: float = 60.0
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Everything the plant process needs.
+
+    Attributes:
+        backend: ``sim`` (integrate the model) or ``px4`` (drive PX4 SITL through MAVSDK).
+        clock: ``lockstep`` (the plant owns time) or ``realtime`` (wall-clock paced).
+        dt_s: sampling period Δt (s).
+        steps: number of control steps K (the run covers K Δt seconds).
+        rk4_substeps: RK4 sub-steps per Δt.
+        airframe: the vehicles' airframe.
+        vehicles: the vehicles, in id order.
+        disturbance: the disturbance model.
+        seed: the run's seed.
+        realtime_factor: wall-clock speed-up in realtime mode (1 = real time).
+            (s); 0 means the whole period Δt / realtime_factor.
+        px4: PX4 backend settings.
+    """
+
+    backend: Backend
+    clock: Clock
+    dt_s: float
+    steps: int
+    rk4_substeps: int
+    airframe: Airframe
+    vehicles: tuple[VehicleSpec, ...]
+    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+    seed: int = 0
+    realtime_factor: float = 1.0
+    px4: Px4Config = field(default_factory=Px4Config)
+
+    def __post_init__(self) -> None:
+        check(self.dt_s > 0, "dt_s", f"must be positive, got {self.dt_s}")
+        check(self.steps >= 1, "steps", f"must be >= 1, got {self.steps}")
+        check(self.realtime_factor > 0, "realtime_factor", f"must be positive, got {self.realtime_factor}")
+        check(len(self.vehicles) >= 1, "vehicles", "needs at least one vehicle")
+        check(not (self.backend == "px4" and self.clock == "lockstep"), "clock", "the px4 backend needs realtime")

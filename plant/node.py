@@ -1,0 +1,118 @@
+"""The plant node: owns the vehicles and, in lockstep, the time (SPEC section 4).
+
+Lockstep: publish the states of step k and the clock message naming the plans broadcast at k − 1; once every
+agent's control for k is in, integrate to k + 1. Realtime: publish on a wall-clock tick, and a control that has
+not arrived by its deadline is a counted deadline miss, the last received control held.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from network import wire
+from network.bus import Bus, KeySpace
+from plant.config import PlantConfig
+from plant.sim import PlantBackend
+
+log = logging.getLogger(__name__)
+
+
+class PlantNode:
+    """The plant's event handlers over a :class:`Bus`."""
+
+    def __init__(self, cfg: PlantConfig, bus: Bus, keys: KeySpace, backend: PlantBackend,
+                 on_done: Callable[[], None] | None = None) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.keys = keys
+        self.backend = backend
+        self.ids = [v.id for v in cfg.vehicles]
+        self.k = 0
+        self.done = False
+        self.rejected = 0
+        self.deadline_misses = 0
+        self._controls: dict[int, wire.ControlMessage] = {}
+        self._held = {i: np.full(4, cfg.airframe.hover_thrust_n) for i in self.ids}
+        self._plans_prev: list[tuple[int, int]] = []
+        self._seq = 0
+        self._on_done = on_done
+        self.started_at: float | None = None
+        for i in self.ids:
+            bus.subscribe(keys.ctrl(i), self._on_control)
+
+    @property
+    def period_s(self) -> float:
+        """Wall-clock length of a step in realtime mode (s)."""
+        return self.cfg.dt_s / self.cfg.realtime_factor
+
+    def start(self) -> None:
+        """Publish step 0."""
+        self.started_at = time.monotonic()
+        self._publish_step()
+
+    def _publish_step(self) -> None:
+        states = self.backend.states()
+        for i in self.ids:
+            self.bus.publish(self.keys.state(i), wire.encode(wire.StateMessage(id=i, seq=self.k, k=self.k, state=states[i])))
+        if self.k >= self.cfg.steps:
+            self._finish()
+            return
+        plans = np.array(self._plans_prev, dtype=np.int64).reshape(-1, 2)
+        clock = wire.ClockMessage(id=0, seq=self.k, k=self.k, plans=plans, t_s=self.k * self.cfg.dt_s)
+        self.bus.publish(self.keys.clock(), wire.encode(clock))
+
+    def _on_control(self, key: str, payload: bytes) -> None:
+        try:
+            msg = wire.decode(payload, wire.ControlMessage, sender=self.keys.id_from_key(key, -1))
+        except wire.WireError as exc:
+            self.rejected += 1
+            log.debug("rejected on %s: %s", key, exc)
+            return
+        if self.done or msg.k != self.k or not np.all(np.isfinite(msg.thrust)):
+            return  # a late control (realtime) or a repeat: the step has moved on
+        self._controls[msg.id] = msg
+        if self.cfg.clock == "lockstep" and len(self._controls) == len(self.ids):
+            self._integrate()
+
+    def _integrate(self) -> None:
+        thrusts = {}
+        for i in self.ids:
+            msg = self._controls.get(i)
+            if msg is None:
+                self.deadline_misses += 1  # realtime only: hold the last control received
+            else:
+                self._held[i] = np.clip(msg.thrust, self.cfg.airframe.thrust_min_n, self.cfg.airframe.thrust_max_n)
+            thrusts[i] = self._held[i]
+        self._plans_prev = sorted((m.id, m.plan_seq) for m in self._controls.values() if m.plan_seq >= 0)
+        self._controls.clear()
+        self.backend.apply(self.k, thrusts)
+        self.k += 1
+        self._publish_step()
+
+    def poll(self) -> float | None:
+        """Realtime: at each wall-clock tick integrate with the controls in hand; return seconds to the next."""
+        if self.done or self.cfg.clock != "realtime" or self.started_at is None:
+            return None
+        tick = self.started_at + (self.k + 1) * self.period_s
+        now = time.monotonic()
+        if now < tick:
+            return tick - now
+        self._integrate()
+        return None if self.done else 0.0
+
+    def _finish(self) -> None:
+        self.done = True
+        self.bus.publish(self.keys.status("plant", 0), wire.encode(self.status()))
+        if self._on_done is not None:
+            self._on_done()
+
+    def status(self) -> wire.StatusMessage:
+        """The node's account."""
+        return wire.StatusMessage(
+            id=0, seq=self._seq, k=self.k, role="plant", state="done" if self.done else "running",
+            counters={"rejected": self.rejected, "deadline_misses": self.deadline_misses},
+        )

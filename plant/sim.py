@@ -1,0 +1,70 @@
+"""The ``sim`` backend: integrates the 12-state model (4) of every vehicle with disturbances and gusts."""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from plant.config import PlantConfig
+from plant.model import NX, VEL, rk4_step
+
+
+class PlantBackend(Protocol):
+    """What the plant process drives: the sim integrator, or PX4 SITL through MAVSDK."""
+
+    def states(self) -> dict[int, np.ndarray]:
+        """The current state ξ of every vehicle (ENU, SPEC section 2)."""
+        ...
+
+    def apply(self, k: int, thrusts: dict[int, np.ndarray]) -> None:
+        """Apply each vehicle's motor thrusts over [k, k+1) and advance to step k + 1."""
+        ...
+
+    def close(self) -> None:
+        """Release what the backend holds."""
+        ...
+
+
+class Disturbance:
+    """One seeded stream of ω per vehicle: direction uniform on the unit sphere of ℝ¹², magnitude in [0, ω̄]."""
+
+    def __init__(self, bound: float, seed: int, vehicle: int) -> None:
+        self.bound = bound
+        self._rng = np.random.default_rng(np.random.SeedSequence([seed, 7, vehicle]))
+
+    def draw(self) -> np.ndarray:
+        """ω for one step, held over the step."""
+        direction = self._rng.standard_normal(NX)
+        direction /= np.linalg.norm(direction)
+        return direction * self._rng.uniform(0.0, self.bound)
+
+
+class SimPlant:
+    """All vehicles of a run, integrated with RK4 and zero-order-hold thrust and disturbance."""
+
+    def __init__(self, cfg: PlantConfig) -> None:
+        self.cfg = cfg
+        self._x = {v.id: np.array(v.initial_state, dtype=float) for v in cfg.vehicles}
+        self._dist = {v.id: Disturbance(cfg.disturbance.bound, cfg.seed, v.id) for v in cfg.vehicles}
+
+    def states(self) -> dict[int, np.ndarray]:
+        """The current state of every vehicle."""
+        return {i: x.copy() for i, x in self._x.items()}
+
+    def _gust(self, vehicle: int, t_s: float) -> np.ndarray:
+        w = np.zeros(NX)
+        for g in self.cfg.disturbance.gusts:
+            if g.vehicle == vehicle and g.t0_s <= t_s < g.t0_s + g.duration_s:
+                w[list(VEL)] += g.accel_mps2
+        return w
+
+    def apply(self, k: int, thrusts: dict[int, np.ndarray]) -> None:
+        """Integrate every vehicle over [k, k+1)."""
+        cfg = self.cfg
+        for i, x in self._x.items():
+            w = self._dist[i].draw() + self._gust(i, k * cfg.dt_s)
+            self._x[i] = rk4_step(x, np.asarray(thrusts[i]), cfg.airframe, cfg.dt_s, cfg.rk4_substeps, disturbance=w)
+
+    def close(self) -> None:
+        """Nothing to release."""
