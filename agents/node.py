@@ -92,6 +92,10 @@ class AgentNode:
         ctrl = wire.ControlMessage(id=self.id, seq=state.k, k=state.k, thrust=out.control, plan_seq=plan_seq)
         self.bus.publish(self.keys.ctrl(self.id), wire.encode(ctrl))
 
+    def poll(self) -> float | None:
+        """No timed work: an agent only reacts to its state and deliveries."""
+        return None
+
     def status(self, state: str = "done") -> wire.StatusMessage:
         """The node's account (final counters)."""
         return wire.StatusMessage(

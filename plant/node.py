@@ -25,7 +25,7 @@ class PlantNode:
     """The plant's event handlers over a :class:`Bus`."""
 
     def __init__(self, cfg: PlantConfig, bus: Bus, keys: KeySpace, backend: PlantBackend,
-                 on_done: Callable[[], None] | None = None) -> None:
+                 on_done: Callable[[], None] | None = None, wait_for_start: bool = False) -> None:
         self.cfg = cfg
         self.bus = bus
         self.keys = keys
@@ -34,7 +34,7 @@ class PlantNode:
         self.k = 0
         self.done = False
         self.rejected = 0
-        self.deadline_misses = 0
+        self.deadline_misses = {i: 0 for i in self.ids}
         self._controls: dict[int, wire.ControlMessage] = {}
         self._held = {i: np.full(4, cfg.airframe.hover_thrust_n) for i in self.ids}
         self._plans_prev: list[tuple[int, int]] = []
@@ -43,6 +43,19 @@ class PlantNode:
         self.started_at: float | None = None
         for i in self.ids:
             bus.subscribe(keys.ctrl(i), self._on_control)
+        if wait_for_start:
+            # The orchestrator says "start" once every process of the run is ready (SPEC section 4).
+            bus.subscribe(keys.status("orchestrator", 0), self._on_orchestrator)
+
+    def _on_orchestrator(self, key: str, payload: bytes) -> None:
+        try:
+            msg = wire.decode(payload, wire.StatusMessage, sender=0)
+        except wire.WireError as exc:
+            self.rejected += 1
+            log.debug("rejected on %s: %s", key, exc)
+            return
+        if msg.state == "start" and self.started_at is None:
+            self.start()
 
     @property
     def period_s(self) -> float:
@@ -83,7 +96,7 @@ class PlantNode:
         for i in self.ids:
             msg = self._controls.get(i)
             if msg is None:
-                self.deadline_misses += 1  # realtime only: hold the last control received
+                self.deadline_misses[i] += 1  # realtime only: hold the last control received
             else:
                 self._held[i] = np.clip(msg.thrust, self.cfg.airframe.thrust_min_n, self.cfg.airframe.thrust_max_n)
             thrusts[i] = self._held[i]
@@ -114,5 +127,5 @@ class PlantNode:
         """The node's account."""
         return wire.StatusMessage(
             id=0, seq=self._seq, k=self.k, role="plant", state="done" if self.done else "running",
-            counters={"rejected": self.rejected, "deadline_misses": self.deadline_misses},
+            counters={"rejected": self.rejected, **{f"deadline_misses/{i}": n for i, n in self.deadline_misses.items()}},
         )

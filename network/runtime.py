@@ -1,0 +1,158 @@
+"""The process shell every testbed process shares: join Zenoh, fetch the config slice, run a node, stop.
+
+A process started by hand needs only ``--connect``, ``--run`` and its role and id (SPEC section 5): it asks
+the orchestrator for its resolved slice of the scenario over a Zenoh query, builds its node, declares its
+liveliness token and pumps its bus until a stop message, SIGINT/SIGTERM, or the orchestrator's token is gone
+for longer than the grace period (so no process outlives a killed orchestrator).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from network import wire
+from network.bus import KeySpace, ZenohBus, ZenohOptions, add_zenoh_args, open_session, zenoh_options_from_args
+from network.config import ConfigError
+
+log = logging.getLogger(__name__)
+
+EXIT_OK, EXIT_CONFIG, EXIT_FAILED, EXIT_INTERRUPTED = 0, 2, 3, 130
+POLL_S = 0.05  # the longest a loop waits before it looks at its stop conditions again
+
+
+class Node(Protocol):
+    """What a process runs: event handlers on the bus, plus a poll for timed work."""
+
+    def poll(self) -> float | None:
+        """Do timed work; seconds until it wants to be polled again (None: no timed work)."""
+        ...
+
+    def status(self) -> wire.StatusMessage:
+        """The node's account (counters) for its final status message."""
+        ...
+
+
+@dataclass(frozen=True)
+class ProcessOptions:
+    """How a testbed process joins a run.
+
+    Attributes:
+        role: ``network``, ``plant`` or ``agent``.
+        id: the vehicle id for agents, 0 otherwise.
+        run_id: the run's id: its keys live under ``edmpc/<run_id>/``.
+        zenoh: how to join Zenoh.
+        config_timeout_s: how long to wait for the orchestrator to serve the config slice (s).
+        orphan_grace_s: how long the process outlives the orchestrator's liveliness token (s).
+        log_level: logging level name.
+    """
+
+    role: str
+    id: int
+    run_id: str
+    zenoh: ZenohOptions
+    config_timeout_s: float = 30.0
+    orphan_grace_s: float = 2.0
+    log_level: str = "INFO"
+
+
+def process_parser(role: str, description: str, with_id: bool) -> argparse.ArgumentParser:
+    """The command line of a testbed process: ``--run``, ``--id`` (agents), the Zenoh options."""
+    parser = argparse.ArgumentParser(prog=f"python -m {role}", description=description)
+    parser.add_argument("--run", required=True, metavar="RUN_ID", help="the run to join (its key prefix)")
+    if with_id:
+        parser.add_argument("--id", type=int, required=True, help="vehicle id (1 = leader)")
+    parser.add_argument("--config-timeout", type=float, default=30.0, help="seconds to wait for the config (30)")
+    parser.add_argument("--orphan-grace", type=float, default=2.0,
+                        help="seconds to outlive the orchestrator's liveliness token (2)")
+    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    add_zenoh_args(parser)
+    return parser
+
+
+def options_from_args(role: str, ns: argparse.Namespace) -> ProcessOptions:
+    """The typed options of a parsed command line."""
+    return ProcessOptions(
+        role=role,
+        id=getattr(ns, "id", 0),
+        run_id=ns.run,
+        zenoh=zenoh_options_from_args(ns),
+        config_timeout_s=ns.config_timeout,
+        orphan_grace_s=ns.orphan_grace,
+        log_level=ns.log_level,
+    )
+
+
+class _StopFlag:
+    def __init__(self) -> None:
+        self.reason = ""
+        self.signalled = False
+
+    def set(self, reason: str, signalled: bool = False) -> None:
+        if not self.reason:
+            self.reason, self.signalled = reason, signalled
+
+
+def run_process(opts: ProcessOptions, make_node: Callable[[dict[str, Any], ZenohBus, KeySpace], Node]) -> int:
+    """Run one testbed process to its end; returns the exit code.
+
+    Args:
+        opts: how to join the run.
+        make_node: builds the node from the config slice (raises ConfigError on a bad slice).
+    """
+    logging.basicConfig(level=opts.log_level, stream=sys.stderr,
+                        format=f"%(asctime)s {opts.role}-{opts.id} %(levelname)s %(name)s: %(message)s")
+    stop = _StopFlag()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, _frame: stop.set(signal.Signals(signum).name, True))
+    try:
+        keys = KeySpace(opts.run_id)
+        session = open_session(opts.zenoh)
+    except ConfigError as exc:
+        log.error("bad configuration: %s", exc)
+        return EXIT_CONFIG
+    with ZenohBus(session, inbox=True, owns_session=True) as bus:
+        payload = bus.query(keys.config(opts.role, opts.id), opts.config_timeout_s)
+        if payload is None:
+            log.error("no config for %s %d from run %s within %.0f s", opts.role, opts.id, opts.run_id,
+                      opts.config_timeout_s)
+            return EXIT_FAILED
+        try:
+            node = make_node(wire.decode_config(payload), bus, keys)
+        except (ConfigError, wire.WireError) as exc:
+            log.error("bad configuration slice: %s", exc)
+            return EXIT_CONFIG
+
+        def on_stop(_key: str, data: bytes) -> None:
+            try:
+                stop.set(wire.decode(data, wire.StopMessage).reason or "stop")
+            except wire.WireError as exc:
+                log.debug("rejected stop: %s", exc)
+
+        orphaned_at: list[float | None] = [None]
+
+        def on_orchestrator(_key: str, alive: bool) -> None:
+            orphaned_at[0] = None if alive else time.monotonic()
+
+        bus.subscribe(keys.stop(), on_stop)
+        bus.watch_liveliness(keys.alive("orchestrator", "*"), on_orchestrator)
+        bus.declare_token(keys.alive(opts.role, opts.id))
+        ready = wire.StatusMessage(id=opts.id, seq=0, k=0, role=opts.role, state="ready")
+        bus.publish(keys.status(opts.role, opts.id), wire.encode(ready))
+        log.info("%s %d ready in run %s", opts.role, opts.id, opts.run_id)
+        while not stop.reason:
+            wait = node.poll()
+            bus.pump(POLL_S if wait is None else min(max(wait, 0.0), POLL_S))
+            if orphaned_at[0] is not None and time.monotonic() - orphaned_at[0] > opts.orphan_grace_s:
+                log.error("the orchestrator is gone; stopping")
+                return EXIT_FAILED
+        final = node.status()
+        bus.publish(keys.status(opts.role, opts.id), wire.encode(final))
+        log.info("%s %d stopped (%s)", opts.role, opts.id, stop.reason)
+    return EXIT_INTERRUPTED if stop.signalled else EXIT_OK

@@ -1,0 +1,141 @@
+"""``python -m orchestrator up|compare|report|stress|bench``: the testbed's command line (SPEC section 3)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from network.config import ConfigError, build
+from network.runtime import EXIT_CONFIG, EXIT_FAILED, EXIT_OK
+from orchestrator.scenario import CONTROLLERS, Scenario, load_scenario
+
+log = logging.getLogger("orchestrator")
+
+
+def _scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="paper", help="scenario name or TOML path (default: paper)")
+    p.add_argument("--plant", choices=["sim", "px4"], help="plant backend (default: the scenario's, sim)")
+    p.add_argument("--clock", choices=["lockstep", "realtime"], help="clock (default: the scenario's, lockstep)")
+    p.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's, 60)")
+    p.add_argument("--seed", type=int, help="seed (default: the scenario's, 0)")
+    p.add_argument("--delay-profile", metavar="LAW[+LOSS]", help="replaces network.profile, e.g. uniform:min=1,max=4")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="dotted.key=VALUE",
+                   help="override any scenario field with a TOML literal (repeatable)")
+
+
+def _run_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--listen", metavar="ENDPOINT", help="endpoint of the router to start (default: a free loopback port)")
+    p.add_argument("--connect", metavar="ENDPOINT", help="join an existing Zenoh router instead of starting one")
+    p.add_argument("--quiet", action="store_true", help="no live progress")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m orchestrator", description="EDMPC software-in-the-loop testbed")
+    parser.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    up = sub.add_parser("up", help="run a scenario through the processes and write its run folder")
+    _scenario_args(up)
+    _run_args(up)
+    up.add_argument("--controller", choices=CONTROLLERS, help="controller (default: the scenario's, edmpc)")
+    up.add_argument("--out", type=Path, help="run folder (default: runs/<UTC time>-<scenario>-<controller>)")
+    up.add_argument("--from", dest="from_run", type=Path, metavar="RUN_DIR", help="re-run a run folder's manifest")
+    up.add_argument("--run-id", help="run id, the key prefix edmpc/<run id> (default: the run folder's name)")
+    up.add_argument("--external", default="", metavar="ROLE:ID,...",
+                    help="processes started by hand to wait for instead of spawning, e.g. agent:3,agent:4")
+
+    cmp_ = sub.add_parser("compare", help="run EDMPC, DMPC and the decoupled control on the same scenario and seed")
+    _scenario_args(cmp_)
+    _run_args(cmp_)
+    cmp_.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated controllers")
+    cmp_.add_argument("--out", type=Path, help="folder of the comparison (default: runs/<UTC time>-compare-<scenario>)")
+
+    rep = sub.add_parser("report", help="rebuild the figures and report.md of a run folder")
+    rep.add_argument("run_dir", type=Path)
+    return parser
+
+
+def _external(text: str) -> tuple[tuple[str, int], ...]:
+    out = []
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        role, _, num = item.partition(":")
+        if role not in ("agent", "network", "plant") or not num.isdigit():
+            raise ConfigError("--external", f"{item!r} is not ROLE:ID with ROLE agent, network or plant")
+        out.append((role, int(num)))
+    return tuple(out)
+
+
+def _load(ns: argparse.Namespace, controller: str | None) -> Scenario:
+    return load_scenario(ns.scenario, tuple(ns.overrides), ns.delay_profile, controller=controller,
+                         seed=ns.seed, duration_s=ns.duration, plant=ns.plant, clock=ns.clock)
+
+
+def cmd_up(ns: argparse.Namespace) -> int:
+    """``up``: one run."""
+    from orchestrator.run import RunRequest, execute, summary
+
+    if ns.from_run is not None:
+        manifest = json.loads((ns.from_run / "manifest.json").read_text())
+        sc = build(Scenario, manifest["scenario"])
+    else:
+        sc = _load(ns, ns.controller)
+    if sc.plant == "px4" and sc.clock == "lockstep":
+        raise ConfigError("clock", "the px4 plant needs --clock realtime (PX4 SITL runs on the wall clock)")
+    outcome = execute(RunRequest(scenario=sc, out=ns.out, run_id=ns.run_id, listen=ns.listen, connect=ns.connect,
+                                 external=_external(ns.external), quiet=ns.quiet))
+    print(summary(outcome))
+    return outcome.exit_code
+
+
+def cmd_compare(ns: argparse.Namespace) -> int:
+    """``compare``: the same scenario and seed under several controllers, side by side."""
+    from orchestrator.compare import compare
+
+    controllers = tuple(c.strip() for c in ns.controllers.split(",") if c.strip())
+    for c in controllers:
+        if c not in CONTROLLERS:
+            raise ConfigError("--controllers", f"{c!r} is not one of {', '.join(CONTROLLERS)}")
+    scenarios = {c: _load(ns, c) for c in controllers}
+    return compare(scenarios, ns.out, quiet=ns.quiet, listen=ns.listen, connect=ns.connect)
+
+
+def cmd_report(ns: argparse.Namespace) -> int:
+    """``report RUN_DIR``: rebuild figures and report from the run folder."""
+    from orchestrator.metrics import compute_metrics
+    from orchestrator.record import load_run
+    from orchestrator.report import write_report
+
+    rec = load_run(ns.run_dir)
+    manifest = json.loads((ns.run_dir / "manifest.json").read_text())
+    path = write_report(ns.run_dir, rec, compute_metrics(rec), manifest)
+    print(path)
+    return EXIT_OK
+
+
+COMMANDS = {"up": cmd_up, "compare": cmd_compare, "report": cmd_report}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse the command line and run the command; configuration errors exit 2 naming the field."""
+    ns = _parser().parse_args(argv)
+    logging.basicConfig(level=ns.log_level, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return COMMANDS[ns.command](ns)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    except FileNotFoundError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    except KeyboardInterrupt:
+        return 130
+    except Exception:
+        log.exception("failed")
+        return EXIT_FAILED
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,30 @@
+"""``compare``: run several controllers on the same scenario and seed, and write ``comparison.md``."""
+
+from __future__ import annotations
+
+import datetime as dt
+from pathlib import Path
+
+from orchestrator.report import write_comparison
+from orchestrator.run import RunRequest, execute, summary
+from orchestrator.scenario import Scenario
+
+
+def compare(scenarios: dict[str, Scenario], out: Path | None, quiet: bool = False, listen: str | None = None,
+            connect: str | None = None) -> int:
+    """Run each controller's scenario through the processes, one after the other; 3 if a run failed."""
+    first = next(iter(scenarios.values()))
+    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
+    out = out or Path("runs") / f"{stamp}-compare-{first.name}"
+    out.mkdir(parents=True, exist_ok=True)
+    runs = {}
+    worst = 0
+    for controller, sc in scenarios.items():
+        outcome = execute(RunRequest(scenario=sc, out=out / controller, quiet=quiet, listen=listen, connect=connect))
+        print(summary(outcome))
+        if outcome.recording is not None and outcome.metrics:
+            runs[controller] = (outcome.recording, outcome.metrics)
+        worst = max(worst, 3 if outcome.exit_code not in (0, 1) else 0)
+    if runs:
+        print(write_comparison(out, runs))
+    return worst

@@ -1,0 +1,363 @@
+"""Launch and supervise a run's processes: router, network, plant, one agent per quadrotor.
+
+The orchestrator starts a Zenoh router child on a loopback port (or joins ``--connect``), serves each process
+its config slice over a Zenoh queryable, spawns the processes in one process group it owns, waits until each
+has declared itself ready (no sleeps), says ``start``, records everything, and stops the group at the end,
+on Ctrl-C, or as soon as one process dies. Every child also watches the orchestrator's liveliness token and
+ends by itself if it disappears.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import selectors
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from network import wire
+from network.bus import KeySpace, ZenohBus, ZenohOptions, free_tcp_port, open_session
+from network.config import to_mapping
+from network.runtime import EXIT_FAILED
+from orchestrator.harness import attach_recorder
+from orchestrator.record import Recording
+from orchestrator.scenario import Resolved
+
+log = logging.getLogger(__name__)
+
+ROLES = ("router", "network", "plant", "agent")
+
+
+@dataclass(frozen=True)
+class LaunchOptions:
+    """How to run the processes of one run.
+
+    Attributes:
+        run_dir: the run folder (logs go to ``logs/``).
+        run_id: the run's id (key prefix ``edmpc/<run_id>``).
+        listen: endpoint of the router the orchestrator starts (None: a free loopback port).
+        connect: join this existing router instead of starting one.
+        external: processes started by hand that the orchestrator waits for instead of spawning
+            (``("agent", 3)``, ...).
+        ready_timeout_s: how long every process may take to become ready (s).
+        stop_timeout_s: how long processes may take to exit after the stop message before they are killed (s).
+        stall_timeout_s: lockstep: how long the run may make no progress before it is declared failed (s).
+        quiet: no live progress.
+    """
+
+    run_dir: Path
+    run_id: str
+    listen: str | None = None
+    connect: str | None = None
+    external: tuple[tuple[str, int], ...] = ()
+    ready_timeout_s: float = 120.0
+    stop_timeout_s: float = 10.0
+    stall_timeout_s: float = 60.0
+    quiet: bool = False
+
+
+@dataclass
+class ProcessInfo:
+    """A process of the run, as the manifest lists it."""
+
+    role: str
+    id: int
+    pid: int | None
+    command: list[str]
+    exit_code: int | None = None
+    external: bool = False
+    popen: subprocess.Popen[bytes] | None = field(default=None, repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The manifest entry."""
+        return {"role": self.role, "id": self.id, "pid": self.pid, "command": self.command,
+                "exit_code": self.exit_code, "external": self.external}
+
+
+@dataclass
+class LaunchResult:
+    """How a run through processes ended.
+
+    Attributes:
+        status: ``completed``, ``failed`` or ``interrupted``.
+        recording: everything recorded (complete or up to the stop).
+        processes: the processes with their exit codes.
+        endpoint: the router endpoint.
+        failure: what failed, for the manifest and the user.
+    """
+
+    status: str
+    recording: Recording
+    processes: list[ProcessInfo]
+    endpoint: str
+    failure: str = ""
+
+
+def config_slices(resolved: Resolved) -> dict[tuple[str, int], dict[str, Any]]:
+    """What each process fetches over Zenoh: its resolved slice of the scenario as a plain mapping."""
+    clock = resolved.plant.clock
+    slices: dict[tuple[str, int], dict[str, Any]] = {
+        ("network", 0): {"clock": clock, "network": to_mapping(resolved.network)},
+        ("plant", 0): {"clock": clock, "plant": to_mapping(resolved.plant)},
+    }
+    for cfg in resolved.agents:
+        slices[("agent", cfg.id)] = {"clock": clock, "agent": to_mapping(cfg)}
+    return slices
+
+
+def _command(role: str, pid: int, run_id: str, endpoint: str) -> list[str]:
+    module = {"router": "orchestrator.router", "network": "network", "plant": "plant", "agent": "agents"}[role]
+    cmd = [sys.executable, "-m", module, "--run", run_id]
+    if role == "router":
+        return [*cmd, "--listen", endpoint]
+    if role == "agent":
+        cmd += ["--id", str(pid)]
+    return [*cmd, "--connect", endpoint]
+
+
+class _Group:
+    """The children of the run in one process group that the orchestrator owns."""
+
+    def __init__(self, logs: Path) -> None:
+        self.logs = logs
+        self.pgid: int | None = None
+        self.children: list[ProcessInfo] = []
+
+    def spawn(self, role: str, pid_: int, command: list[str], stdout: int | None = None) -> ProcessInfo:
+        log_path = self.logs / f"{role}-{pid_}.log"
+        with open(log_path, "ab") as log_file:
+            popen = subprocess.Popen(
+                command, stdin=subprocess.DEVNULL, stdout=stdout if stdout is not None else log_file,
+                stderr=log_file, process_group=self.pgid or 0, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            )
+        if self.pgid is None:
+            self.pgid = popen.pid
+        info = ProcessInfo(role, pid_, popen.pid, command, popen=popen)
+        self.children.append(info)
+        return info
+
+    def dead(self) -> ProcessInfo | None:
+        """The first child that has exited, if any."""
+        for child in self.children:
+            if child.popen is not None and child.exit_code is None and child.popen.poll() is not None:
+                child.exit_code = child.popen.returncode
+                return child
+        return None
+
+    def stop(self, timeout_s: float, keep_last: int = 0) -> None:
+        """Wait for the children to exit (they were told to stop), then kill what is left of the group."""
+        deadline = time.monotonic() + timeout_s
+        for child in self.children[keep_last:]:
+            self._wait(child, deadline)
+        for child in self.children[:keep_last]:
+            if child.popen is not None and child.popen.poll() is None:
+                child.popen.send_signal(signal.SIGTERM)
+            self._wait(child, time.monotonic() + timeout_s)
+        if self.pgid is not None:
+            try:
+                os.killpg(self.pgid, signal.SIGKILL)  # anything left, grandchildren included
+            except ProcessLookupError:
+                pass
+
+    @staticmethod
+    def _wait(child: ProcessInfo, deadline: float) -> None:
+        if child.popen is None:
+            return
+        try:
+            child.exit_code = child.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            child.popen.kill()
+            child.exit_code = child.popen.wait()
+
+
+def _wait_line(popen: subprocess.Popen[bytes], want: bytes, timeout_s: float) -> bool:
+    """Wait (bounded) until the child prints a line starting with ``want`` on its stdout."""
+    assert popen.stdout is not None
+    sel = selectors.DefaultSelector()
+    sel.register(popen.stdout, selectors.EVENT_READ)
+    deadline = time.monotonic() + timeout_s
+    while (left := deadline - time.monotonic()) > 0:
+        if not sel.select(left):
+            break
+        line = popen.stdout.readline()
+        if not line:
+            return False
+        if line.startswith(want):
+            return True
+    return False
+
+
+class _Progress:
+    def __init__(self, rec: Recording, quiet: bool) -> None:
+        self.rec, self.quiet = rec, quiet
+        self.last = 0.0
+
+    def show(self, final: bool = False) -> None:
+        now = time.monotonic()
+        if self.quiet or (not final and now - self.last < 1.0):
+            return
+        self.last = now
+        rec = self.rec
+        k = rec.steps_recorded
+        info = rec.info
+        solves = int(rec.triggered[:k].sum()) if k else 0
+        err = float("nan")
+        if k:
+            p = rec.states[k][:, [0, 2, 4]]
+            lead = p[rec.index(info.leader_id)]
+            errs = [abs(float(np.linalg.norm(p[rec.index(i)] - lead) - np.linalg.norm(info.offsets_m[i])))
+                    for i in info.followers]
+            err = max(errs, default=0.0)
+        sent_bytes = rec.telemetry["broadcast_bytes"][:k] > 0
+        sent = int(sent_bytes.sum())
+        out_degree = {src: sum(1 for s, _ in info.links if s == src) for src, _ in info.links}
+        sent_links = sum(int(sent_bytes[:, rec.index(src)].sum()) * n for src, n in out_degree.items())
+        print(f"t = {k * info.dt_s:6.1f} s  step {k:4d}/{info.steps}  solves {solves:5d}  broadcasts {sent:4d}  "
+              f"formation |error| {err:6.3f} m  in flight {max(sent_links - len(rec.links), 0):3d}", flush=True)
+
+
+def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[list[ProcessInfo], str], None]
+                  | None = None) -> LaunchResult:
+    """Run ``resolved`` as real processes; returns how it ended (never raises for a failed child).
+
+    Args:
+        resolved: the scenario resolved for its controller.
+        opts: launch options.
+        started: called once every process is spawned (the manifest is written there).
+    """
+    logs = opts.run_dir / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    keys = KeySpace(opts.run_id)
+    rec = Recording(resolved.info)
+    group = _Group(logs)
+    stop_reason: list[str] = []
+    previous = {sig: signal.signal(sig, lambda s, _f: stop_reason.append(signal.Signals(s).name))
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+    t_up = time.monotonic()
+    endpoint = opts.connect or opts.listen or f"tcp/127.0.0.1:{free_tcp_port()}"
+    external = set(opts.external)
+    expected = [("network", 0), ("plant", 0)] + [("agent", a.id) for a in resolved.agents]
+    status, failure = "failed", ""
+    try:
+        if opts.connect is None:
+            router = group.spawn("router", 0, _command("router", 0, opts.run_id, endpoint), stdout=subprocess.PIPE)
+            if not _wait_line(router.popen, b"ready", opts.ready_timeout_s):  # type: ignore[arg-type]
+                raise _RunFailed(f"the Zenoh router did not come up on {endpoint} (see logs/router-0.log)")
+        connect = endpoint.replace("0.0.0.0", "127.0.0.1")
+        with ZenohBus(open_session(ZenohOptions(mode="client", connect=(connect,))), inbox=True,
+                      owns_session=True) as bus:
+            slices = config_slices(resolved)
+            for (role, pid_), data in slices.items():
+                payload = wire.encode_config(data)
+                bus.serve(keys.config(role, pid_), lambda payload=payload: payload)
+            bus.declare_token(keys.alive("orchestrator", 0))
+            attach_recorder(bus, keys, rec)
+            ready: set[tuple[str, int]] = set()
+            finals: set[tuple[str, int]] = set()
+
+            def on_status(key: str, payload: bytes) -> None:
+                try:
+                    msg = wire.decode(payload, wire.StatusMessage)
+                except wire.WireError:
+                    return
+                if msg.state == "ready":
+                    ready.add((msg.role, msg.id))
+                elif msg.state in ("done", "error"):
+                    finals.add((msg.role, msg.id))
+
+            bus.subscribe(keys.status("*", "*"), on_status)
+            for role, pid_ in expected:
+                if (role, pid_) not in external:
+                    group.spawn(role, pid_, _command(role, pid_, opts.run_id, endpoint))
+            for role, pid_ in sorted(external):
+                group.children.append(ProcessInfo(role, pid_, None, ["(started by hand)"], external=True))
+            if started is not None:
+                started(group.children, endpoint)
+            if external and not opts.quiet:
+                print(f"waiting for {', '.join(f'{r}:{i}' for r, i in sorted(external))} on {endpoint} "
+                      f"(run id {opts.run_id})", flush=True)
+
+            def check() -> None:
+                if stop_reason:
+                    raise _Interrupted(stop_reason[0])
+                if (child := group.dead()) is not None:
+                    raise _RunFailed(f"{child.role} {child.id} (pid {child.pid}) exited with code {child.exit_code}")
+
+            deadline = time.monotonic() + opts.ready_timeout_s
+            while not set(expected) <= ready:
+                check()
+                if time.monotonic() > deadline:
+                    missing = sorted(set(expected) - ready)
+                    raise _RunFailed(f"not ready within {opts.ready_timeout_s:.0f} s: {missing}")
+                bus.pump(0.05)
+            bus.publish(keys.status("orchestrator", 0),
+                        wire.encode(wire.StatusMessage(id=0, seq=0, k=0, role="orchestrator", state="start")))
+            progress = _Progress(rec, opts.quiet)
+            last_progress, last_k, first_step = time.monotonic(), -1, None
+            steps = resolved.info.steps
+            while not (("plant", 0) in finals and rec.steps_recorded >= steps):
+                check()
+                bus.pump(0.05)
+                k = rec.steps_recorded
+                if first_step is None and bool(rec.state_seen.any()):
+                    first_step = time.monotonic()
+                if k != last_k:
+                    last_k, last_progress = k, time.monotonic()
+                elif time.monotonic() - last_progress > opts.stall_timeout_s:
+                    raise _RunFailed(f"no progress for {opts.stall_timeout_s:.0f} s at step {k}")
+                progress.show()
+            progress.show(final=True)
+            t_end = time.monotonic()
+            status = "completed"
+            _stop_all(bus, keys, "completed")
+            bus.pump_until(lambda: set(expected) <= finals, opts.stop_timeout_s)
+            rec.timing.update({
+                "wall_s": t_end - (first_step or t_end),
+                "startup_s": (first_step or t_end) - t_up,
+            })
+    except _Interrupted as exc:
+        status, failure = "interrupted", f"interrupted by {exc}"
+    except _RunFailed as exc:
+        status, failure = "failed", str(exc)
+    finally:
+        if status != "completed":
+            _broadcast_stop(opts, keys, endpoint, status)
+        group.stop(opts.stop_timeout_s, keep_last=1 if opts.connect is None else 0)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    if failure:
+        log.error("run %s: %s", opts.run_id, failure)
+    return LaunchResult(status, rec, group.children, endpoint, failure)
+
+
+class _RunFailed(Exception):
+    pass
+
+
+class _Interrupted(Exception):
+    pass
+
+
+def _stop_all(bus: ZenohBus, keys: KeySpace, reason: str) -> None:
+    bus.publish(keys.stop(), wire.encode(wire.StopMessage(id=0, seq=0, k=0, reason=reason)))
+
+
+def _broadcast_stop(opts: LaunchOptions, keys: KeySpace, endpoint: str, reason: str) -> None:
+    """Tell every process of the run to stop, on a fresh session (the run's may be gone)."""
+    try:
+        with ZenohBus(open_session(ZenohOptions(mode="client", connect=(endpoint.replace("0.0.0.0", "127.0.0.1"),))),
+                      owns_session=True) as bus:
+            _stop_all(bus, keys, reason)
+    except Exception as exc:  # the router may be gone: the children then stop on the lost liveliness token
+        log.debug("stop broadcast failed: %s", exc)
+
+
+__all__ = ["EXIT_FAILED", "LaunchOptions", "LaunchResult", "ProcessInfo", "config_slices", "run_processes"]

@@ -1,0 +1,274 @@
+"""The metrics of a run (``metrics.json``, SPEC section 3), a deterministic function of a :class:`Recording`.
+
+Only the object ``timing`` holds wall-clock figures. Statistics without samples are ``None``; nothing is
+rounded. Conventions where SPEC leaves room:
+
+- the data end at ``steps_recorded`` (n): states 0..n, controls 0..n−1; missing samples are skipped;
+- ``per_follower`` is over the keeping phase, like the top-level formation keys;
+- ``bytes_sent`` sums the encoded size of each broadcast (published once; the network fans it out);
+- ``plan_age_steps``, ``reference_padding_fraction`` and ``stale_solves`` are over the agent's solves;
+- ``rejected``/``discarded`` of an agent: the larger of its last telemetry count and its final status counter;
+  the network's add the ``rejected``/``discarded`` counters of the network and plant processes;
+- ``deadline_misses``: the agent's status counter ``deadline_misses`` plus the plant's
+  ``deadline_misses/<id>``;
+- age of information of a link at control step k = k − sent step of the newest plan delivered by k, from the
+  first delivery on; a link is silent when it exceeded ``neighbour_timeout_s`` (a link that never delivered is
+  silent for the whole run);
+- ``near_misses`` counts episodes: a pair closer than ``collision_distance_m`` over consecutive steps counts
+  once, within the window t ≥ ``separation_from_s`` of ``min_separation_m``;
+- ``nan_count``: state (0..n), thrust and reference (0..n−1) values that are not finite, missing ones
+  included.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+from itertools import combinations
+from typing import Any
+
+import numpy as np
+
+from agents.reference import path_frames
+from orchestrator.record import Recording
+from plant.model import POS
+
+REASONS = ("initial", "first_plan", "deviation", "max_interval", "periodic")
+COUNTS = ("solves", "broadcasts", "bytes_sent", "solver_failures", "deadline_misses",
+          "consistency_slack_used", "terminal_violations", "rejected", "discarded", "stale_solves")
+_EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class FormationErrors:
+    """Formation errors of the followers at steps 0..n.
+
+    Attributes:
+        t_s: (n+1,) times (s).
+        followers: follower ids, the columns of the arrays.
+        distance_m: (n+1, F) ‖p_i − p_leader‖ (m).
+        desired_m: (F,) ‖e_i‖ (m).
+        distance_error_m: (n+1, F) ‖p_i − p_leader‖ − ‖e_i‖ (m).
+        shape_error_m: (n+1, F) ‖p_i − p_leader − R_path(t) e_i‖ (m).
+    """
+
+    t_s: np.ndarray
+    followers: tuple[int, ...]
+    distance_m: np.ndarray
+    desired_m: np.ndarray
+    distance_error_m: np.ndarray
+    shape_error_m: np.ndarray
+
+
+def formation_errors(rec: Recording) -> FormationErrors:
+    """Distance and shape errors of every follower over the recorded steps."""
+    info, n = rec.info, rec.steps_recorded
+    steps = np.arange(n + 1)
+    frames = path_frames(steps, info.dt_s, info.leader_path, info.frame_min_speed_mps)
+    pos = rec.states[: n + 1][:, :, list(POS)]
+    rel = pos - pos[:, [rec.index(info.leader_id)], :]
+    cols = [rec.index(f) for f in info.followers]
+    offsets = np.array([info.offsets_m[f] for f in info.followers], dtype=float).reshape(-1, 3)
+    distance = np.linalg.norm(rel[:, cols, :], axis=2)
+    desired = np.linalg.norm(offsets, axis=1)
+    rotated = np.einsum("kab,fb->kfa", frames, offsets)
+    shape = np.linalg.norm(rel[:, cols, :] - rotated, axis=2)
+    return FormationErrors(steps * info.dt_s, info.followers, distance, desired, distance - desired, shape)
+
+
+def first_step(rec: Recording, t_s: float) -> int:
+    """The first step k with k Δt ≥ t_s."""
+    return max(0, int(np.ceil(t_s / rec.info.dt_s - _EPS)))
+
+
+def _finite(values: np.ndarray) -> np.ndarray:
+    values = np.asarray(values, dtype=float).ravel()
+    return values[np.isfinite(values)]
+
+
+def _stat(values: np.ndarray, fn: Any, cast: type = float) -> Any:
+    """``cast(fn(finite values))``, or None when there are none."""
+    v = _finite(values)
+    return cast(fn(v)) if v.size else None
+
+
+def _rms(v: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(v**2)))
+
+
+def _error_stats(distance: np.ndarray, shape: np.ndarray) -> dict[str, float | None]:
+    return {
+        "distance_error_min_m": _stat(distance, np.min),
+        "distance_error_max_m": _stat(distance, np.max),
+        "distance_error_rms_m": _stat(distance, _rms),
+        "shape_error_max_m": _stat(shape, np.max),
+        "shape_error_rms_m": _stat(shape, _rms),
+    }
+
+
+def formation_metrics(rec: Recording, fe: FormationErrors) -> dict[str, Any]:
+    """The ``formation`` object: keeping phase, ``whole_run`` and ``per_follower`` (keeping phase)."""
+    k0 = first_step(rec, rec.info.keeping_from_s)
+    d, s = fe.distance_error_m[k0:], fe.shape_error_m[k0:]
+    out: dict[str, Any] = _error_stats(d, s)
+    out["whole_run"] = _error_stats(fe.distance_error_m, fe.shape_error_m)
+    out["per_follower"] = {str(f): _error_stats(d[:, i], s[:, i]) for i, f in enumerate(fe.followers)}
+    return out
+
+
+def _int_stats(values: np.ndarray, center: str, fn: Any) -> dict[str, Any]:
+    v = _finite(values)
+    if not v.size:
+        return {"min": None, center: None, "max": None}
+    return {"min": int(v.min()), center: float(fn(v)), "max": int(v.max())}
+
+
+def _mean_max(values: np.ndarray, cast: type = float) -> dict[str, Any]:
+    return {"mean": _stat(values, np.mean), "max": _stat(values, np.max, cast)}
+
+
+def _last(values: np.ndarray) -> int:
+    v = _finite(values)
+    return int(v[-1]) if v.size else 0
+
+
+def agent_metrics(rec: Recording, vid: int) -> dict[str, Any]:
+    """One agent's entry of ``per_agent``."""
+    n, v = rec.steps_recorded, rec.index(vid)
+    tel = {name: arr[:n, v] for name, arr in rec.telemetry.items()}
+    solves = np.flatnonzero(rec.triggered[:n, v] & rec.telemetry_seen[:n, v])
+    reasons = Counter(str(r) for r in rec.reasons[:n, v][solves])
+    ages = tel["plan_age_max"][solves]
+    used = ages >= 0
+    padding = tel["padding_fraction"][solves]
+    return {
+        "solves": int(solves.size),
+        "broadcasts": int(np.sum(tel["broadcast_bytes"] > 0)),
+        "bytes_sent": int(np.nansum(tel["broadcast_bytes"])),
+        "solver_failures": int(np.nansum(tel["solver_failed"])),
+        "deadline_misses": rec.counter("agent", vid, "deadline_misses")
+        + rec.counter("plant", 0, f"deadline_misses/{vid}"),
+        "consistency_slack_used": int(np.nansum(tel["consistency_slack"])),
+        "terminal_violations": int(np.nansum(tel["terminal_violation"])),
+        "rejected": max(_last(tel["rejected"]), rec.counter("agent", vid, "rejected")),
+        "discarded": max(_last(tel["discarded"]), rec.counter("agent", vid, "discarded")),
+        "trigger_reasons": {**dict.fromkeys(REASONS, 0), **dict(sorted(reasons.items()))},
+        "inter_event_steps": _int_stats(np.diff(solves), "median", np.median),
+        "plan_age_steps": {"mean": _stat(tel["plan_age_mean"][solves][used], np.mean),
+                           "max": _stat(ages[used], np.max, int)},
+        "reference_padding_fraction": _mean_max(padding),
+        "stale_solves": int(np.sum(padding > 0.5)),
+    }
+
+
+def totals(per_agent: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The per-agent counts summed (trigger reasons too)."""
+    out: dict[str, Any] = {name: sum(a[name] for a in per_agent.values()) for name in COUNTS}
+    reasons: Counter[str] = Counter()
+    for a in per_agent.values():
+        reasons.update(a["trigger_reasons"])
+    out["trigger_reasons"] = {**dict.fromkeys(REASONS, 0), **dict(reasons)}
+    return out
+
+
+def link_ages(rec: Recording, src: int, dst: int) -> np.ndarray:
+    """Age of information (steps) of link src→dst at control steps 0..n−1; NaN before the first delivery."""
+    n = rec.steps_recorded
+    newest = np.full(n, -np.inf)
+    for r in rec.links.values():
+        if r.src == src and r.dst == dst and 0 <= r.delivered_step < n:
+            newest[r.delivered_step] = max(newest[r.delivered_step], r.sent_step)
+    newest = np.maximum.accumulate(newest)
+    return np.where(np.isfinite(newest), np.arange(n) - newest, np.nan)
+
+
+def network_metrics(rec: Recording, agents_total: dict[str, Any]) -> dict[str, Any]:
+    """The ``network`` object."""
+    info, n = rec.info, rec.steps_recorded
+    records = rec.link_records()
+    delays = np.array([r.delivered_step - r.sent_step for r in records if r.delivered_step >= 0], dtype=float)
+    links = sorted(set(info.links) | {(r.src, r.dst) for r in records})
+    aoi, silent = {}, {}
+    for src, dst in links:
+        name, ages = f"{src}->{dst}", link_ages(rec, src, dst)
+        aoi[name] = _mean_max(ages, int)
+        longest = aoi[name]["max"] * info.dt_s if aoi[name]["max"] is not None else n * info.dt_s
+        if longest > info.neighbour_timeout_s + _EPS:
+            silent[name] = longest
+    others = ("network", "plant")
+    return {
+        "sent": len(records),
+        "delivered": int(delays.size),
+        "dropped": len(records) - int(delays.size),
+        "rejected": agents_total["rejected"] + sum(rec.counter(r, 0, "rejected") for r in others),
+        "discarded": agents_total["discarded"] + sum(rec.counter(r, 0, "discarded") for r in others),
+        "delay_steps": _int_stats(delays, "mean", np.mean),
+        "age_of_information_steps": aoi,
+        "silent_links": silent,
+    }
+
+
+def separation_metrics(rec: Recording) -> tuple[float | None, int]:
+    """``min_separation_m`` and ``near_misses`` (episodes) over t ≥ separation_from_s."""
+    n, k0 = rec.steps_recorded, first_step(rec, rec.info.separation_from_s)
+    pos = rec.states[k0 : n + 1][:, :, list(POS)]
+    pairs = list(combinations(range(pos.shape[1]), 2))
+    if not pairs or not len(pos):
+        return None, 0
+    dist = np.stack([np.linalg.norm(pos[:, i] - pos[:, j], axis=1) for i, j in pairs], axis=1)
+    close = dist < rec.info.collision_distance_m
+    episodes = int(close[0].sum() + (close[1:] & ~close[:-1]).sum())
+    return _stat(dist, np.min), episodes
+
+
+def _p95(v: np.ndarray) -> float:
+    return float(np.percentile(v, 95))
+
+
+def timing_metrics(rec: Recording) -> dict[str, Any]:
+    """The ``timing`` object: the runner's wall-clock figures and the agents' solve times."""
+    n = rec.steps_recorded
+    solve_ms = {}
+    for vid in rec.info.vehicle_ids:
+        v = rec.index(vid)
+        ms = rec.telemetry["solve_ms"][:n, v][rec.triggered[:n, v] & rec.telemetry_seen[:n, v]]
+        solve_ms[str(vid)] = {"median": _stat(ms, np.median), "p95": _stat(ms, _p95),
+                              "max": _stat(ms, np.max)}
+    plain = {k: (float(v) if isinstance(v, (int, float, np.number)) else v) for k, v in rec.timing.items()}
+    return {"wall_s": plain.get("wall_s"), "startup_s": plain.get("startup_s"), "solve_ms": solve_ms,
+            "transport_ms_per_step": plain.get("transport_ms_per_step")}
+
+
+def nan_count(rec: Recording) -> int:
+    """Non-finite (or missing) values among states 0..n and thrusts and references 0..n−1."""
+    n = rec.steps_recorded
+    arrays = (rec.states[: n + 1], rec.thrust[:n], rec.reference[:n])
+    return int(sum(np.sum(~np.isfinite(a)) for a in arrays))
+
+
+def compute_metrics(rec: Recording) -> dict[str, Any]:
+    """The ``metrics.json`` object of SPEC section 3 (see the module docstring for the conventions)."""
+    info, n = rec.info, rec.steps_recorded
+    fe = formation_errors(rec)
+    per_agent = {str(vid): agent_metrics(rec, vid) for vid in info.vehicle_ids}
+    total = totals(per_agent)
+    min_sep, near = separation_metrics(rec)
+    thrust = rec.thrust[:n][rec.telemetry_seen[:n]]
+    keeping = _finite(np.abs(fe.distance_error_m[first_step(rec, info.keeping_from_s) :]))
+    return {
+        "duration_s": n * info.dt_s,
+        "steps": n,
+        "controller": info.controller,
+        "formation": formation_metrics(rec, fe),
+        "per_agent": per_agent,
+        "totals": total,
+        "network": network_metrics(rec, total),
+        "min_separation_m": min_sep,
+        "near_misses": near,
+        "thrust_bound_violations": int(
+            np.sum((thrust < info.thrust_min_n - 1e-6) | (thrust > info.thrust_max_n + 1e-6))
+        ),
+        "nan_count": nan_count(rec),
+        "diverged": bool(keeping.size and keeping.max() > info.divergence_m),
+        "timing": timing_metrics(rec),
+    }

@@ -1,0 +1,155 @@
+"""Markdown reports: ``report.md`` of a run and ``comparison.md`` of several controllers on one scenario."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+from orchestrator.plots import COMPARISON_FIGURES, FIGURES, overlay_plots, plot_all
+from orchestrator.record import Recording
+
+logger = logging.getLogger(__name__)
+
+ERROR_COLUMNS = {
+    "distance_error_min_m": "distance error min (m)",
+    "distance_error_max_m": "distance error max (m)",
+    "distance_error_rms_m": "distance error rms (m)",
+    "shape_error_max_m": "shape error max (m)",
+    "shape_error_rms_m": "shape error rms (m)",
+}
+
+
+def _fmt(value: Any) -> str:
+    """A table cell: ``–`` for None, four significant digits for floats."""
+    if value is None:
+        return "–"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def _table(header: list[str], rows: list[list[Any]]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    return [*lines, *("| " + " | ".join(_fmt(c) for c in row) + " |" for row in rows), ""]
+
+
+def _slash(stats: dict[str, Any], keys: tuple[str, ...]) -> str:
+    return " / ".join(_fmt(stats[k]) for k in keys)
+
+
+def _formation(rec: Recording, m: dict[str, Any]) -> list[str]:
+    f = m["formation"]
+    rows = [[f"keeping phase (t ≥ {rec.info.keeping_from_s:g} s)", *(f[k] for k in ERROR_COLUMNS)],
+            ["whole run", *(f["whole_run"][k] for k in ERROR_COLUMNS)]]
+    for i, stats in f["per_follower"].items():
+        rows.append([f"follower {i} (keeping)", *(stats[k] for k in ERROR_COLUMNS)])
+    return ["## Formation", "", *_table(["", *ERROR_COLUMNS.values()], rows)]
+
+
+def _agents(m: dict[str, Any]) -> list[str]:
+    header = ["agent", "solves", "broadcasts", "bytes", "triggers", "inter-event min / median / max",
+              "plan age mean / max", "padding mean / max", "stale solves", "solver failures", "slack used",
+              "terminal violations", "rejected / discarded"]
+    rows = []
+    for i, a in {**m["per_agent"], "total": m["totals"]}.items():
+        reasons = ", ".join(f"{r} {n}" for r, n in a["trigger_reasons"].items() if n) or "–"
+        per_agent = i != "total"
+        rows.append([
+            i, a["solves"], a["broadcasts"], a["bytes_sent"], reasons,
+            _slash(a["inter_event_steps"], ("min", "median", "max")) if per_agent else "",
+            _slash(a["plan_age_steps"], ("mean", "max")) if per_agent else "",
+            _slash(a["reference_padding_fraction"], ("mean", "max")) if per_agent else "",
+            a["stale_solves"], a["solver_failures"], a["consistency_slack_used"], a["terminal_violations"],
+            f"{a['rejected']} / {a['discarded']}",
+        ])
+    return ["## Agents", "", *_table(header, rows)]
+
+
+def _network(m: dict[str, Any]) -> list[str]:
+    n = m["network"]
+    rows = [[n["sent"], n["delivered"], n["dropped"], n["rejected"], n["discarded"],
+             _slash(n["delay_steps"], ("min", "mean", "max"))]]
+    lines = ["## Network", "", *_table(["sent", "delivered", "dropped", "rejected", "discarded",
+                                         "delay min / mean / max (steps)"], rows)]
+    aoi = [[link, s["mean"], s["max"], n["silent_links"].get(link)]
+           for link, s in n["age_of_information_steps"].items()]
+    header = ["link", "age of information mean (steps)", "max (steps)", "longest silence (s)"]
+    return lines + _table(header, aoi)
+
+
+def _safety_and_timing(m: dict[str, Any]) -> list[str]:
+    keys = ("min_separation_m", "near_misses", "thrust_bound_violations", "nan_count", "diverged")
+    safety = [[m[k] for k in keys]]
+    t = m["timing"]
+    solve = [[i, _slash(s, ("median", "p95", "max"))] for i, s in t["solve_ms"].items()]
+    return [
+        "## Separation and sanity", "",
+        *_table(["min separation (m)", "near misses", "thrust bound violations", "NaN values", "diverged"],
+                safety),
+        "## Timing (wall clock)", "",
+        f"wall {_fmt(t['wall_s'])} s, start-up {_fmt(t['startup_s'])} s, "
+        f"transport {_fmt(t['transport_ms_per_step'])} ms per step.", "",
+        *_table(["agent", "solve ms median / p95 / max"], solve),
+    ]
+
+
+def _figures(figures: dict[str, tuple[str, str]]) -> list[str]:
+    lines = ["## Figures", ""]
+    for name, (title, how) in figures.items():
+        lines += [f"### {title}", "", f"![{title}]({name})", "", f"How to read `{name}`: {how}", ""]
+    return lines
+
+
+def _header(manifest: dict[str, Any], m: dict[str, Any]) -> list[str]:
+    scenario = manifest.get("scenario")
+    name = scenario.get("name") if isinstance(scenario, dict) else scenario
+    keys = ("seed", "plant", "clock", "status", "git_commit")
+    facts = ", ".join(f"{k} {_fmt(manifest.get(k))}" for k in keys if k in manifest)
+    return [f"# Run {manifest.get('run_id', '')}", "",
+            f"Scenario {_fmt(name)}, controller {m['controller']}, {m['steps']} steps "
+            f"({m['duration_s']:g} s); {facts}.", ""]
+
+
+def write_report(run_dir: Path, recording: Recording, metrics: dict[str, Any], manifest: dict[str, Any], *,
+                 make_plots: bool = True) -> Path:
+    """Write ``report.md`` into ``run_dir`` (and, unless ``make_plots`` is false, the figures it embeds)."""
+    run_dir = Path(run_dir)
+    if make_plots:
+        plot_all(recording, run_dir)
+    lines = [*_header(manifest, metrics), *_formation(recording, metrics), *_agents(metrics),
+             *_network(metrics), *_safety_and_timing(metrics), *_figures(FIGURES)]
+    path = run_dir / "report.md"
+    path.write_text("\n".join(lines))
+    logger.info("wrote %s", path)
+    return path
+
+
+def _fraction(runs: dict[str, tuple[Recording, dict[str, Any]]]) -> list[str]:
+    if "edmpc" not in runs or "dmpc" not in runs:
+        return []
+    e, d = runs["edmpc"][1]["totals"], runs["dmpc"][1]["totals"]
+    parts = [f"{key} {e[key] / d[key]:.1%} of DMPC's ({e[key]} / {d[key]})"
+             for key in ("solves", "broadcasts") if d[key]]
+    return [f"EDMPC against DMPC: {', '.join(parts)}.", ""] if parts else []
+
+
+def write_comparison(out_dir: Path, runs: dict[str, tuple[Recording, dict[str, Any]]]) -> Path:
+    """Write ``comparison.md`` (side-by-side table and overlaid plots) for controllers run on one scenario."""
+    out_dir = Path(out_dir)
+    overlay_plots({name: rec for name, (rec, _) in runs.items()}, out_dir)
+    metrics = {name: m for name, (_, m) in runs.items()}
+    rows = [[f"{label}, keeping", *(m["formation"][key] for m in metrics.values())]
+            for key, label in ERROR_COLUMNS.items()]
+    for key in ("solves", "broadcasts", "bytes_sent"):
+        rows.append([key, *(m["totals"][key] for m in metrics.values())])
+    for key in ("min_separation_m", "near_misses", "diverged"):
+        rows.append([key, *(m[key] for m in metrics.values())])
+    lines = ["# Comparison", "", *_table(["", *metrics], rows), *_fraction(runs),
+             *_figures(COMPARISON_FIGURES)]
+    path = out_dir / "comparison.md"
+    path.write_text("\n".join(lines))
+    logger.info("wrote %s", path)
+    return path

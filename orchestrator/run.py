@@ -1,0 +1,216 @@
+"""One run end to end: the run folder, the manifest (written at start, completed at the end), the processes,
+the metrics, the time series, the message log, the figures and the report (SPEC section 3)."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import logging
+import re
+import subprocess
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from network.runtime import EXIT_CONFIG, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
+from orchestrator.launch import LaunchOptions, LaunchResult, ProcessInfo, run_processes
+from orchestrator.metrics import compute_metrics
+from orchestrator.record import Recording, save_run
+from orchestrator.report import write_report
+from orchestrator.scenario import Scenario, resolve, scenario_mapping
+
+log = logging.getLogger(__name__)
+
+EXIT_DIVERGED = 1
+
+
+@dataclass(frozen=True)
+class RunRequest:
+    """A run to make.
+
+    Attributes:
+        scenario: the validated scenario (its ``controller``, ``seed``, ``clock``, ``plant`` are the run's).
+        out: the run folder (None: ``runs/<UTC time>-<scenario>-<controller>``).
+        run_id: the run id (None: the run folder's name).
+        listen: endpoint of the router to start (None: a free loopback port).
+        connect: join an existing router instead.
+        external: processes started by hand (role, id).
+        quiet: no live progress.
+        plots: write the figures and the report.
+    """
+
+    scenario: Scenario
+    out: Path | None = None
+    run_id: str | None = None
+    listen: str | None = None
+    connect: str | None = None
+    external: tuple[tuple[str, int], ...] = ()
+    quiet: bool = False
+    plots: bool = True
+    timeouts: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """What a run left behind.
+
+    Attributes:
+        exit_code: the ``up`` exit code (SPEC section 3).
+        run_dir: the run folder.
+        status: the manifest status.
+        metrics: metrics.json's content (empty when nothing was recorded).
+        recording: the recording.
+        failure: what failed, if anything.
+    """
+
+    exit_code: int
+    run_dir: Path
+    status: str
+    metrics: dict[str, Any]
+    recording: Recording | None
+    failure: str = ""
+
+
+def default_run_dir(scenario: Scenario, root: Path = Path("runs")) -> Path:
+    """``runs/<UTC time>-<scenario>-<controller>``, made unique."""
+    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
+    base = root / f"{stamp}-{scenario.name}-{scenario.controller}"
+    path, n = base, 1
+    while path.exists():
+        n += 1
+        path = base.with_name(f"{base.name}-{n}")
+    return path
+
+
+def _run_id(run_dir: Path) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", run_dir.name) or "run"
+
+
+def _versions() -> dict[str, str | None]:
+    out: dict[str, str | None] = {}
+    for name in ("casadi", "eclipse-zenoh", "numpy", "msgpack", "mavsdk"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def _git_commit() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                             cwd=Path(__file__).resolve().parent)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None if out.returncode == 0 else None
+
+
+def _now() -> str:
+    return dt.datetime.now(dt.UTC).isoformat(timespec="milliseconds")
+
+
+class Manifest:
+    """``manifest.json``: written at the start, rewritten as the run goes, completed at the end."""
+
+    def __init__(self, path: Path, scenario: Scenario, run_id: str) -> None:
+        self.path = path
+        try:
+            version = metadata.version("edmpc-sil")
+        except metadata.PackageNotFoundError:
+            version = None
+        self.data: dict[str, Any] = {
+            "run_id": run_id,
+            "scenario": scenario_mapping(scenario),
+            "seed": scenario.seed,
+            "controller": scenario.controller,
+            "plant": scenario.plant,
+            "clock": scenario.clock,
+            "zenoh": {"endpoint": None, "prefix": f"edmpc/{run_id}"},
+            "processes": [],
+            "started_at": _now(),
+            "ended_at": None,
+            "status": "running",
+            "package_version": version,
+            "git_commit": _git_commit(),
+            "versions": _versions(),
+        }
+        self.write()
+
+    def write(self) -> None:
+        """Write the manifest atomically."""
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.data, indent=2))
+        tmp.replace(self.path)
+
+    def processes(self, processes: list[ProcessInfo], endpoint: str) -> None:
+        """Record the processes and the router endpoint."""
+        self.data["processes"] = [p.to_dict() for p in processes]
+        self.data["zenoh"]["endpoint"] = endpoint
+        self.write()
+
+    def finish(self, status: str, failure: str = "") -> None:
+        """Complete the manifest."""
+        self.data.update({"status": status, "ended_at": _now()})
+        if failure:
+            self.data["failure"] = failure
+        self.write()
+
+
+def write_outputs(run_dir: Path, rec: Recording, manifest: dict[str, Any], plots: bool = True) -> dict[str, Any]:
+    """metrics.json, the CSVs and, with ``plots``, the figures and report.md; returns the metrics."""
+    metrics = compute_metrics(rec)
+    (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    save_run(rec, run_dir)
+    if plots:
+        write_report(run_dir, rec, metrics, manifest)  # draws the figures too
+    return metrics
+
+
+def execute(req: RunRequest) -> RunOutcome:
+    """Make one run through the processes and write its folder."""
+    sc = req.scenario
+    run_dir = req.out or default_run_dir(sc)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    run_id = req.run_id or _run_id(run_dir)
+    resolved = resolve(sc)
+    manifest = Manifest(run_dir / "manifest.json", sc, run_id)
+    opts = LaunchOptions(run_dir=run_dir, run_id=run_id, listen=req.listen, connect=req.connect,
+                         external=req.external, quiet=req.quiet, **req.timeouts)
+    result: LaunchResult = run_processes(resolved, opts, started=manifest.processes)
+    manifest.processes(result.processes, result.endpoint)
+    metrics: dict[str, Any] = {}
+    if result.recording.steps_recorded > 0:
+        metrics = write_outputs(run_dir, result.recording, manifest.data, req.plots)
+    status = result.status
+    if status == "completed" and metrics.get("diverged"):
+        status = "diverged"
+    manifest.finish(status, result.failure)
+    code = {"completed": EXIT_OK, "diverged": EXIT_DIVERGED, "interrupted": EXIT_INTERRUPTED}.get(status, EXIT_FAILED)
+    return RunOutcome(code, run_dir, status, metrics, result.recording, result.failure)
+
+
+def summary(outcome: RunOutcome) -> str:
+    """A few lines for the terminal."""
+    m = outcome.metrics
+    lines = [f"run {outcome.run_dir}: {outcome.status}" + (f" ({outcome.failure})" if outcome.failure else "")]
+    if m:
+        keep = m["formation"]
+        lines.append(
+            f"  formation distance error (t >= keeping phase): [{_fmt(keep['distance_error_min_m'])}, "
+            f"{_fmt(keep['distance_error_max_m'])}] m, rms {_fmt(keep['distance_error_rms_m'])} m; "
+            f"shape error max {_fmt(keep['shape_error_max_m'])} m"
+        )
+        t = m["totals"]
+        lines.append(f"  solves {t['solves']}, broadcasts {t['broadcasts']}, bytes {t['bytes_sent']}, "
+                     f"solver failures {t['solver_failures']}, min separation {_fmt(m['min_separation_m'])} m")
+        lines.append(f"  wall {m['timing'].get('wall_s', 0):.1f} s, start-up {m['timing'].get('startup_s', 0):.1f} s; "
+                     f"report: {outcome.run_dir / 'report.md'}")
+    return "\n".join(lines)
+
+
+def _fmt(v: float | None) -> str:
+    return "n/a" if v is None else f"{v:+.3f}"
+
+
+__all__ = ["EXIT_CONFIG", "RunOutcome", "RunRequest", "execute", "summary", "write_outputs"]
