@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import logging
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from network.config import ConfigError, build
@@ -55,6 +57,12 @@ def _parser() -> argparse.ArgumentParser:
 
     rep = sub.add_parser("report", help="rebuild the figures and report.md of a run folder")
     rep.add_argument("run_dir", type=Path)
+
+    # stress and bench live in their own modules: each adds its arguments and runs its command
+    for name, help_ in (("stress", "sweep delay profiles, loss and any scenario field; write stress.csv/md/png"),
+                        ("bench", "measure solver, run, scaling and transport speed against the targets")):
+        module = importlib.import_module(f"orchestrator.{name}")
+        module.add_arguments(sub.add_parser(name, help=help_, description=module.__doc__))
     return parser
 
 
@@ -115,7 +123,12 @@ def cmd_report(ns: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-COMMANDS = {"up": cmd_up, "compare": cmd_compare, "report": cmd_report}
+def _module_command(name: str) -> Callable[[argparse.Namespace], int]:
+    return lambda ns: importlib.import_module(f"orchestrator.{name}").run(ns)
+
+
+COMMANDS = {"up": cmd_up, "compare": cmd_compare, "report": cmd_report,
+            "stress": _module_command("stress"), "bench": _module_command("bench")}
 
 
 def main(argv: list[str] | None = None) -> int:
