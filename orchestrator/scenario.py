@@ -9,11 +9,13 @@ and every parameter of Section 5; ``extends = "NAME"`` inherits another scenario
 from __future__ import annotations
 
 import copy
+import re
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from collections.abc import Callable
+from typing import Any, Literal, TypeVar
 
 from agents.config import (
     AgentConfig,
@@ -36,6 +38,7 @@ from plant.config import Backend, Clock, DisturbanceConfig, PlantConfig, Px4Conf
 from plant.model import NX, load_airframe
 
 CONTROLLERS = ("edmpc", "dmpc", "decoupled")
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -262,15 +265,17 @@ def load_mapping(name_or_path: str, _depth: int = 0) -> dict[str, Any]:
     return data
 
 
+_BARE_WORD = re.compile(r"[A-Za-z0-9_.:,=+-]+")
+
+
 def parse_override(assignment: str) -> tuple[list[str], Any]:
-    """``dotted.key=VALUE`` with a TOML literal value (a bare word is taken as a string)."""
+    """``dotted.key=VALUE`` with a TOML literal value; a bare word (``none``, ``uniform:min=1,max=4``) is a string."""
     key, sep, raw = assignment.partition("=")
     check(bool(sep) and bool(key.strip()), "--set", f"{assignment!r} is not dotted.key=value")
     try:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:
-        check(raw.strip().replace("-", "").replace("_", "").replace(":", "").replace(",", "").replace("=", "")
-              .replace(".", "").replace("+", "").isalnum(), "--set", f"{assignment!r}: value is not a TOML literal")
+        check(bool(_BARE_WORD.fullmatch(raw.strip())), "--set", f"{assignment!r}: the value is not a TOML literal")
         value = raw.strip()
     return key.strip().split("."), value
 
@@ -341,6 +346,14 @@ class Resolved:
     info: RunInfo
 
 
+def _within(section: str, make: Callable[[], T]) -> T:
+    """Build a slice, naming the scenario section in any error (``trigger.zeta``, not ``zeta``)."""
+    try:
+        return make()
+    except ConfigError as exc:
+        raise ConfigError(f"{section}.{exc.field}", str(exc).split(": ", 1)[-1]) from None
+
+
 def resolve(sc: Scenario) -> Resolved:
     """Resolve a scenario into the processes' slices for its ``controller``."""
     preset = sc.controllers[sc.controller]
@@ -350,7 +363,7 @@ def resolve(sc: Scenario) -> Resolved:
         for src, dst in sc.topology.edges
     )
     tau_max = max((parse_profile(link.profile).bounds()[1] for link in links), default=1)
-    trigger = TriggerConfig(kind=preset.trigger, **to_mapping(sc.trigger))
+    trigger = _within("trigger", lambda: TriggerConfig(kind=preset.trigger, **to_mapping(sc.trigger)))
     broadcast = BroadcastConfig(enabled=preset.broadcast, padding=sc.broadcast.padding,
                                 pad_steps=trigger.max_interval_steps + tau_max)
     reference = ReferenceConfig(source=preset.reference, **to_mapping(sc.reference))
@@ -358,8 +371,7 @@ def resolve(sc: Scenario) -> Resolved:
     agents = []
     for v in sorted(sc.vehicles, key=lambda v: v.id):
         initial = (v.initial_position_m[0], 0.0, v.initial_position_m[1], 0.0, v.initial_position_m[2]) + (0.0,) * (NX - 5)
-        try:
-            agents.append(AgentConfig(
+        agents.append(AgentConfig(  # its field names are the scenario's (trigger.max_interval_steps, ...)
                 id=v.id,
                 controller=sc.controller,
                 dt_s=sc.dt_s,
@@ -376,8 +388,6 @@ def resolve(sc: Scenario) -> Resolved:
                 broadcast=broadcast,
                 reference=reference,
             ))
-        except ConfigError as exc:
-            raise ConfigError(exc.field, str(exc).split(": ", 1)[-1]) from None
     plant = PlantConfig(
         backend=sc.plant,
         clock=sc.clock,

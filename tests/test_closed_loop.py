@@ -1,0 +1,109 @@
+"""The paper's scenario in closed loop, in process (the in-memory harness runs the same nodes as `up`).
+
+These are the acceptance figures of the core: the band of Section 5 for EDMPC, DMPC and the decoupled control
+side by side, the gust, the literal reading, convergence without delays and disturbance, determinism.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+
+from orchestrator.harness import run_in_memory
+from orchestrator.metrics import compute_metrics
+from orchestrator.scenario import load_scenario, resolve
+
+pytestmark = pytest.mark.closed_loop
+
+
+@functools.cache
+def _run(scenario: str, controller: str, *overrides: str) -> tuple[dict[str, Any], Any]:
+    rec = run_in_memory(resolve(load_scenario(scenario, overrides, controller=controller)))
+    return compute_metrics(rec), rec
+
+
+def _band(m: dict[str, Any]) -> tuple[float, float]:
+    f = m["formation"]
+    return f["distance_error_min_m"], f["distance_error_max_m"]
+
+
+def _without_timing(m: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in m.items() if k != "timing"}
+
+
+def test_paper_edmpc_inside_the_papers_band() -> None:
+    m, rec = _run("paper", "edmpc")
+    lo, hi = _band(m)
+    assert -0.21 <= lo and hi <= 0.19, (lo, hi)  # Section 5: [−0.21 m, 0.19 m]
+    assert m["thrust_bound_violations"] == 0 and m["nan_count"] == 0
+    assert not m["diverged"] and m["min_separation_m"] is not None
+    assert np.isfinite(rec.states).all()
+    assert m["totals"]["solver_failures"] == 0
+    # every follower composes the formation: its own keeping-phase error is small too
+    for fid, f in m["formation"]["per_follower"].items():
+        assert abs(f["distance_error_max_m"]) < 0.19 and abs(f["distance_error_min_m"]) < 0.21, fid
+
+
+def test_edmpc_needs_at_most_a_quarter_of_dmpcs_solves_and_broadcasts() -> None:
+    e, _ = _run("paper", "edmpc")
+    d, _ = _run("paper", "dmpc")
+    assert e["totals"]["solves"] <= 0.25 * d["totals"]["solves"]
+    assert e["totals"]["broadcasts"] <= 0.25 * d["totals"]["broadcasts"]
+    assert d["totals"]["trigger_reasons"]["periodic"] > 0 and e["totals"]["trigger_reasons"]["periodic"] == 0
+
+
+def test_dmpc_and_decoupled_side_by_side() -> None:
+    d, _ = _run("paper", "dmpc")
+    c, _ = _run("paper", "decoupled")
+    for m in (d, c):
+        lo, hi = _band(m)
+        assert -0.21 <= lo and hi <= 0.19
+        assert m["thrust_bound_violations"] == 0 and m["nan_count"] == 0
+    assert c["totals"]["broadcasts"] == 0 and c["network"]["sent"] == 0
+    # DMPC, solving every step, keeps the formation tighter than the event-triggered controllers
+    assert d["formation"]["shape_error_max_m"] < _run("paper", "edmpc")[0]["formation"]["shape_error_max_m"]
+
+
+@pytest.mark.parametrize("controller", ["edmpc", "dmpc", "decoupled"])
+def test_paper_gust_loses_the_formation_for_every_controller(controller: str) -> None:
+    m, _ = _run("paper-gust", controller)
+    lo, hi = _band(m)
+    assert hi > 0.5  # a 3 m/s² gust for 1 s, unknown to the controllers, is beyond the band for all
+    assert m["min_separation_m"] < 0.4 and m["near_misses"] >= 1
+    assert m["nan_count"] == 0 and m["totals"]["solver_failures"] == 0
+    assert m["totals"]["trigger_reasons"]["deviation"] >= (1 if controller != "dmpc" else 0)
+
+
+def test_paper_literal_runs_to_the_end_and_shows_why_it_loses_the_formation() -> None:
+    m, rec = _run("paper-literal", "edmpc")
+    assert rec.steps_recorded == 300 and m["nan_count"] == 0
+    lo, hi = _band(m)
+    assert hi > 1.0  # the formation is lost ...
+    totals = m["totals"]
+    assert totals["stale_solves"] > 0  # ... because references come from plans that are mostly padding
+    ages = [a["plan_age_steps"]["max"] for a in m["per_agent"].values() if a["plan_age_steps"]["max"] is not None]
+    assert max(ages) > 25  # plans older than a whole horizon
+    pads = [a["reference_padding_fraction"]["max"] for a in m["per_agent"].values()]
+    assert max(pads) == pytest.approx(1.0)
+    assert all(a["inter_event_steps"]["max"] == 25 for a in m["per_agent"].values())
+
+
+def test_without_delays_and_disturbance_the_tracking_converges() -> None:
+    m, _ = _run("paper", "edmpc", "disturbance.bound=0", 'network.profile="none"')
+    lo, hi = _band(m)
+    assert max(abs(lo), abs(hi)) <= 0.05
+    assert m["formation"]["shape_error_max_m"] <= 0.05
+
+
+def test_same_seed_same_metrics_other_seed_other_metrics() -> None:
+    sc = load_scenario("paper", duration_s=20.0)
+    a = compute_metrics(run_in_memory(resolve(sc)))
+    b = compute_metrics(run_in_memory(resolve(sc)))
+    assert _without_timing(a) == _without_timing(b)
+    c = compute_metrics(run_in_memory(resolve(load_scenario("paper", duration_s=20.0, seed=1))))
+    assert _without_timing(a) != _without_timing(c)
+    assert not math.isnan(a["formation"]["whole_run"]["distance_error_max_m"])

@@ -1,0 +1,95 @@
+"""Scenario files: loading, inheritance, overrides, validation errors that name the field, resolution."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from network.config import ConfigError
+from orchestrator.scenario import load_scenario, parse_override, resolve
+
+pytestmark = pytest.mark.unit
+
+
+@pytest.mark.parametrize("name", ["paper", "paper-literal", "paper-gust", "star"])
+def test_shipped_scenarios_load_and_resolve(name: str) -> None:
+    sc = load_scenario(name)
+    r = resolve(sc)
+    assert [a.id for a in r.agents] == [1, 2, 3, 4, 5]
+    assert r.agents[0].is_leader and not any(a.is_leader for a in r.agents[1:])
+    assert r.plant.steps == 300 and r.network.links
+
+
+def test_paper_defaults_follow_the_spec() -> None:
+    sc = load_scenario("paper")
+    r = resolve(sc)
+    assert sc.topology.edges == ((1, 2), (1, 3), (2, 4), (3, 5))
+    a4 = r.agents[3]
+    assert [n.id for n in a4.in_neighbours] == [2] and a4.out_neighbours == ()
+    assert a4.trigger.max_interval_steps == 7 and a4.reference.frame == "broadcast"
+    assert a4.ocp.consistency_window == "overlap" and a4.broadcast.padding == "hold"
+    assert a4.broadcast.pad_steps == 7 + 4  # covers t_(k+1) + τ̄ (5)
+    assert a4.ocp.q_diag[-1] == 1.0 and len(a4.ocp.q_diag) == 12
+    lit = resolve(load_scenario("paper-literal")).agents[3]
+    assert lit.trigger.max_interval_steps == 25 and lit.reference.frame == "neighbour"
+    assert lit.ocp.consistency_window == "full"
+    gust = load_scenario("paper-gust").disturbance.gusts[0]
+    assert (gust.vehicle, gust.t0_s, gust.duration_s, gust.accel_mps2) == (1, 30.0, 1.0, (3.0, 0.0, 0.0))
+
+
+def test_controllers_are_presets_of_one_agent() -> None:
+    dmpc = resolve(load_scenario("paper", controller="dmpc")).agents[1]
+    assert dmpc.trigger.kind == "periodic" and not dmpc.consistency
+    dec = resolve(load_scenario("paper", controller="decoupled")).agents[1]
+    assert dec.reference.source == "path" and not dec.broadcast.enabled
+
+
+def test_overrides_with_toml_literals_and_list_indices() -> None:
+    sc = load_scenario("paper-gust", ("disturbance.gusts.0.accel_mps2=[0, 2, 0]", "ocp.horizon_steps=20",
+                                      "trigger.max_interval_steps=5", 'network.profile="constant:tau=2"'))
+    assert sc.disturbance.gusts[0].accel_mps2 == (0.0, 2.0, 0.0)
+    assert sc.ocp.horizon_steps == 20 and sc.network.profile == "constant:tau=2"
+    assert parse_override("network.profile=none") == (["network", "profile"], "none")
+
+
+def test_delay_profile_option_replaces_the_scenario_profile() -> None:
+    r = resolve(load_scenario("paper", delay_profile="uniform:min=1,max=8"))
+    assert {link.profile for link in r.network.links} == {"uniform:min=1,max=8"}
+    assert r.agents[0].broadcast.pad_steps == 7 + 8
+
+
+@pytest.mark.parametrize(
+    ("overrides", "field"),
+    [
+        (("ocp.horizon_steps=1",), "ocp.horizon_steps"),
+        (("ocp.q_diag=[1, 2]",), "ocp.q_diag"),
+        (("trigger.zeta=1.5",), "trigger.zeta"),
+        (("disturbance.bound=-1",), "disturbance.bound"),
+        (("duration_s=\"long\"",), "duration_s"),
+        (("ocp.horizon_stesp=3",), "ocp.horizon_stesp"),
+        (("topology.edges=[[1, 9]]",), "topology.edges.0"),
+        (("disturbance.gusts.3.t0_s=1",), "disturbance.gusts.3"),
+        (("network.profile=\"warp:speed=9\"",), "network.profile"),
+        (("reference.frame=\"compass\"",), "reference.frame"),
+        (("trigger.max_interval_steps=30",), "trigger.max_interval_steps"),
+        (("controller=\"mpc\"",), "controller"),
+    ],
+)
+def test_bad_values_name_the_field(overrides: tuple[str, ...], field: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        resolve(load_scenario("paper", overrides))
+    assert str(err.value).startswith(field), str(err.value)
+
+
+def test_scenario_file_path_and_extends(tmp_path: Path) -> None:
+    path = tmp_path / "mine.toml"
+    path.write_text('extends = "star"\nname = "mine"\nseed = 7\n')
+    sc = load_scenario(str(path))
+    assert sc.name == "mine" and sc.seed == 7 and sc.topology.edges[-1] == (1, 5)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("duration_s = = 3")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_scenario(str(bad))
+    with pytest.raises(ConfigError, match="no scenario 'nope'"):
+        load_scenario("nope")
