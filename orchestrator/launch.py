@@ -246,6 +246,8 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
     external = set(opts.external)
     expected = [("network", 0), ("plant", 0)] + [("agent", a.id) for a in resolved.agents]
     status, failure = "failed", ""
+    first_step: float | None = None
+    t_end: float | None = None
     try:
         if opts.connect is None:
             router = group.spawn("router", 0, _command("router", 0, opts.run_id, endpoint), stdout=subprocess.PIPE)
@@ -301,7 +303,7 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
             bus.publish(keys.status("orchestrator", 0),
                         wire.encode(wire.StatusMessage(id=0, seq=0, k=0, role="orchestrator", state="start")))
             progress = _Progress(rec, opts.quiet)
-            last_progress, last_k, first_step = time.monotonic(), -1, None
+            last_progress, last_k = time.monotonic(), -1
             steps = resolved.info.steps
             while not (("plant", 0) in finals and rec.steps_recorded >= steps):
                 check()
@@ -319,15 +321,13 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
             status = "completed"
             _stop_all(bus, keys, "completed")
             bus.pump_until(lambda: set(expected) <= finals, opts.stop_timeout_s)
-            rec.timing.update({
-                "wall_s": t_end - (first_step or t_end),
-                "startup_s": (first_step or t_end) - t_up,
-            })
     except _Interrupted as exc:
         status, failure = "interrupted", f"interrupted by {exc}"
     except _RunFailed as exc:
         status, failure = "failed", str(exc)
     finally:
+        t_end = t_end or time.monotonic()
+        rec.timing.update({"wall_s": t_end - (first_step or t_end), "startup_s": (first_step or t_end) - t_up})
         if status != "completed":
             _broadcast_stop(opts, keys, endpoint, status)
         group.stop(opts.stop_timeout_s, keep_last=1 if opts.connect is None else 0)

@@ -6,7 +6,6 @@ side by side, the gust, the literal reading, convergence without delays and dist
 
 from __future__ import annotations
 
-import functools
 import math
 from typing import Any
 
@@ -16,23 +15,16 @@ import pytest
 from orchestrator.harness import run_in_memory
 from orchestrator.metrics import compute_metrics
 from orchestrator.scenario import load_scenario, resolve
+from tests.conftest import harness_run, without_timing
 
 pytestmark = pytest.mark.closed_loop
 
 
-@functools.cache
-def _run(scenario: str, controller: str, *overrides: str) -> tuple[dict[str, Any], Any]:
-    rec = run_in_memory(resolve(load_scenario(scenario, overrides, controller=controller)))
-    return compute_metrics(rec), rec
-
+_run = harness_run
 
 def _band(m: dict[str, Any]) -> tuple[float, float]:
     f = m["formation"]
     return f["distance_error_min_m"], f["distance_error_max_m"]
-
-
-def _without_timing(m: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in m.items() if k != "timing"}
 
 
 def test_paper_edmpc_inside_the_papers_band() -> None:
@@ -103,7 +95,7 @@ def test_same_seed_same_metrics_other_seed_other_metrics() -> None:
     sc = load_scenario("paper", duration_s=20.0)
     a = compute_metrics(run_in_memory(resolve(sc)))
     b = compute_metrics(run_in_memory(resolve(sc)))
-    assert _without_timing(a) == _without_timing(b)
+    assert without_timing(a) == without_timing(b)
     c = compute_metrics(run_in_memory(resolve(load_scenario("paper", duration_s=20.0, seed=1))))
-    assert _without_timing(a) != _without_timing(c)
+    assert without_timing(a) != without_timing(c)
     assert not math.isnan(a["formation"]["whole_run"]["distance_error_max_m"])

@@ -1,0 +1,118 @@
+"""Shared fixtures: the orchestrator as a real process in its own process group, stopped through it."""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process with this pid exists (and is not a zombie)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ", 1)[1][0] != "Z"
+    except (FileNotFoundError, IndexError):
+        return False
+
+
+def wait_for(condition: Callable[[], Any], timeout_s: float, what: str, every_s: float = 0.05) -> Any:
+    """Poll ``condition`` until it is truthy (bounded); fail the test naming ``what`` otherwise."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = condition()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {timeout_s:.0f} s waiting for {what}")
+        time.sleep(every_s)  # a bounded poll of a condition, not a synchronising sleep
+
+
+@dataclass
+class Cli:
+    """A ``python -m orchestrator ...`` (or any module) process in its own process group."""
+
+    proc: subprocess.Popen[str]
+    out_dir: Path | None
+
+    def wait(self, timeout_s: float) -> int:
+        """Wait for the exit code; fail the test if it does not come."""
+        try:
+            return self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"{self.proc.args} did not finish within {timeout_s:.0f} s")
+
+    def output(self) -> str:
+        """Everything it printed."""
+        out, _ = self.proc.communicate()
+        return out
+
+    def manifest(self) -> dict[str, Any] | None:
+        """The run folder's manifest, once written."""
+        path = self.out_dir / "manifest.json" if self.out_dir else None
+        if path is None or not path.exists():
+            return None
+        try:
+            return json.loads(path.read_text())
+        except json.JSONDecodeError:
+            return None
+
+    def child_pids(self) -> list[int]:
+        """The pids of the run's processes, from the manifest."""
+        m = self.manifest() or {}
+        return [p["pid"] for p in m.get("processes", []) if p.get("pid")]
+
+
+@pytest.fixture
+def cli(tmp_path: Path) -> Iterator[Callable[..., Cli]]:
+    """Start CLI processes; at the end kill their groups and check that no process of theirs is left."""
+    started: list[Cli] = []
+
+    def start(*args: str, out: Path | None = None, module: str = "orchestrator") -> Cli:
+        cmd = [sys.executable, "-m", module, *args]
+        if out is not None:
+            cmd += ["--out", str(out)]
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                start_new_session=True, cwd=tmp_path)
+        c = Cli(proc, out)
+        started.append(c)
+        return c
+
+    yield start
+    leftovers = []
+    for c in started:
+        pids = c.child_pids()
+        if c.proc.poll() is None:
+            os.killpg(c.proc.pid, signal.SIGKILL)
+            c.proc.wait()
+        for pid in pids:
+            if pid_alive(pid):
+                leftovers.append(pid)
+                os.kill(pid, signal.SIGKILL)
+    assert not leftovers, f"processes left behind: {leftovers}"
+
+
+@functools.cache
+def harness_run(scenario: str, controller: str, *overrides: str, **fields: Any) -> tuple[dict[str, Any], Any]:
+    """Metrics and recording of an in-memory run, cached for the session (several modules compare with it)."""
+    from orchestrator.harness import run_in_memory
+    from orchestrator.metrics import compute_metrics
+    from orchestrator.scenario import load_scenario, resolve
+
+    rec = run_in_memory(resolve(load_scenario(scenario, overrides, controller=controller, **fields)))
+    return compute_metrics(rec), rec
+
+
+def without_timing(metrics: dict[str, Any]) -> dict[str, Any]:
+    """metrics.json but its wall-clock object."""
+    return {k: v for k, v in metrics.items() if k != "timing"}

@@ -1,0 +1,225 @@
+"""The testbed as processes: `python -m orchestrator up` through Zenoh, its run folder, faults and bad input.
+
+Each test starts the orchestrator in its own process group (the ``cli`` fixture) with its own run folder, so
+its run id, key prefix and router port are its own; the fixture kills what is left and fails on leftovers.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from network import wire
+from network.bus import KeySpace, ZenohBus, ZenohOptions, free_tcp_port, open_session
+from tests.conftest import harness_run, pid_alive, wait_for, without_timing
+
+pytestmark = pytest.mark.integration
+
+ROLES = ["router", "network", "plant", "agent", "agent", "agent", "agent", "agent"]
+
+
+def _metrics(run_dir: Path) -> dict:
+    return json.loads((run_dir / "metrics.json").read_text())
+
+
+def _check_completed_run(run_dir: Path) -> dict:
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    assert manifest["status"] == "completed"
+    procs = manifest["processes"]
+    assert [p["role"] for p in procs] == ROLES
+    assert [p["id"] for p in procs if p["role"] == "agent"] == [1, 2, 3, 4, 5]
+    assert len({p["pid"] for p in procs}) == len(procs)  # distinct processes
+    assert all(p["exit_code"] == 0 for p in procs), procs
+    assert manifest["zenoh"]["endpoint"].startswith("tcp/127.0.0.1:")
+    assert manifest["zenoh"]["prefix"] == f"edmpc/{manifest['run_id']}"
+    for name in ("metrics.json", "timeseries.csv", "messages.csv", "report.md", "top_view.png",
+                 "formation_distance.png", "logs/agent-3.log", "logs/router-0.log"):
+        assert (run_dir / name).exists(), name
+    return manifest
+
+
+@pytest.mark.parametrize("controller", ["edmpc", "dmpc", "decoupled"])
+def test_up_runs_the_60s_paper_scenario_like_the_in_memory_harness(cli, tmp_path: Path, controller: str) -> None:
+    run_dir = tmp_path / "run"
+    run = cli("up", "--controller", controller, "--quiet", out=run_dir)
+    assert run.wait(600) == 0, run.output()
+    assert "formation distance error" in run.output()
+    manifest = _check_completed_run(run_dir)
+    assert manifest["controller"] == controller and manifest["scenario"]["duration_s"] == 60.0
+    # lockstep determinism across transports: Zenoh and the in-memory bus compute the same run
+    assert without_timing(_metrics(run_dir)) == without_timing(harness_run("paper", controller)[0])
+    if controller == "edmpc":
+        log = pd.read_csv(run_dir / "messages.csv")
+        delivered = log[log["dropped"] == 0]
+        assert len(delivered) > 100 and delivered["delay_steps"].between(1, 4).all()
+        for (_src, _dst), link in delivered.groupby(["src", "dst"]):
+            link = link.sort_values("seq")
+            assert link["delivered_step"].is_monotonic_increasing  # FIFO per link (Assumption 4)
+        ts = pd.read_csv(run_dir / "timeseries.csv")
+        assert len(ts) == 5 * 301 and set(ts["vehicle"]) == {1, 2, 3, 4, 5}
+
+
+def test_two_zenoh_runs_agree(cli, tmp_path: Path) -> None:
+    a, b = tmp_path / "a", tmp_path / "b"
+    ra, rb = cli("up", "--duration", "20", "--quiet", out=a), cli("up", "--duration", "20", "--quiet", out=b)
+    assert ra.wait(300) == 0 and rb.wait(300) == 0
+    assert without_timing(_metrics(a)) == without_timing(_metrics(b))
+
+
+def test_realtime_run_completes_on_the_wall_clock(cli, tmp_path: Path) -> None:
+    run_dir = tmp_path / "rt"
+    run = cli("up", "--clock", "realtime", "--duration", "20", "--quiet", out=run_dir)
+    assert run.wait(300) == 0, run.output()
+    _check_completed_run(run_dir)
+    m = _metrics(run_dir)
+    assert m["timing"]["wall_s"] >= 19.0  # paced by the wall clock, 0.2 s a step
+    for agent in m["per_agent"].values():
+        assert agent["deadline_misses"] >= 0  # counted and reported for every agent
+    assert m["steps"] == 100 and m["nan_count"] == 0
+
+
+def test_a_hand_started_agent_joins_the_run(cli, tmp_path: Path) -> None:
+    port = free_tcp_port()
+    run_dir = tmp_path / "ext"
+    up = cli("up", "--duration", "20", "--quiet", "--listen", f"tcp/127.0.0.1:{port}", "--run-id", "handmade",
+             "--external", "agent:3", out=run_dir)
+    wait_for(lambda: (up.manifest() or {}).get("zenoh", {}).get("endpoint"), 60, "the router endpoint")
+    agent = cli("--id", "3", "--connect", f"tcp/127.0.0.1:{port}", "--run", "handmade", module="agents")
+    assert up.wait(300) == 0, up.output()
+    assert agent.wait(30) == 0, agent.output()
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    ext = [p for p in manifest["processes"] if p["role"] == "agent" and p["id"] == 3]
+    assert ext and ext[0]["external"]
+    m = _metrics(run_dir)
+    assert without_timing(m) == without_timing(harness_run("paper", "edmpc", duration_s=20.0)[0])
+
+
+def _on_step(endpoint: str, run_id: str, k_min: int) -> tuple[ZenohBus, threading.Event]:
+    """A session on the run's router and an event set once the plant publishes step ``k_min``."""
+    bus = ZenohBus(open_session(ZenohOptions(mode="client", connect=(endpoint,))), owns_session=True)
+    reached = threading.Event()
+
+    def on_state(_key: str, payload: bytes) -> None:
+        if wire.decode(payload, wire.StateMessage).k >= k_min:
+            reached.set()
+
+    bus.subscribe(KeySpace(run_id).state(1), on_state)
+    return bus, reached
+
+
+def _running(run) -> tuple[str, str]:  # noqa: ANN001
+    m = wait_for(lambda: (m := run.manifest()) and m["zenoh"]["endpoint"] and m, 60, "the run to start")
+    return m["zenoh"]["endpoint"], m["run_id"]
+
+
+def _junk(keys: KeySpace) -> list[tuple[str, bytes]]:
+    good_plan = wire.PlanMessage(id=1, seq=1000, k=3, states=np.zeros((37, 12)),
+                                 frames=np.repeat(np.eye(3)[None], 37, axis=0), genuine=26)
+    body = wire.encode(good_plan)
+    spoofed = wire.encode(wire.PlanMessage(id=2, seq=5000, k=3, states=np.zeros((37, 12)),
+                                           frames=np.repeat(np.eye(3)[None], 37, axis=0), genuine=26))
+    bad_version = body.replace(b"\xa1v\x01", b"\xa1v\x07", 1)
+    huge = b"\x00" * (wire.MAX_MESSAGE_BYTES + 10)
+    ctrl_spoof = wire.encode(wire.ControlMessage(id=3, seq=1, k=5, thrust=np.full(4, 15.0)))
+    nan_state = wire.encode(wire.StateMessage(id=3, seq=1, k=5, state=np.zeros(12))).replace(
+        np.zeros(12).tobytes(), np.full(12, np.nan).tobytes())
+    return [
+        (keys.tx(1), spoofed), (keys.tx(1), b"\x93junk"), (keys.tx(1), bad_version), (keys.tx(1), huge),
+        (keys.rx(2, 1), spoofed), (keys.rx(2, 1), b"garbage"), (keys.rx(4, 2), bad_version),
+        (keys.state(3), nan_state), (keys.state(3), b"\xc1"), (keys.ctrl(2), ctrl_spoof), (keys.ctrl(2), b"x"),
+        (keys.clock(), b"\x81\xa1v\x01"), (keys.deliveries(), b"\xff\xff"), (keys.telemetry(4), b"junk"),
+    ]
+
+
+def test_junk_traffic_is_rejected_and_changes_nothing(cli, tmp_path: Path) -> None:
+    run_dir = tmp_path / "junk"
+    run = cli("up", "--duration", "20", "--quiet", out=run_dir)
+    endpoint, run_id = _running(run)
+    bus, reached = _on_step(endpoint, run_id, 10)
+    with bus:
+        assert reached.wait(120), "the run did not reach step 10"
+        for _ in range(3):
+            for key, payload in _junk(KeySpace(run_id)):
+                bus.publish(key, payload)
+    assert run.wait(300) == 0, run.output()
+    m, clean = _metrics(run_dir), harness_run("paper", "edmpc", duration_s=20.0)[0]
+    rejected = m["totals"]["rejected"] + m["network"]["rejected"]
+    assert rejected >= 3 * 10, m["network"]
+    assert m["formation"] == clean["formation"]
+    for key in ("solves", "broadcasts", "bytes_sent"):
+        assert m["totals"][key] == clean["totals"][key]
+    assert m["network"]["delivered"] == clean["network"]["delivered"]
+    assert m["min_separation_m"] == clean["min_separation_m"]
+
+
+def test_killing_an_agent_ends_the_run_with_exit_3(cli, tmp_path: Path) -> None:
+    run_dir = tmp_path / "kill"
+    run = cli("up", "--quiet", out=run_dir)
+    endpoint, run_id = _running(run)
+    bus, reached = _on_step(endpoint, run_id, 20)
+    with bus:
+        assert reached.wait(120)
+        victim = next(p for p in run.manifest()["processes"] if p["role"] == "agent" and p["id"] == 3)
+        os.kill(victim["pid"], signal.SIGKILL)
+    assert run.wait(30) == 3, run.output()
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    assert manifest["status"] == "failed" and "agent 3" in manifest["failure"]
+    assert "-9" in manifest["failure"]
+    pids = [p["pid"] for p in manifest["processes"]]
+    wait_for(lambda: not any(pid_alive(p) for p in pids), 15, "every process of the run to end")
+
+
+def test_a_killed_orchestrator_leaves_no_process_behind(cli, tmp_path: Path) -> None:
+    run = cli("up", "--quiet", out=tmp_path / "orphans")
+    endpoint, run_id = _running(run)
+    bus, reached = _on_step(endpoint, run_id, 5)
+    with bus:
+        assert reached.wait(120)
+    pids = run.child_pids()
+    os.kill(run.proc.pid, signal.SIGKILL)  # only the orchestrator; its children are in their own group
+    run.proc.wait()
+    wait_for(lambda: not any(pid_alive(p) for p in pids), 20, "the orphaned processes to end by themselves")
+
+
+def test_ctrl_c_stops_the_run_and_keeps_what_was_recorded(cli, tmp_path: Path) -> None:
+    run_dir = tmp_path / "int"
+    run = cli("up", "--quiet", out=run_dir)
+    endpoint, run_id = _running(run)
+    bus, reached = _on_step(endpoint, run_id, 20)
+    with bus:
+        assert reached.wait(120)
+    run.proc.send_signal(signal.SIGINT)
+    assert run.wait(60) == 130, run.output()
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    assert manifest["status"] == "interrupted" and manifest["ended_at"]
+    m = _metrics(run_dir)
+    assert 20 <= m["steps"] < 300
+    assert (run_dir / "timeseries.csv").exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "field"),
+    [
+        (["--set", "ocp.horizon_steps=0"], "ocp.horizon_steps"),
+        (["--set", "trigger.zeta=2"], "trigger.zeta"),
+        (["--delay-profile", "warp:factor=9"], "network.profile"),
+        (["--scenario", "no-such-scenario"], "scenario"),
+        (["--set", "disturbance.gusts.4.t0_s=1"], "disturbance.gusts"),
+        (["--external", "drone:1"], "--external"),
+    ],
+)
+def test_bad_input_exits_2_naming_the_field(args: list[str], field: str, tmp_path: Path) -> None:
+    out = subprocess.run([sys.executable, "-m", "orchestrator", "up", *args, "--out", str(tmp_path / "bad")],
+                         capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert out.returncode == 2, out.stderr
+    assert field in out.stderr
+    assert not (tmp_path / "bad" / "manifest.json").exists()
