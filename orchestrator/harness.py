@@ -9,6 +9,8 @@ from __future__ import annotations
 import logging
 import time
 
+import numpy as np
+
 from agents.agent import Agent
 from agents.node import AgentNode
 from network import wire
@@ -43,6 +45,22 @@ def attach_recorder(bus: Bus, keys: KeySpace, recording: Recording) -> None:
         bus.subscribe(key_expr, on_message)
 
 
+def record_timing(recording: Recording, wall_s: float, startup_s: float) -> None:
+    """Fill the wall-clock figures; transport per step is the stepping time not spent on the slowest solve.
+
+    In lockstep every step waits for its slowest agent, so (wall − Σ_k max_i solve_ms(k, i)) / K is what the
+    bus, the network node, the plant and the recorder cost per step.
+    """
+    k = recording.steps_recorded
+    solve = np.nan_to_num(recording.telemetry["solve_ms"][:k])
+    critical_ms = float(solve.max(axis=1).sum()) if k else 0.0
+    recording.timing.update({
+        "wall_s": wall_s,
+        "startup_s": startup_s,
+        "transport_ms_per_step": max(wall_s * 1e3 - critical_ms, 0.0) / k if k else None,
+    })
+
+
 def run_in_memory(resolved: Resolved, run_id: str = "harness") -> Recording:
     """Run a lockstep scenario to its end in this process and return the recording."""
     if resolved.plant.clock != "lockstep" or resolved.plant.backend != "sim":
@@ -63,6 +81,5 @@ def run_in_memory(resolved: Resolved, run_id: str = "harness") -> Recording:
     recording.add(network.status())
     for node in agents:
         recording.add(node.status())
-    wall = time.perf_counter() - t1
-    recording.timing.update({"wall_s": wall, "startup_s": t1 - t0, "transport_ms_per_step": 0.0})
+    record_timing(recording, time.perf_counter() - t1, t1 - t0)
     return recording

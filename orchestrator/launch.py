@@ -27,7 +27,7 @@ from network import wire
 from network.bus import KeySpace, ZenohBus, ZenohOptions, free_tcp_port, open_session
 from network.config import to_mapping
 from network.runtime import EXIT_FAILED
-from orchestrator.harness import attach_recorder
+from orchestrator.harness import attach_recorder, record_timing
 from orchestrator.record import Recording
 from orchestrator.scenario import Resolved
 
@@ -327,7 +327,7 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
         status, failure = "failed", str(exc)
     finally:
         t_end = t_end or time.monotonic()
-        rec.timing.update({"wall_s": t_end - (first_step or t_end), "startup_s": (first_step or t_end) - t_up})
+        record_timing(rec, t_end - (first_step or t_end), (first_step or t_end) - t_up)
         if status != "completed":
             _broadcast_stop(opts, keys, endpoint, status)
         group.stop(opts.stop_timeout_s, keep_last=1 if opts.connect is None else 0)

@@ -157,13 +157,11 @@ class Manifest:
         self.write()
 
 
-def write_outputs(run_dir: Path, rec: Recording, manifest: dict[str, Any], plots: bool = True) -> dict[str, Any]:
-    """metrics.json, the CSVs and, with ``plots``, the figures and report.md; returns the metrics."""
+def write_metrics(run_dir: Path, rec: Recording) -> dict[str, Any]:
+    """metrics.json and the recorded data (timeseries.csv, messages.csv, recording.json); returns the metrics."""
     metrics = compute_metrics(rec)
     (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     save_run(rec, run_dir)
-    if plots:
-        write_report(run_dir, rec, metrics, manifest)  # draws the figures too
     return metrics
 
 
@@ -180,12 +178,15 @@ def execute(req: RunRequest) -> RunOutcome:
     result: LaunchResult = run_processes(resolved, opts, started=manifest.processes)
     manifest.processes(result.processes, result.endpoint)
     metrics: dict[str, Any] = {}
-    if result.recording.steps_recorded > 0:
-        metrics = write_outputs(run_dir, result.recording, manifest.data, req.plots)
+    recorded = result.recording.steps_recorded > 0
+    if recorded:
+        metrics = write_metrics(run_dir, result.recording)
     status = result.status
     if status == "completed" and metrics.get("diverged"):
         status = "diverged"
     manifest.finish(status, result.failure)
+    if recorded and req.plots:
+        write_report(run_dir, result.recording, metrics, manifest.data)  # draws the figures too
     code = {"completed": EXIT_OK, "diverged": EXIT_DIVERGED, "interrupted": EXIT_INTERRUPTED}.get(status, EXIT_FAILED)
     return RunOutcome(code, run_dir, status, metrics, result.recording, result.failure)
 
@@ -213,4 +214,4 @@ def _fmt(v: float | None) -> str:
     return "n/a" if v is None else f"{v:+.3f}"
 
 
-__all__ = ["EXIT_CONFIG", "RunOutcome", "RunRequest", "execute", "summary", "write_outputs"]
+__all__ = ["EXIT_CONFIG", "RunOutcome", "RunRequest", "execute", "summary", "write_metrics"]
