@@ -1,0 +1,366 @@
+"""The PX4 backend without PX4: frame conversions, the command mapping, configuration, failing to connect.
+
+There is no PX4 SITL on the test machines, so nothing here flies: the conversions are checked against rotation
+matrices built independently of them, the command mapping against the model's own dynamics, and the backend
+only as far as it can go without a vehicle (validation, lazy import, a bounded, clean failure to connect).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from network.config import ConfigError
+from plant.config import PlantConfig, Px4Config, VehicleSpec
+from plant.model import allocation_matrix, dynamics, load_airframe
+from plant.px4 import (
+    Px4Error,
+    Px4Plant,
+    body_to_euler_rates,
+    enu_state_to_ned,
+    euler_to_body_rates,
+    model_hover_fraction,
+    ned_to_enu_state,
+    origin_offsets,
+    rotation_zyx,
+    thrust_fraction,
+    thrusts_to_attitude_rate,
+    unwrap_angle,
+    validate,
+    vehicle_addresses,
+    wrap_angle,
+)
+
+pytestmark = pytest.mark.unit
+
+AF = load_airframe("paper")
+ROOT = Path(__file__).resolve().parents[1]
+T_WORLD = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # NED -> ENU, written out here
+S_BODY = np.diag([1.0, -1.0, -1.0])  # FRD -> FLU
+RNG = np.random.default_rng(20240601)
+
+
+def euler_zyx(r: np.ndarray) -> tuple[float, float, float]:
+    """Roll, pitch, yaw of a rotation matrix R = Rz Ry Rx (away from θ = ±90°)."""
+    return math.atan2(r[2, 1], r[2, 2]), -math.asin(r[2, 0]), math.atan2(r[1, 0], r[0, 0])
+
+
+def skew(w: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def expm_so3(w: np.ndarray) -> np.ndarray:
+    """Rodrigues: the rotation exp([w]×)."""
+    th = float(np.linalg.norm(w))
+    if th < 1e-15:
+        return np.eye(3)
+    k = skew(w / th)
+    return np.eye(3) + math.sin(th) * k + (1 - math.cos(th)) * k @ k
+
+
+def random_euler_deg(n: int) -> np.ndarray:
+    return np.column_stack([RNG.uniform(-60, 60, n), RNG.uniform(-60, 60, n), RNG.uniform(-180, 180, n)])
+
+
+def plant_config(n: int = 2, **px4: object) -> PlantConfig:
+    vehicles = tuple(VehicleSpec(i, (float(i), 0, -2.0 * i, 0, 0.5, 0, 0, 0, 0, 0, 0.1 * i, 0))
+                     for i in range(1, n + 1))
+    return PlantConfig(backend="px4", clock="realtime", dt_s=0.2, steps=10, rk4_substeps=2, airframe=AF,
+                       vehicles=vehicles, px4=Px4Config(**px4))  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------------------------------------- angles
+
+
+def test_wrap_and_unwrap() -> None:
+    assert wrap_angle(0.0) == 0.0
+    assert wrap_angle(math.pi) == pytest.approx(-math.pi)
+    assert wrap_angle(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
+    assert wrap_angle(-3 * math.pi / 2) == pytest.approx(math.pi / 2)
+    assert unwrap_angle(3.1, -3.1) == pytest.approx(2 * math.pi - 3.1)  # no jump across ±π
+    assert unwrap_angle(10.0, wrap_angle(10.05)) == pytest.approx(10.05)
+
+
+# ---------------------------------------------------------------------------------------------- frames
+
+
+def test_known_poses() -> None:
+    """Level, at rest: north/east/down to x/y/z, headings north and east, a nose-up pitch."""
+    xi = ned_to_enu_state((1.0, 2.0, -3.0), (0.1, 0.2, -0.3), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    np.testing.assert_allclose(xi, [2.0, 0.2, 1.0, 0.1, 3.0, 0.3, 0, 0, 0, 0, math.pi / 2, 0], atol=1e-12)
+    facing_east = ned_to_enu_state((0, 0, 0), (0, 0, 0), (0.0, 0.0, 90.0), (0, 0, 0))
+    assert facing_east[10] == pytest.approx(0.0)
+    facing_west = ned_to_enu_state((0, 0, 0), (0, 0, 0), (0.0, 0.0, -90.0), (0, 0, 0))
+    assert abs(facing_west[10]) == pytest.approx(math.pi)
+    nose_up = ned_to_enu_state((0, 0, 0), (0, 0, 0), (0.0, 10.0, 90.0), (0, 0, 0))  # facing east, nose up
+    assert nose_up[8] == pytest.approx(-math.radians(10.0))
+    # nose up while facing east: the thrust axis leans back, towards −x (west), in the model too
+    f = np.full(4, AF.hover_thrust_n)
+    assert dynamics(nose_up, f, AF)[1] < 0
+    xi = ned_to_enu_state((0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), origin_enu=(5.0, -5.0, 0.5))
+    np.testing.assert_allclose(xi[[0, 2, 4]], [5.0, -5.0, 0.5])
+
+
+@pytest.mark.parametrize("euler_deg", random_euler_deg(20).tolist())
+def test_attitude_is_the_same_rotation(euler_deg: list[float]) -> None:
+    """The converted Euler angles give R_ENU←FLU = T R_NED←FRD S, rotation matrices built here."""
+    r_ned = rotation_zyx(*np.radians(euler_deg))
+    xi = ned_to_enu_state((0, 0, 0), (0, 0, 0), euler_deg, (0, 0, 0))
+    np.testing.assert_allclose(rotation_zyx(xi[6], xi[8], xi[10]), T_WORLD @ r_ned @ S_BODY, atol=1e-12)
+
+
+def test_rotation_zyx_is_rz_ry_rx() -> None:
+    a, b, c = 0.3, -0.4, 1.1
+    rx = np.array([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]])
+    ry = np.array([[math.cos(b), 0, math.sin(b)], [0, 1, 0], [-math.sin(b), 0, math.cos(b)]])
+    rz = np.array([[math.cos(c), -math.sin(c), 0], [math.sin(c), math.cos(c), 0], [0, 0, 1]])
+    np.testing.assert_allclose(rotation_zyx(a, b, c), rz @ ry @ rx, atol=1e-15)
+    assert euler_zyx(rotation_zyx(a, b, c)) == pytest.approx((a, b, c))
+
+
+@pytest.mark.parametrize("case", range(12))
+def test_rates_match_finite_differences(case: int) -> None:
+    """ENU Euler rates from FRD body rates agree with the attitude a rotation at those body rates reaches."""
+    euler_deg = random_euler_deg(1)[0]
+    omega_frd = RNG.uniform(-1.5, 1.5, 3)
+    h = 1e-6
+    r0 = rotation_zyx(*np.radians(euler_deg))
+    r1 = r0 @ expm_so3(omega_frd * h)  # body-frame angular velocity
+    xi = ned_to_enu_state((0, 0, 0), (0, 0, 0), euler_deg, omega_frd)
+    e0 = np.array(euler_zyx(T_WORLD @ r0 @ S_BODY))
+    e1 = np.array(euler_zyx(T_WORLD @ r1 @ S_BODY))
+    d = (e1 - e0)
+    d[2] = wrap_angle(d[2])
+    np.testing.assert_allclose(xi[[7, 9, 11]], d / h, rtol=1e-4, atol=1e-4)
+
+
+def test_euler_rate_kinematics_invert() -> None:
+    for _ in range(50):
+        roll, pitch = RNG.uniform(-1.2, 1.2, 2)
+        w = RNG.uniform(-2, 2, 3)
+        np.testing.assert_allclose(euler_to_body_rates(roll, pitch, body_to_euler_rates(roll, pitch, w)), w,
+                                   atol=1e-10)
+
+
+def test_round_trips() -> None:
+    origin = (3.0, -4.0, 0.25)
+    for _ in range(50):
+        xi = RNG.uniform(-5, 5, 12)
+        xi[[6, 8]] = RNG.uniform(-1.2, 1.2, 2)
+        xi[10] = RNG.uniform(-math.pi, math.pi)
+        ned = enu_state_to_ned(xi, origin)
+        back = ned_to_enu_state(ned.pos_ned, ned.vel_ned, ned.euler_ned_deg, ned.rates_body_frd, origin)
+        np.testing.assert_allclose(back, xi, atol=1e-9)
+        again = enu_state_to_ned(back, origin)
+        for a, b in ((ned.pos_ned, again.pos_ned), (ned.vel_ned, again.vel_ned),
+                     (ned.euler_ned_deg, again.euler_ned_deg), (ned.rates_body_frd, again.rates_body_frd)):
+            np.testing.assert_allclose(a, b, atol=1e-9)
+
+
+@pytest.mark.parametrize("euler_deg", random_euler_deg(10).tolist())
+def test_model_thrust_points_along_px4_thrust(euler_deg: list[float]) -> None:
+    """The model's acceleration (1) is the thrust along PX4's −z_FRD axis, mapped to ENU, minus gravity."""
+    xi = ned_to_enu_state((0, 0, 0), (0, 0, 0), euler_deg, (0, 0, 0))
+    f = np.full(4, 6.0)
+    acc = dynamics(xi, f, AF)[[1, 3, 5]]
+    thrust_ned = rotation_zyx(*np.radians(euler_deg)) @ np.array([0.0, 0.0, -f.sum() / AF.mass_kg])
+    np.testing.assert_allclose(acc, T_WORLD @ thrust_ned - [0, 0, AF.gravity_mps2], atol=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------- commands
+
+
+def thrusts_for(u: np.ndarray) -> np.ndarray:
+    return np.linalg.solve(allocation_matrix(AF), u)
+
+
+def test_level_hover_is_zero_rates_and_hover_thrust() -> None:
+    c = thrusts_to_attitude_rate(np.zeros(12), np.full(4, AF.hover_thrust_n), AF, 0.2)
+    assert (c.roll_deg_s, c.pitch_deg_s, c.yaw_deg_s) == pytest.approx((0.0, 0.0, 0.0), abs=1e-12)
+    assert c.thrust == pytest.approx(AF.mass_kg * AF.gravity_mps2 / (4 * AF.thrust_max_n))
+    assert c.thrust == pytest.approx(model_hover_fraction(AF))
+    scaled = thrusts_to_attitude_rate(np.zeros(12), np.full(4, AF.hover_thrust_n), AF, 0.2,
+                                      hover_thrust_fraction=0.6)
+    assert scaled.thrust == pytest.approx(0.6)  # the model's hover maps to PX4's hover throttle
+
+
+def test_thrust_fraction_scales_and_clips() -> None:
+    assert thrust_fraction(4 * AF.thrust_max_n, AF) == pytest.approx(1.0)
+    assert thrust_fraction(0.0, AF) == 0.0
+    assert thrust_fraction(-1.0, AF) == 0.0
+    assert thrust_fraction(4 * AF.thrust_max_n, AF, hover_thrust_fraction=0.6) == 1.0  # clipped
+    half = AF.mass_kg * AF.gravity_mps2 / 2
+    assert thrust_fraction(half, AF, hover_thrust_fraction=0.6) == pytest.approx(0.3)
+
+
+@pytest.mark.parametrize(("axis", "inertia", "sign"), [(0, "ixx_kgm2", 1.0), (1, "iyy_kgm2", -1.0),
+                                                      (2, "izz_kgm2", -1.0)])
+def test_torque_becomes_rate_step(axis: int, inertia: str, sign: float) -> None:
+    """Level and at rest, a torque U_k gives the rate U_k / I Δt; FLU → FRD flips pitch and yaw."""
+    u = np.array([0.0, 0.0, 0.0, AF.mass_kg * AF.gravity_mps2])
+    u[axis] = 0.3
+    dt = 0.2
+    c = thrusts_to_attitude_rate(np.zeros(12), thrusts_for(u), AF, dt)
+    rates = np.array([c.roll_deg_s, c.pitch_deg_s, c.yaw_deg_s])
+    want = np.zeros(3)
+    want[axis] = sign * math.degrees(0.3 / getattr(AF, inertia) * dt)
+    np.testing.assert_allclose(rates, want, atol=1e-9)
+    assert c.thrust == pytest.approx(model_hover_fraction(AF))
+
+
+def test_current_rates_carry_over() -> None:
+    """With zero torque the setpoint is the vehicle's current body rate (level: Euler rates = body rates)."""
+    xi = np.zeros(12)
+    xi[[7, 9, 11]] = [0.1, -0.2, 0.3]  # φ̇, θ̇, ψ̇ in ENU/FLU
+    c = thrusts_to_attitude_rate(xi, np.full(4, AF.hover_thrust_n), AF, 0.2)
+    gyro = dynamics(xi, np.full(4, AF.hover_thrust_n), AF)[[7, 9, 11]] * 0.2  # the model's coupling terms
+    want_flu = xi[[7, 9, 11]] + gyro
+    np.testing.assert_allclose([c.roll_deg_s, c.pitch_deg_s, c.yaw_deg_s],
+                               np.degrees(S_BODY @ want_flu), atol=1e-9)
+
+
+def test_rate_command_round_trips_through_the_frames() -> None:
+    """The FRD setpoint, read back as PX4 telemetry, is the ENU Euler-rate target of the model."""
+    for _ in range(20):
+        xi = np.zeros(12)
+        xi[[6, 8, 10]] = RNG.uniform(-0.6, 0.6, 3)
+        xi[[7, 9, 11]] = RNG.uniform(-0.5, 0.5, 3)
+        f = RNG.uniform(2.0, 8.0, 4)
+        c = thrusts_to_attitude_rate(xi, f, AF, 0.2)
+        ned = enu_state_to_ned(xi)
+        back = ned_to_enu_state(ned.pos_ned, ned.vel_ned, ned.euler_ned_deg,
+                                np.radians([c.roll_deg_s, c.pitch_deg_s, c.yaw_deg_s]))
+        target = xi[[7, 9, 11]] + dynamics(xi, f, AF)[[7, 9, 11]] * 0.2
+        np.testing.assert_allclose(back[[7, 9, 11]], target, atol=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------- config
+
+
+def test_vehicle_addresses() -> None:
+    assert vehicle_addresses("udpin://0.0.0.0:14540", 3) == (
+        "udpin://0.0.0.0:14540", "udpin://0.0.0.0:14541", "udpin://0.0.0.0:14542")
+    assert vehicle_addresses("udp://:14540", 2) == ("udp://:14540", "udp://:14541")
+    assert vehicle_addresses("tcpout://px4:5760", 1) == ("tcpout://px4:5760",)
+    for bad in ("14540", "udp://14540", "udpin://0.0.0.0", "serial:///dev/ttyUSB0:57600", "udp://:x"):
+        with pytest.raises(ConfigError, match="system_address_base"):
+            vehicle_addresses(bad, 1)
+    with pytest.raises(ConfigError, match="65535"):
+        vehicle_addresses("udp://:65535", 2)
+
+
+def test_validate() -> None:
+    assert validate(plant_config(3)) == ("udp://:14540", "udp://:14541", "udp://:14542")
+    with pytest.raises(ConfigError, match="clock"):  # PlantConfig itself refuses px4 with lockstep
+        PlantConfig(backend="px4", clock="lockstep", dt_s=0.2, steps=1, rk4_substeps=1, airframe=AF,
+                    vehicles=(VehicleSpec(1, (0.0,) * 12),))
+    cfg = plant_config(2)
+    for bad, field in (
+        ({"realtime_factor": 2.0}, "realtime_factor"),
+        ({"px4": Px4Config(takeoff_altitude_m=0.0)}, "px4.takeoff_altitude_m"),
+        ({"px4": Px4Config(connect_timeout_s=-1.0)}, "px4.connect_timeout_s"),
+        ({"vehicles": (VehicleSpec(1, (0.0,) * 12), VehicleSpec(3, (0.0,) * 12))}, "vehicles"),
+        ({"backend": "sim"}, "backend"),
+    ):
+        import dataclasses
+
+        with pytest.raises(ConfigError, match=field):
+            validate(dataclasses.replace(cfg, **bad))  # type: ignore[arg-type]
+        with pytest.raises(ConfigError, match=field):  # before any connection is tried
+            Px4Plant(dataclasses.replace(cfg, **bad))  # type: ignore[arg-type]
+
+
+def test_origin_offsets_are_the_initial_positions() -> None:
+    offsets = origin_offsets(plant_config(2))
+    np.testing.assert_allclose(offsets[1], [1.0, -2.0, 0.5])
+    np.testing.assert_allclose(offsets[2], [2.0, -4.0, 0.5])
+
+
+def test_mavsdk_is_imported_lazily() -> None:
+    code = ("import sys, plant.px4, plant.__main__; "
+            "sys.exit(1 if any(m == 'mavsdk' or m.startswith('mavsdk.') for m in sys.modules) else 0)")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+
+
+# ---------------------------------------------------------------------------------------------- no SITL
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def children_of_this_process() -> list[str]:
+    pid = os.getpid()
+    out = []
+    for task in os.listdir(f"/proc/{pid}/task"):
+        try:
+            out += Path(f"/proc/{pid}/task/{task}/children").read_text().split()
+        except FileNotFoundError:
+            pass  # the thread ended meanwhile
+    return out
+
+
+def test_no_sitl_fails_clearly_within_the_timeout() -> None:
+    """Nothing listens: construction fails naming vehicle and address, in about connect_timeout_s, cleanly.
+
+    MAVSDK 4.x runs in-process (no mavsdk_server), so "cleanly" means: no child process, the loop thread gone.
+    """
+    before = children_of_this_process()
+    port = free_udp_port()
+    cfg = plant_config(2, system_address_base=f"udpin://127.0.0.1:{port}", connect_timeout_s=0.5)
+    t0 = time.monotonic()
+    want = (rf"vehicle [12] \(udpin://127\.0\.0\.1:({port}|{port + 1}), PX4 SITL instance [01]\): "
+            r"no PX4 autopilot heard within 0\.5 s")
+    with pytest.raises(Px4Error, match=want):
+        Px4Plant(cfg)
+    elapsed = time.monotonic() - t0
+    assert 0.5 <= elapsed < 3.0, elapsed
+    assert not [t for t in threading.enumerate() if t.name == "px4-plant-loop"]
+    assert children_of_this_process() == before
+
+
+def test_unusable_address_fails_at_once() -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        port = taken.getsockname()[1]
+        cfg = plant_config(1, system_address_base=f"udpin://127.0.0.1:{port}", connect_timeout_s=30.0)
+        t0 = time.monotonic()
+        with pytest.raises(Px4Error, match="cannot open the connection"):
+            Px4Plant(cfg)
+        assert time.monotonic() - t0 < 5.0
+
+
+@pytest.mark.integration
+def test_heartbeat_only_autopilot_is_found_then_fails_on_health() -> None:
+    """A MAVSDK instance posing as an autopilot (heartbeats only) is discovered; the health wait is bounded.
+
+    Discovery and health share the one ``connect_timeout_s``; the error comes after it plus the time MAVSDK
+    needs to give up on an unanswered command still in flight (the telemetry-rate requests), about 5 s.
+    """
+    from mavsdk import ComponentType, Configuration, Mavsdk
+
+    port = free_udp_port()
+    autopilot = Mavsdk(Configuration.create_with_component_type(ComponentType.AUTOPILOT))
+    try:
+        assert autopilot.add_any_connection(f"udpout://127.0.0.1:{port}").name == "SUCCESS"
+        cfg = plant_config(1, system_address_base=f"udpin://127.0.0.1:{port}", connect_timeout_s=1.5)
+        t0 = time.monotonic()
+        want = r"vehicle 1 \(udpin://.*\): not armable with a valid local position within 1\.5 s \(last"
+        with pytest.raises(Px4Error, match=want):
+            Px4Plant(cfg)
+        assert 1.5 <= time.monotonic() - t0 < 15.0
+    finally:
+        autopilot.destroy()
+    assert not [t for t in threading.enumerate() if t.name == "px4-plant-loop"]
