@@ -223,3 +223,26 @@ def test_bad_input_exits_2_naming_the_field(args: list[str], field: str, tmp_pat
     assert out.returncode == 2, out.stderr
     assert field in out.stderr
     assert not (tmp_path / "bad" / "manifest.json").exists()
+
+
+def test_compare_report_and_rerun_from_a_manifest(cli, tmp_path: Path) -> None:
+    out = tmp_path / "cmp"
+    run = cli("compare", "--duration", "20", "--quiet", out=out)
+    assert run.wait(600) == 0, run.output()
+    table = (out / "comparison.md").read_text()
+    for controller in ("edmpc", "dmpc", "decoupled"):
+        assert controller in table
+        _check_completed_run(out / controller)
+    assert "of DMPC" in table
+    edmpc = _metrics(out / "edmpc")
+    assert edmpc["totals"]["solves"] < _metrics(out / "dmpc")["totals"]["solves"]
+    # report RUN_DIR rebuilds the figures and the report from the folder alone
+    (out / "edmpc" / "report.md").unlink()
+    (out / "edmpc" / "top_view.png").unlink()
+    rep = cli("report", str(out / "edmpc"))
+    assert rep.wait(120) == 0, rep.output()
+    assert (out / "edmpc" / "report.md").exists() and (out / "edmpc" / "top_view.png").exists()
+    # up --from re-runs the manifest: the same scenario, seed and controller give the same metrics
+    again = cli("up", "--from", str(out / "dmpc"), "--quiet", out=tmp_path / "again")
+    assert again.wait(600) == 0, again.output()
+    assert without_timing(_metrics(tmp_path / "again")) == without_timing(_metrics(out / "dmpc"))
