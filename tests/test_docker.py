@@ -1,0 +1,429 @@
+"""docker/ without Docker: the compose files and the Dockerfile checked, the sim compose's command lines run.
+
+There is no Docker engine on the test machines. The unit tests parse both compose files (with the small YAML
+subset parser below: the files are written in that subset so that no YAML library is needed) and check every
+command of ours with the real argument parser of its module, the wiring between the services, and the
+Dockerfile against pyproject. The integration test runs the command lines of ``compose.sim.yaml`` as
+processes on the loopback, the router's address translated from ``router`` to 127.0.0.1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import json
+import os
+import re
+import selectors
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from network.bus import free_tcp_port
+from network.runtime import process_parser
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCKER = ROOT / "docker"
+COMPOSE_FILES = ("compose.yaml", "compose.sim.yaml")
+OUR_IMAGE = "edmpc-sil:latest"
+ENDPOINT = "tcp/router:7447"
+RUN_ID = "sil"
+AGENT_IDS = (1, 2, 3, 4, 5)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The YAML subset the compose files are written in
+
+
+class YamlSubsetError(ValueError):
+    """A line outside the subset (so a file cannot drift past what these tests understand)."""
+
+
+_KEY = re.compile(r"^[A-Za-z0-9_.-]+$")
+
+
+def _scalar(text: str, where: str) -> Any:
+    if text.startswith(("[", '"')):
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise YamlSubsetError(f"{where}: not a JSON flow value: {text!r} ({exc})") from None
+        if isinstance(value, list) and not all(isinstance(v, str) for v in value):
+            raise YamlSubsetError(f"{where}: flow lists hold strings only: {text!r}")
+        return value
+    if re.fullmatch(r"-?[0-9]+", text):
+        return int(text)
+    if text[0] in "{&*|>'!%@`-?" or " #" in text or ": " in text or text.endswith(":"):
+        raise YamlSubsetError(f"{where}: outside the subset: {text!r}")
+    if text in ("true", "false"):
+        return text == "true"
+    return text
+
+
+def load_yaml_subset(text: str) -> Any:
+    """Parse block mappings, block sequences of scalars, JSON flow lists and strings, plain scalars.
+
+    Comments only on lines of their own; two-space indentation steps are not required but must nest.
+
+    Raises:
+        YamlSubsetError: naming the line.
+    """
+    lines = []
+    for n, raw in enumerate(text.splitlines(), 1):
+        if "\t" in raw:
+            raise YamlSubsetError(f"line {n}: tab")
+        stripped = raw.strip()
+        if stripped and not stripped.startswith("#"):
+            lines.append((n, len(raw) - len(raw.lstrip(" ")), stripped))
+
+    def block(i: int, indent: int) -> tuple[Any, int]:
+        if lines[i][2].startswith("- "):
+            items = []
+            while i < len(lines) and lines[i][1] == indent and lines[i][2].startswith("- "):
+                items.append(_scalar(lines[i][2][2:].strip(), f"line {lines[i][0]}"))
+                i += 1
+            if i < len(lines) and lines[i][1] > indent:
+                raise YamlSubsetError(f"line {lines[i][0]}: sequences hold scalars only")
+            return items, i
+        mapping: dict[str, Any] = {}
+        while i < len(lines) and lines[i][1] == indent:
+            n, _, content = lines[i]
+            key, sep, rest = content.partition(":")
+            if not sep or not _KEY.match(key) or (rest and not rest.startswith(" ")):
+                raise YamlSubsetError(f"line {n}: not KEY: VALUE: {content!r}")
+            if key in mapping:
+                raise YamlSubsetError(f"line {n}: duplicate key {key!r}")
+            rest = rest.strip()
+            if rest:
+                mapping[key], i = _scalar(rest, f"line {n}"), i + 1
+            elif i + 1 < len(lines) and lines[i + 1][1] > indent:
+                mapping[key], i = block(i + 1, lines[i + 1][1])
+            else:
+                mapping[key], i = None, i + 1
+        if i < len(lines) and lines[i][1] > indent:
+            raise YamlSubsetError(f"line {lines[i][0]}: unexpected indentation")
+        return mapping, i
+
+    if not lines:
+        return None
+    value, i = block(0, lines[0][1])
+    if i != len(lines):
+        raise YamlSubsetError(f"line {lines[i][0]}: indentation does not match any open block")
+    return value
+
+
+def compose(name: str) -> dict[str, Any]:
+    data = load_yaml_subset((DOCKER / name).read_text())
+    assert isinstance(data, dict) and isinstance(data.get("services"), dict), name
+    return data
+
+
+def ours(data: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    return {name: svc for name, svc in data["services"].items() if svc.get("image") == OUR_IMAGE}
+
+
+@pytest.mark.unit
+def test_yaml_subset_parser() -> None:
+    text = """
+# a comment
+name: x
+services:
+  a:
+    command: ["python", "-m", "x"]
+    retries: 3
+    flag: true
+    empty:
+    list:
+      - one
+      - "two"
+  b:
+    image: img:1.0
+"""
+    assert load_yaml_subset(text) == {
+        "name": "x",
+        "services": {"a": {"command": ["python", "-m", "x"], "retries": 3, "flag": True, "empty": None,
+                           "list": ["one", "two"]}, "b": {"image": "img:1.0"}},
+    }
+    for bad in ("a: &anchor 1", "a: {b: 1}", "a: 1 # inline", "a:\n  - b: 1", "a: 1\na: 2",
+                "a:\n    b: 1\n  c: 2", "a: |", "- a\nb: 1", "a: [1, 2]", "a:\n  - - b"):
+        with pytest.raises(YamlSubsetError):
+            load_yaml_subset(bad)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Commands against the real parsers
+
+
+def router_parser() -> argparse.ArgumentParser:
+    """The parser ``python -m orchestrator.router`` builds, taken from its ``__main__`` block."""
+    import orchestrator.router as module
+
+    tree = ast.parse(Path(module.__file__).read_text())
+    main_block = next(node for node in tree.body
+                      if isinstance(node, ast.If) and "__main__" in ast.unparse(node.test))
+    statements = [s for s in main_block.body
+                  if "parse_args" not in ast.unparse(s) and "sys.exit" not in ast.unparse(s)]
+    namespace = dict(vars(module))
+    exec(compile(ast.Module(body=statements, type_ignores=[]), module.__file__, "exec"), namespace)  # noqa: S102
+    parser = namespace["parser"]
+    assert isinstance(parser, argparse.ArgumentParser)
+    return parser
+
+
+def parse(module: str, args: list[str]) -> argparse.Namespace:
+    """``args`` parsed by the parser of ``python -m module``; an argparse error fails the test."""
+    from orchestrator.__main__ import _parser
+
+    parsers = {
+        "orchestrator": _parser,
+        "orchestrator.router": router_parser,
+        "network": lambda: process_parser("network", "", False),
+        "plant": lambda: process_parser("plant", "", False),
+        "agents": lambda: process_parser("agents", "", with_id=True),
+    }
+    assert module in parsers, f"{module} is not a module of ours"
+    try:
+        return parsers[module]().parse_args(args)
+    except SystemExit as exc:
+        pytest.fail(f"python -m {module} {' '.join(args)}: argparse exit {exc.code}")
+
+
+def service_commands() -> list[tuple[str, str, list[str]]]:
+    return [(f, name, svc["command"]) for f in COMPOSE_FILES for name, svc in ours(compose(f)).items()]
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize(("file", "service", "command"), service_commands(),
+                         ids=[f"{f}:{s}" for f, s, _ in service_commands()])
+def test_command_parses(file: str, service: str, command: list[str]) -> None:
+    ns = parse(command[0], command[1:])
+    if command[0] == "orchestrator":
+        from orchestrator.__main__ import _external
+
+        assert ns.command == "up"
+        assert _external(ns.external)  # the --external syntax the orchestrator accepts
+        assert (ns.connect, ns.run_id) == (ENDPOINT, RUN_ID)
+    elif command[0] == "orchestrator.router":
+        assert (ns.listen, ns.run) == ("tcp/0.0.0.0:7447", RUN_ID)
+    else:
+        assert (ns.run, ns.connect) == (RUN_ID, [ENDPOINT])
+
+
+@pytest.mark.unit
+def test_the_parsers_refuse_what_they_should() -> None:
+    """The checks above can fail: a wrong option is an argparse error."""
+    for module, args in (("agents", ["--run", "sil", "--connect", ENDPOINT]),  # no --id
+                         ("plant", ["--run", "sil", "--bogus"]),
+                         ("orchestrator", ["up", "--plant", "gazebo"]),
+                         ("orchestrator.router", ["--run", "sil"])):  # no --listen
+        with pytest.raises(pytest.fail.Exception):
+            parse(module, args)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Wiring
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("file", COMPOSE_FILES)
+def test_services_are_wired(file: str) -> None:
+    from orchestrator.__main__ import _external
+    from orchestrator.scenario import load_scenario
+
+    data = compose(file)
+    services = data["services"]
+    mine = ours(data)
+    expected = {"router", "orchestrator", "network", "plant", *(f"agent-{i}" for i in AGENT_IDS)}
+    assert set(mine) == expected
+    for name, svc in mine.items():
+        assert svc["build"] == {"context": "..", "dockerfile": "docker/Dockerfile"}, name
+        for dep, spec in (svc.get("depends_on") or {}).items():
+            assert dep in services and spec["condition"] in ("service_healthy", "service_started"), name
+        if name != "router":
+            assert svc["depends_on"]["router"]["condition"] == "service_healthy", name
+    for i in AGENT_IDS:
+        ns = parse("agents", mine[f"agent-{i}"]["command"][1:])
+        assert ns.id == i
+    for name, svc in services.items():
+        for dep in svc.get("depends_on") or {}:
+            assert dep in services, (name, dep)
+    # the health check probes the port the router listens on
+    listen_port = mine["router"]["command"][mine["router"]["command"].index("--listen") + 1].rsplit(":", 1)[1]
+    assert "7447), 1)" in mine["router"]["healthcheck"]["test"][-1] and listen_port == "7447"
+    # the orchestrator waits for exactly the processes the compose file starts, and they are the scenario's
+    orch = parse("orchestrator", mine["orchestrator"]["command"][1:])
+    external = set(_external(orch.external))
+    assert external == {("network", 0), ("plant", 0), *(("agent", i) for i in AGENT_IDS)}
+    sc = load_scenario(orch.scenario, plant=orch.plant, clock=orch.clock)
+    assert {v.id for v in sc.vehicles} == set(AGENT_IDS)
+    px4 = file == "compose.yaml"
+    assert (orch.plant, orch.clock) == (("px4", "realtime") if px4 else ("sim", "lockstep"))
+    px4_services = {n for n in services if n.startswith("px4-")}
+    assert px4_services == ({f"px4-{i}" for i in AGENT_IDS} if px4 else set())
+    assert set(services) == expected | px4_services
+    assert mine["orchestrator"]["volumes"] == ["../runs:/app/runs"]
+
+
+@pytest.mark.unit
+def test_px4_instances_match_the_plant_ports() -> None:
+    """px4-i is PX4 instance i − 1, which sends to 14540 + i − 1: the plant's port for vehicle i."""
+    from orchestrator.scenario import load_scenario, resolve
+    from plant.px4 import vehicle_addresses
+
+    services = compose("compose.yaml")["services"]
+    plant = resolve(load_scenario("paper", plant="px4", clock="realtime")).plant
+    addresses = vehicle_addresses(plant.px4.system_address_base, len(plant.vehicles))
+    ports = [int(a.rsplit(":", 1)[1]) for a in addresses]
+    for v, port in zip(plant.vehicles, ports, strict=True):
+        svc = services[f"px4-{v.id}"]
+        instance, partner = svc["command"]
+        assert int(instance) == v.id - 1 and 14540 + int(instance) == port
+        assert partner == "plant" and svc["depends_on"]["plant"]["condition"] == "service_started"
+        assert svc["entrypoint"] == ["/bin/bash", "/edmpc/px4-sitl.sh"]
+        assert svc["volumes"] == ["./px4-sitl.sh:/edmpc/px4-sitl.sh:ro"]
+        assert re.fullmatch(r"[a-z0-9./-]+:[0-9][0-9.]*", svc["image"]), "pin the PX4 image to a version"
+
+
+@pytest.mark.unit
+def test_the_two_runs_differ_only_in_plant_and_clock() -> None:
+    px4, sim = ours(compose("compose.yaml")), ours(compose("compose.sim.yaml"))
+    for name in px4:
+        a, b = px4[name], sim[name]
+        if name == "orchestrator":
+            strip = {"px4", "sim", "realtime", "lockstep"}
+            assert [x for x in a["command"] if x not in strip] == [x for x in b["command"] if x not in strip]
+        else:
+            assert a == b, name
+
+
+@pytest.mark.unit
+def test_px4_script() -> None:
+    script = DOCKER / "px4-sitl.sh"
+    assert subprocess.run(["bash", "-n", str(script)], capture_output=True, timeout=30).returncode == 0
+    for args in ([], ["x", "plant"], ["0"]):
+        proc = subprocess.run(["bash", str(script), *args], capture_output=True, text=True, timeout=30)
+        assert proc.returncode == 2 and "usage" in proc.stderr, args
+
+
+@pytest.mark.unit
+def test_dockerfile_builds_the_package() -> None:
+    lines = [ln.strip() for ln in (DOCKER / "Dockerfile").read_text().splitlines()]
+    assert "FROM python:3.11-slim" in lines
+    assert 'ENTRYPOINT ["python", "-m"]' in lines
+    assert "RUN pip install . && rm -rf build ./*.egg-info" in lines
+    copied = set()
+    for ln in lines:
+        if ln.startswith("COPY "):
+            *sources, _dest = ln.split()[1:]
+            for src in sources:
+                assert (ROOT / src).exists(), f"COPY {src}: not in the repository"
+                copied.add(src)
+    pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    packages = {p.rstrip("*") for p in pyproject["tool"]["setuptools"]["packages"]["find"]["include"]}
+    assert packages <= copied, f"packages not copied into the image: {packages - copied}"
+    assert {"pyproject.toml", pyproject["project"]["readme"]} <= copied
+    ignored = (DOCKER / "Dockerfile.dockerignore").read_text().split()
+    assert {"runs", ".git", ".venv"} <= set(ignored)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The sim compose's command lines, run outside Docker
+
+
+def _wait_line(proc: subprocess.Popen[bytes], want: bytes, timeout_s: float) -> bool:
+    assert proc.stdout is not None
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stdout, selectors.EVENT_READ)
+    deadline = time.monotonic() + timeout_s
+    while (left := deadline - time.monotonic()) > 0 and sel.select(left):
+        line = proc.stdout.readline()
+        if not line:
+            return False
+        if line.startswith(want):
+            return True
+    return False
+
+
+def _wait(proc: subprocess.Popen[bytes], timeout_s: float) -> int | None:
+    try:
+        return proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return None
+
+
+def _alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+@pytest.mark.integration
+def test_sim_compose_runs_outside_docker(tmp_path: Path) -> None:
+    """Router, orchestrator, network, plant and five agents from compose.sim.yaml, on 127.0.0.1, a 4 s run."""
+    port = free_tcp_port()
+    mine = ours(compose("compose.sim.yaml"))
+
+    def local(args: list[str]) -> list[str]:
+        return [a.replace("tcp/router:7447", f"tcp/127.0.0.1:{port}").replace("tcp/0.0.0.0:7447",
+                                                                                f"tcp/127.0.0.1:{port}")
+                for a in args]
+
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(ROOT)}
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+
+    def start(name: str, extra: tuple[str, ...] = (), pgid: int = 0, stdout: int | None = None) -> None:
+        with open(logs / f"{name}.log", "wb") as log:
+            procs[name] = subprocess.Popen([sys.executable, "-m", *local(mine[name]["command"]), *extra],
+                                           stdin=subprocess.DEVNULL, stdout=stdout or log, stderr=log,
+                                           cwd=tmp_path, env=env, process_group=pgid)
+
+    def tails() -> str:
+        return "\n".join(f"--- {p.name}\n" + p.read_text()[-1500:] for p in sorted(logs.iterdir()))
+
+    start("router", stdout=subprocess.PIPE)
+    pgid = procs["router"].pid
+    try:
+        assert _wait_line(procs["router"], b"ready", 60.0), "router not ready\n" + tails()
+        health = local(mine["router"]["healthcheck"]["test"])
+        assert health[:2] == ["CMD", "python"]
+        probe = [sys.executable, *health[2:-1], health[-1].replace("7447", str(port))]
+        assert subprocess.run(probe, timeout=30).returncode == 0, "the router's health check fails"
+        start("orchestrator", ("--duration", "4"), pgid)
+        for name in mine:
+            if name not in procs:
+                start(name, pgid=pgid)
+        code = _wait(procs["orchestrator"], 600.0)
+        assert code == 0, f"orchestrator exit {code}\n" + tails()
+        for name, proc in procs.items():
+            if name not in ("router", "orchestrator"):
+                assert _wait(proc, 60.0) == 0, f"{name} exit {proc.returncode}\n" + tails()
+        # the router ends by itself once the orchestrator has gone (3: it names that as the reason)
+        assert _wait(procs["router"], 60.0) in (0, 3), "router did not end by itself\n" + tails()
+        runs = list((tmp_path / "runs").iterdir())
+        assert len(runs) == 1
+        manifest = json.loads((runs[0] / "manifest.json").read_text())
+        assert manifest["status"] == "completed" and manifest["run_id"] == RUN_ID
+        assert {(p["role"], p["id"]) for p in manifest["processes"]} == {
+            ("network", 0), ("plant", 0), *(("agent", i) for i in AGENT_IDS)}
+        metrics = json.loads((runs[0] / "metrics.json").read_text())
+        assert metrics["steps"] == 20
+    finally:
+        left = _alive(pgid)
+        if left:
+            os.killpg(pgid, signal.SIGKILL)
+        for proc in procs.values():
+            if proc.poll() is None:
+                proc.wait()
+            if proc.stdout is not None:
+                proc.stdout.close()
+    assert not left, "processes of the run were left behind"
