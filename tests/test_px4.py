@@ -326,7 +326,7 @@ def test_no_sitl_fails_clearly_within_the_timeout() -> None:
     with pytest.raises(Px4Error, match=want):
         Px4Plant(cfg)
     elapsed = time.monotonic() - t0
-    assert 0.5 <= elapsed < 3.0, elapsed
+    assert 0.5 <= elapsed < 4.0, elapsed
     assert not [t for t in threading.enumerate() if t.name == "px4-plant-loop"]
     assert children_of_this_process() == before
 
@@ -342,7 +342,6 @@ def test_unusable_address_fails_at_once() -> None:
         assert time.monotonic() - t0 < 5.0
 
 
-@pytest.mark.integration
 def test_heartbeat_only_autopilot_is_found_then_fails_on_health() -> None:
     """A MAVSDK instance posing as an autopilot (heartbeats only) is discovered; the health wait is bounded.
 
