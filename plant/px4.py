@@ -31,8 +31,9 @@ Start-up (waits on telemetry, never on timers)
     (PX4 spawns facing north, i.e. ψ_ENU = 90°, while the scenarios start at ψ = 0), and wait until the
     heading is within 5°. Each of the three waits (discovery and health; take-off; heading) is bounded by
     ``connect_timeout_s``; a miss raises :class:`Px4Error` naming the vehicle, its address and what was
-    missing. The run then starts from a hover at ``takeoff_altitude_m``, not from the scenario's ξ(0) on the
-    ground.
+    missing; the acknowledged commands in between (arm, take-off, offboard start) are bounded by MAVSDK's own
+    command timeouts, the hover-throttle read by 5 s. The run then starts from a hover at
+    ``takeoff_altitude_m``, not from the scenario's ξ(0) on the ground.
 
 Frames (SPEC section 2: ENU inside, NED only here)
     World: x_ENU = east = y_NED, y_ENU = north = x_NED, z_ENU = −z_NED; velocities alike. Body: ours is FLU
@@ -60,7 +61,9 @@ Command mapping: a SIL approximation
     Limits, honestly: PX4's rate controller, mixer, motor model and estimator close the inner loop, so the
     vehicle is *not* the model the MPC plans with (other mass, inertia, time constants, saturation, delay
     of the MAVLink path and of MAVSDK's 20 Hz setpoint resend); the disturbance model and gusts of the
-    scenario are not applied; offboard setpoints are sent at the plant's Δt. The numbers a PX4 run gives
+    scenario are not applied; offboard setpoints are sent at the plant's Δt, and a control that misses its
+    step (the plant holds the last one, SPEC section 4) holds the last *rate* setpoint, which MAVSDK keeps
+    resending, where the sim plant holds the last thrusts. The numbers a PX4 run gives
     are a robustness check of the controller against a different plant, not a replication of the paper.
 
 Threads
