@@ -35,25 +35,43 @@ class LeaderPath:
     altitude_amplitude_m: float = 1.0
 
 
+SolverName = Literal["ipopt", "fatrop", "sqp-hpipm", "sqp-osqp", "sqp-qrqp"]
+
+
 @dataclass(frozen=True)
 class SolverConfig:
-    """NLP solver behind the OCP.
+    """NLP solver behind the OCP (one OCP definition, laid out stage-wise, for all of them).
 
     Attributes:
-        name: ``ipopt`` (interior point through ``nlpsol``).
+        name: ``ipopt`` (interior point, MUMPS, through ``nlpsol``: the reference); ``fatrop`` (the
+            structure-exploiting interior point of the same NLP); ``sqp-hpipm``, ``sqp-osqp``, ``sqp-qrqp``
+            (``sqpmethod`` with a Gauss–Newton Hessian — the cost's, without the constraints' curvature — and
+            that QP solver; hpipm exploits the stage structure).
+        rti: real-time iteration: one SQP step per solve from the warm start, no line search (``sqp-*`` only);
+            the solve counts as successful when its QP was solved.
         max_iter: iteration limit per solve.
-        tol: convergence tolerance.
+        tol: convergence tolerance (IPOPT/fatrop ``tol``; SQP: primal infeasibility).
+        tol_du: SQP only: dual infeasibility (norm of the Lagrangian gradient) at convergence.
         warm_start: start from the shifted previous solution (primal and dual).
+        jit: ``sqp-*`` only: compile the NLP's Jacobian to C with gcc once and keep it in the cache
+            (``$EDMPC_CACHE`` or ``~/.cache/edmpc-sil``, keyed by a hash of the NLP and the casadi version);
+            without a working compiler the uncompiled one is used.
     """
 
-    name: Literal["ipopt"] = "ipopt"
+    name: SolverName = "ipopt"
+    rti: bool = False
     max_iter: int = 200
     tol: float = 1e-6
+    tol_du: float = 1e-6
     warm_start: bool = True
+    jit: bool = False
 
     def __post_init__(self) -> None:
         check(self.max_iter >= 1, "max_iter", f"must be >= 1, got {self.max_iter}")
         check(self.tol > 0, "tol", f"must be positive, got {self.tol}")
+        check(self.tol_du > 0, "tol_du", f"must be positive, got {self.tol_du}")
+        check(not self.rti or self.name.startswith("sqp-"), "rti",
+              f"real-time iteration needs an sqp-* solver, got {self.name!r}")
 
 
 @dataclass(frozen=True)

@@ -1,28 +1,52 @@
 """The local optimal control problem K_i(t_k) of (9)-(10), built once and re-solved with parameters.
 
-Multiple shooting over N steps of Δt with the plant's own RK4 model (``plant.model``). Decision variables,
-stage-wise as structure-exploiting solvers want them: x0, F0, x1, F1, ..., x_N, then the slacks.
+Multiple shooting over N steps of Δt with the plant's own RK4 model (``plant.model``). One definition serves
+every solver (``SolverConfig.name``): the variables and constraints are laid out stage by stage, the way the
+structure-exploiting solvers (fatrop, hpipm) want them, and IPOPT solves the very same NLP.
 
 - stage cost ‖ξ − ξ_r‖²_Q + ‖F − m g / 4‖²_P (SPEC section 2: a cost on raw thrust pulls the vehicle below
   its reference), terminal cost ‖ξ_N − ξ_r,N‖²_{P_f};
 - 0 ≤ F ≤ 15 N (Section 5);
 - the consistency constraint (10) ‖p(s|t_k) − p^b(s|t_(k−1))‖ ≤ Δ_i on the positions of the agent's own
-  previous broadcast, where a mask enables it; hard unless infeasible: an exact L1 penalty on one slack;
+  previous broadcast, where a mask enables it; hard unless infeasible: an exact L1 penalty on one slack σ;
 - the terminal set Ω_ε and the decaying bound ‖e(s)‖ ≤ εT/(s − t_k) of (10) as soft constraints on the
   tracking error e = ξ − ξ_r, with exact penalties; violations are reported.
+
+Stage layout (k = 0 … N), as fatrop and hpipm want it; IPOPT does not mind:
+
+- variables: stage k holds the "states" [ξ_k, σ_k] and the "controls" [F_k, s_k] (no s_0). σ, the consistency
+  slack, is one number for the whole horizon, carried as a state with σ_(k+1) = σ_k so that every constraint
+  touches its own stage only; s_k relaxes the decaying bound at stage k. The terminal stage has no controls
+  (hpipm's interface wants none there): its slacks s_N and s_Ω (terminal set) are states, set by two extra
+  controls of stage N−1;
+- constraints: for each k < N the gap x_(k+1) − step(x_k, F_k) (fatrop wants it in this sign; +I on x_(k+1)),
+  then stage k's own constraints (k = 0: ξ_0 = ξ̄(t_k); k ≥ 1: consistency, decaying bound; k = N: also Ω_ε).
+
+The solvers (``SolverConfig``): ``ipopt`` (reference), ``fatrop``, and ``sqpmethod`` with a QP solver
+(``sqp-hpipm`` …) and a convex Hessian (:func:`gauss_newton_hessian`), optionally one step per solve (``rti``)
+and with the Jacobian compiled to C once per OCP and machine (``jit``, :func:`compiled_jacobian`).
 """
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
+import fcntl
+import hashlib
 import logging
+import os
+import subprocess
+import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
-from agents.config import OcpConfig
-from plant.model import NU, NX, POS, Airframe, hover_linearisation, rk4_step, _CasadiMath
+from agents.config import OcpConfig, SolverConfig
+from plant.model import NU, NX, POS, Airframe, casadi_step, hover_linearisation
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +76,37 @@ class OcpSolution:
     terminal_violation: bool
 
 
+@dataclass(frozen=True)
+class OcpInstance:
+    """The inputs of one solve, as :func:`recording_instances` keeps them (to replay with other solvers).
+
+    Attributes:
+        owner: which :class:`LocalOcp` solved it (one per agent), to keep each agent's warm-start chain.
+        x0, reference, previous_positions, consistency_mask, guess: the arguments of :meth:`LocalOcp.solve`.
+    """
+
+    owner: int
+    x0: np.ndarray
+    reference: np.ndarray
+    previous_positions: np.ndarray
+    consistency_mask: np.ndarray
+    guess: tuple[np.ndarray, np.ndarray] | None
+
+
+_RECORDERS: list[list[OcpInstance]] = []
+
+
+@contextlib.contextmanager
+def recording_instances() -> Iterator[list[OcpInstance]]:
+    """Within the block, every solve of every :class:`LocalOcp` of this process is appended to the list."""
+    log_: list[OcpInstance] = []
+    _RECORDERS.append(log_)
+    try:
+        yield log_
+    finally:
+        _RECORDERS.remove(log_)
+
+
 def riccati_terminal_weight(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
     """Solution of the discrete algebraic Riccati equation by fixed-point iteration (no SciPy needed)."""
     p = q.copy()
@@ -69,7 +124,7 @@ class LocalOcp:
 
     def __init__(self, cfg: OcpConfig, airframe: Airframe, dt_s: float, rk4_substeps: int) -> None:
         self.cfg = cfg
-        self.n = n = cfg.horizon_steps
+        self.n = cfg.horizon_steps
         self.airframe = airframe
         self.hover = np.full(NU, airframe.hover_thrust_n)
         q = np.diag(cfg.q_diag)
@@ -80,99 +135,40 @@ class LocalOcp:
         else:
             pf = q
         self.terminal_weight = pf
-
-        xs = [ca.SX.sym(f"x{j}", NX) for j in range(n + 1)]
-        us = [ca.SX.sym(f"u{j}", NU) for j in range(n)]
-        s_cons = ca.SX.sym("s_consistency")
-        s_term = ca.SX.sym("s_terminal")
-        s_decay = ca.SX.sym("s_decay", n)
-        x0 = ca.SX.sym("x_init", NX)
-        ref = ca.SX.sym("ref", NX, n + 1)
-        prev = ca.SX.sym("prev_pos", 3, n + 1)
-        mask = ca.SX.sym("mask", n + 1)
-
-        step = ca.Function("step", [xs[0], us[0]], [rk4_step(xs[0], us[0], airframe, dt_s, rk4_substeps, _CasadiMath)])
-        eps2 = cfg.terminal_set_eps**2
-        cost = 0
-        g, lbg, ubg = [xs[0] - x0], [0.0] * NX, [0.0] * NX
-        for j in range(n):
-            e = xs[j] - ref[:, j]
-            du = us[j] - self.hover
-            cost += ca.bilin(ca.DM(q), e, e) + ca.bilin(ca.DM(p), du, du)
-            g.append(step(xs[j], us[j]) - xs[j + 1])
-            lbg += [0.0] * NX
-            ubg += [0.0] * NX
-        e_n = xs[n] - ref[:, n]
-        cost += ca.bilin(ca.DM(pf), e_n, e_n)
-        # (10): consistency with the own previous broadcast, relaxed by one slack (exact penalty).
-        for j in range(1, n + 1):
-            d = xs[j][list(POS)] - prev[:, j]
-            g.append(mask[j] * (ca.sumsqr(d) - cfg.consistency_bound_m**2) - s_cons)
-            lbg.append(-ca.inf)
-            ubg.append(0.0)
-        # (10): the decaying bound ‖e(s)‖ ≤ εT/(s − t_k) and the terminal set Ω_ε, soft.
-        for j in range(1, n + 1):
-            e = xs[j] - ref[:, j]
-            g.append(ca.sumsqr(e) - eps2 * (n / j) ** 2 - s_decay[j - 1])
-            lbg.append(-ca.inf)
-            ubg.append(0.0)
-        g.append(ca.sumsqr(e_n) - eps2 - s_term)
-        lbg.append(-ca.inf)
-        ubg.append(0.0)
-        cost += cfg.consistency_penalty * s_cons + cfg.terminal_set_penalty * s_term
-        cost += cfg.decay_bound_penalty * ca.sum1(s_decay)
-
-        w = []
-        for j in range(n):
-            w += [xs[j], us[j]]
-        w += [xs[n], s_cons, s_term, s_decay]
-        self._nw = int(ca.vertcat(*w).numel())
-        params = ca.vertcat(x0, ca.vec(ref), ca.vec(prev), mask)
-        nlp = {"x": ca.vertcat(*w), "p": params, "f": cost, "g": ca.vertcat(*g)}
-        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
-        lbw, ubw = [], []
-        for _ in range(n):
-            lbw += [-np.inf] * NX + [airframe.thrust_min_n] * NU
-            ubw += [np.inf] * NX + [airframe.thrust_max_n] * NU
-        lbw += [-np.inf] * NX + [0.0] * (2 + n)
-        ubw += [np.inf] * NX + [np.inf] * (2 + n)
-        self._lbw, self._ubw = np.array(lbw), np.array(ubw)
-        sc = cfg.solver
-        opts = {
-            "expand": True,
-            "print_time": False,
-            "ipopt": {
-                "print_level": 0,
-                "sb": "yes",
-                "max_iter": sc.max_iter,
-                "tol": sc.tol,
-                "acceptable_tol": 1e-4,
-                "acceptable_iter": 5,
-            },
-        }
-        if sc.warm_start:
-            opts["ipopt"].update({"warm_start_init_point": "yes", "mu_init": 1e-3})
-        self._solver = ca.nlpsol("K_i", "ipopt", nlp, opts)
-        self._stride = NX + NU
+        self.problem = problem = _build(cfg, airframe, dt_s, rk4_substeps, pf)
+        self._solver = make_solver(cfg.solver, problem)
         self._lam_x: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the solver runs a compiled Jacobian (``jit`` and a working compiler)."""
+        return self._solver.compiled
+
+    def reset_warm_start(self) -> None:
+        """Forget the multipliers of the last solve (the next one starts dual-cold)."""
+        self._lam_x = self._lam_g = None
+
+    def replay(self, instance: OcpInstance) -> OcpSolution:
+        """Solve a recorded instance."""
+        i = instance
+        return self.solve(i.x0, i.reference, i.previous_positions, i.consistency_mask, i.guess)
 
     def initial_guess(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A cold-start guess: the state held, hover thrust."""
         return np.repeat(x0[None, :], self.n + 1, axis=0), np.repeat(self.hover[None, :], self.n, axis=0)
 
-    def _pack(self, states: np.ndarray, thrusts: np.ndarray) -> np.ndarray:
-        w = np.zeros(self._nw)
-        for j in range(self.n):
-            w[j * self._stride : j * self._stride + NX] = states[j]
-            w[j * self._stride + NX : (j + 1) * self._stride] = thrusts[j]
-        w[self.n * self._stride : self.n * self._stride + NX] = states[self.n]
-        return w
-
-    def _unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        body = w[: self.n * self._stride].reshape(self.n, self._stride)
-        states = np.vstack([body[:, :NX], w[self.n * self._stride : self.n * self._stride + NX]])
-        return states, body[:, NX:].copy(), w[self.n * self._stride + NX :]
+    def parameters(
+        self,
+        x0: np.ndarray,
+        reference: np.ndarray,
+        previous_positions: np.ndarray,
+        consistency_mask: np.ndarray,
+    ) -> np.ndarray:
+        """The parameter vector of one instance (see :func:`solve` for the arguments)."""
+        return np.concatenate(
+            [x0, reference.T.ravel(order="F"), previous_positions.T.ravel(order="F"), consistency_mask]
+        )
 
     def solve(
         self,
@@ -191,33 +187,394 @@ class LocalOcp:
             consistency_mask: (N+1,) 1 where (10) applies, 0 elsewhere.
             guess: (states, thrusts) warm start (the shifted previous solution), or None for a cold start.
         """
+        for recorder in _RECORDERS:
+            recorder.append(OcpInstance(id(self), x0.copy(), reference.copy(), previous_positions.copy(),
+                                        consistency_mask.copy(), None if guess is None else
+                                        (guess[0].copy(), guess[1].copy())))
+        pb = self.problem
         states0, thrusts0 = guess if guess is not None else self.initial_guess(x0)
-        w0 = self._pack(states0, thrusts0)
-        p = np.concatenate([x0, reference.T.ravel(order="F"), previous_positions.T.ravel(order="F"), consistency_mask])
-        args = {"x0": w0, "p": p, "lbx": self._lbw, "ubx": self._ubw, "lbg": self._lbg, "ubg": self._ubg}
+        w0 = pb.pack(states0, thrusts0)
+        p = self.parameters(x0, reference, previous_positions, consistency_mask)
         warm = guess is not None and self.cfg.solver.warm_start and self._lam_x is not None
-        if warm:
-            args["lam_x0"], args["lam_g0"] = self._lam_x, self._lam_g
+        lam = (self._lam_x, self._lam_g) if warm else None
         t0 = time.perf_counter()
-        out = self._solver(**args)
+        res = self._solver.solve(w0, p, lam, cold=guess is None)
         solve_ms = (time.perf_counter() - t0) * 1e3
-        stats = self._solver.stats()
-        w = np.array(out["x"]).ravel()
-        states, thrusts, slacks = self._unpack(w)
-        status = str(stats.get("return_status", ""))
-        success = bool(stats.get("success", False)) or status == "Solved_To_Acceptable_Level"
-        success = success and bool(np.all(np.isfinite(w)))
+        w = res.w
+        success = res.success and bool(np.all(np.isfinite(w)))
         if success:
-            self._lam_x = np.array(out["lam_x"]).ravel()
-            self._lam_g = np.array(out["lam_g"]).ravel()
+            self._lam_x, self._lam_g = res.lam_x, res.lam_g
+        else:
+            self._lam_x = self._lam_g = None  # never warm-start from a failed solve's multipliers
+            if not np.all(np.isfinite(w)):
+                w = w0
+        states, thrusts, sigma, s_decay, s_term = pb.unpack(w)
         tol = self.cfg.slack_tolerance
         return OcpSolution(
             success=success,
             states=states,
             thrusts=np.clip(thrusts, self.airframe.thrust_min_n, self.airframe.thrust_max_n),
-            iterations=int(stats.get("iter_count", 0)),
+            iterations=res.iterations,
             solve_ms=solve_ms,
-            status=status,
-            consistency_slack=float(slacks[0]) if slacks[0] > tol else 0.0,
-            terminal_violation=bool(slacks[1] > tol or np.any(slacks[2:] > tol)),
+            status=res.status,
+            consistency_slack=float(sigma) if sigma > tol else 0.0,
+            terminal_violation=bool(s_term > tol or np.any(s_decay > tol)),
         )
+
+
+@dataclass(frozen=True)
+class StagedProblem:
+    """The NLP of K_i(t_k) in stage-wise layout, with what the solvers need to know about its structure.
+
+    Attributes:
+        nlp: ``{"x", "p", "f", "g"}`` (SX).
+        lbw: variable lower bounds. ubw: upper bounds. lbg, ubg: constraint bounds.
+        equality: per constraint, whether it is an equality.
+        nx: per stage (N+1 entries) the number of states. nu: of controls (0 at stage N). ng: of stage
+            constraints.
+        n: horizon N.
+        index: where the variables sit in w: ``states`` (N+1, 12), ``thrusts`` (N, 4), ``sigma``,
+            ``decay`` (N) and ``terminal``.
+    """
+
+    nlp: dict
+    lbw: np.ndarray
+    ubw: np.ndarray
+    lbg: np.ndarray
+    ubg: np.ndarray
+    equality: list[bool]
+    nx: list[int]
+    nu: list[int]
+    ng: list[int]
+    n: int
+    index: dict[str, np.ndarray]
+
+    def pack(self, states: np.ndarray, thrusts: np.ndarray) -> np.ndarray:
+        """Variables from states (N+1, 12) and thrusts (N, 4); slacks zero."""
+        w = np.zeros(len(self.lbw))
+        w[self.index["states"]] = states
+        w[self.index["thrusts"]] = thrusts
+        return w
+
+    def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, float]:
+        """States (N+1, 12), thrusts (N, 4), σ, decaying-bound slacks (N), terminal-set slack."""
+        ix = self.index
+        return (w[ix["states"]], w[ix["thrusts"]], float(w[ix["sigma"]].max()), w[ix["decay"]],
+                float(w[ix["terminal"]][0]))
+
+
+def _build(cfg: OcpConfig, airframe: Airframe, dt_s: float, rk4_substeps: int,
+           pf: np.ndarray) -> StagedProblem:
+    """The stage-wise NLP of K_i(t_k) (layout in the module docstring)."""
+    n = cfg.horizon_steps
+    q = ca.DM(np.diag(cfg.q_diag))
+    p = ca.DM(np.diag(cfg.p_diag))
+    hover = ca.DM(np.full(NU, airframe.hover_thrust_n))
+    step = casadi_step(airframe, dt_s, rk4_substeps)
+    eps2 = cfg.terminal_set_eps**2
+    delta2 = cfg.consistency_bound_m**2
+    inf = np.inf
+    x_init = ca.SX.sym("x_init", NX)
+    ref = ca.SX.sym("ref", NX, n + 1)
+    prev = ca.SX.sym("prev_pos", 3, n + 1)
+    mask = ca.SX.sym("mask", n + 1)
+
+    w: list[ca.SX] = []
+    lbw: list[float] = []
+    ubw: list[float] = []
+    index: dict[str, list[int]] = {"states": [], "thrusts": [], "sigma": [], "decay": [], "terminal": []}
+
+    def var(name: str, size: int, lo: float, hi: float, role: str | None = None) -> ca.SX:
+        v = ca.SX.sym(name, size)
+        if role is not None:
+            index[role].append(list(range(len(lbw), len(lbw) + size)))
+        w.append(v)
+        lbw.extend([lo] * size)
+        ubw.extend([hi] * size)
+        return v
+
+    g: list[ca.SX] = []
+    lbg: list[float] = []
+    ubg: list[float] = []
+    nx: list[int] = []
+    nu: list[int] = []
+    ng: list[int] = []
+    cost: ca.SX = 0
+
+    x = var("x0", NX, -inf, inf, "states")
+    sig = var("sigma0", 1, 0.0, inf, "sigma")
+    cost += cfg.consistency_penalty * sig  # σ is one number: σ_0 = σ_1 = ... = σ_N
+    nx.append(NX + 1)
+    s_decay = s_term = None  # the slacks of the stage: controls for 1 ≤ k < N, states at k = N
+    for k in range(n + 1):
+        e = x - ref[:, k]
+        if k < n:
+            u = var(f"u{k}", NU, airframe.thrust_min_n, airframe.thrust_max_n, "thrusts")
+            controls = NU
+            if k >= 1:
+                s_decay = var(f"s_decay{k}", 1, 0.0, inf, "decay")
+                controls += 1
+            if k == n - 1:  # the terminal stage's slacks, handed on to its states (hpipm wants nu[N] = 0)
+                v_decay, v_term = var("v_decay", 1, 0.0, inf), var("v_terminal", 1, 0.0, inf)
+                controls += 2
+            nu.append(controls)
+            du = u - hover
+            cost += ca.bilin(q, e, e) + ca.bilin(p, du, du)
+            x_next = var(f"x{k + 1}", NX, -inf, inf, "states")
+            sig_next = var(f"sigma{k + 1}", 1, 0.0, inf, "sigma")
+            gap = [x_next - step(x, u), sig_next - sig]
+            if k == n - 1:
+                s_last = var(f"s_decay{n}", 1, 0.0, inf, "decay")
+                s_term = var("s_terminal", 1, 0.0, inf, "terminal")
+                gap += [s_last - v_decay, s_term - v_term]
+            _append(g, lbg, ubg, ca.vertcat(*gap), 0.0, 0.0)
+            nx.append(sum(int(r.numel()) for r in gap))
+        else:
+            nu.append(0)
+            s_decay = s_last
+            cost += ca.bilin(ca.DM(pf), e, e)
+        rows = 0
+        if k == 0:
+            rows += _append(g, lbg, ubg, x - x_init, 0.0, 0.0)  # ξ_0 = ξ̄(t_k)
+        else:
+            d = x[list(POS)] - prev[:, k]
+            # (10): consistency, relaxed by σ only if infeasible; the decaying bound, soft
+            rows += _append(g, lbg, ubg, mask[k] * (ca.sumsqr(d) - delta2) - sig, -inf, 0.0)
+            rows += _append(g, lbg, ubg, ca.sumsqr(e) - eps2 * (n / k) ** 2 - s_decay, -inf, 0.0)
+            cost += cfg.decay_bound_penalty * s_decay
+        if k == n:
+            rows += _append(g, lbg, ubg, ca.sumsqr(e) - eps2 - s_term, -inf, 0.0)  # Ω_ε, soft
+            cost += cfg.terminal_set_penalty * s_term
+        ng.append(rows)
+        if k < n:
+            x, sig = x_next, sig_next
+
+    wv = ca.vertcat(*w)
+    params = ca.vertcat(x_init, ca.vec(ref), ca.vec(prev), mask)
+    return StagedProblem(
+        nlp={"x": wv, "p": params, "f": cost, "g": ca.vertcat(*g)},
+        lbw=np.array(lbw),
+        ubw=np.array(ubw),
+        lbg=np.array(lbg),
+        ubg=np.array(ubg),
+        equality=[lo == hi for lo, hi in zip(lbg, ubg, strict=True)],
+        nx=nx,
+        nu=nu,
+        ng=ng,
+        n=n,
+        index={"states": np.array(index["states"]), "thrusts": np.array(index["thrusts"]),
+               "sigma": np.array(index["sigma"]).ravel(), "decay": np.array(index["decay"]).ravel(),
+               "terminal": np.array(index["terminal"]).ravel()},
+    )
+
+
+def _append(g: list, lbg: list, ubg: list, expr: ca.SX, lo: float, hi: float) -> int:
+    """Append constraint rows lo ≤ expr ≤ hi; returns the number of rows."""
+    rows = int(expr.numel())
+    g.append(expr)
+    lbg.extend([lo] * rows)
+    ubg.extend([hi] * rows)
+    return rows
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """What a solver backend returns.
+
+    Attributes:
+        w: the variables at the end of the solve.
+        lam_x, lam_g: the multipliers (for the next warm start).
+        success: converged (or, for one real-time iteration, the QP step was taken).
+        iterations: (SQP or interior-point) iterations.
+        status: the solver's return status.
+    """
+
+    w: np.ndarray
+    lam_x: np.ndarray
+    lam_g: np.ndarray
+    success: bool
+    iterations: int
+    status: str
+
+
+class NlpSolver:
+    """The ``nlpsol`` of the stage-wise problem that :class:`SolverConfig` names.
+
+    With ``rti`` it holds two: one SQP step per solve when warm, and the full SQP for a cold start (one step
+    from a held state would be a poor first plan).
+    """
+
+    def __init__(self, sc: SolverConfig, pb: StagedProblem) -> None:
+        self.sc, self.pb = sc, pb
+        self.compiled = False
+        jac_fg = None
+        if sc.jit and sc.name.startswith("sqp-"):
+            jac_fg = compiled_jacobian(pb)
+            self.compiled = jac_fg is not None
+        name = "K_i_" + sc.name.replace("-", "_")
+        plugin, opts = solver_options(sc, pb, jac_fg)
+        self.function = ca.nlpsol(name, plugin, pb.nlp, opts)
+        self.cold = self.function
+        if sc.rti:
+            full = dataclasses.replace(sc, rti=False)
+            plugin, opts = solver_options(full, pb, jac_fg)
+            self.cold = ca.nlpsol(name + "_cold", plugin, pb.nlp, opts)
+
+    def solve(self, w0: np.ndarray, p: np.ndarray, lam: tuple[np.ndarray, np.ndarray] | None,
+              cold: bool = False) -> SolveResult:
+        """One solve from ``w0`` with parameters ``p`` and, if given, the previous solve's multipliers."""
+        pb = self.pb
+        fn = self.cold if cold else self.function
+        args = {"x0": w0, "p": p, "lbx": pb.lbw, "ubx": pb.ubw, "lbg": pb.lbg, "ubg": pb.ubg}
+        if lam is not None:
+            args["lam_x0"], args["lam_g0"] = lam
+        try:
+            out = fn(**args)
+        except RuntimeError as exc:  # e.g. a QP that fails inside sqpmethod: a failed solve, not an error
+            log.debug("%s raised: %s", self.sc.name, exc)
+            nan = np.full(len(w0), np.nan)
+            return SolveResult(nan, nan, np.full(len(pb.lbg), np.nan), False, 0, _first_line(exc))
+        stats = fn.stats()
+        status = str(stats.get("return_status", ""))
+        success = bool(stats.get("success", False)) or status == "Solved_To_Acceptable_Level"
+        if self.sc.rti and not cold:
+            success = status in ("Maximum_Iterations_Exceeded", "Solve_Succeeded")
+        return SolveResult(
+            w=np.array(out["x"]).ravel(),
+            lam_x=np.array(out["lam_x"]).ravel(),
+            lam_g=np.array(out["lam_g"]).ravel(),
+            success=success,
+            iterations=int(stats.get("iter_count", 0)),
+            status=status,
+        )
+
+
+def _first_line(exc: Exception) -> str:
+    lines = [line for line in str(exc).splitlines() if line.strip()]
+    return "error: " + (lines[-1] if lines else type(exc).__name__)
+
+
+def cache_dir() -> Path:
+    """Where compiled solver parts live: ``$EDMPC_CACHE``, else ``~/.cache/edmpc-sil``."""
+    return Path(os.environ.get("EDMPC_CACHE") or Path.home() / ".cache" / "edmpc-sil")
+
+
+_COMPILER_FLAGS = ("-O1", "-fPIC", "-shared")
+
+
+def compiled_jacobian(pb: StagedProblem) -> ca.Function | None:
+    """``(x, p) -> (f, ∇f, g, ∂g/∂x)`` compiled to C with gcc, from the cache when it is there.
+
+    The key hashes the NLP itself (its serialised expression graph), the casadi version and the compiler
+    flags, so a change of the OCP, of a parameter or of casadi compiles anew. Concurrent processes (the agents
+    of one run) wait on a lock while the first one compiles. Returns None (and logs why) when no compiler
+    works.
+    """
+    nlp = ca.Function("nlp", [pb.nlp["x"], pb.nlp["p"]], [pb.nlp["f"], pb.nlp["g"]])
+    digest = hashlib.sha256("|".join([nlp.serialize(), ca.__version__, *_COMPILER_FLAGS]).encode())
+    key = digest.hexdigest()[:20]
+    root = cache_dir()
+    lib = root / f"jac_fg-{key}.so"
+    name = "jac_fg"
+    if not lib.exists():
+        root.mkdir(parents=True, exist_ok=True)
+        with open(root / f"jac_fg-{key}.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # another process may be compiling this very key
+            if not lib.exists() and not _compile(pb, name, lib):
+                return None
+    return ca.external(name, str(lib))
+
+
+def _compile(pb: StagedProblem, name: str, lib: Path) -> bool:
+    w, p, f, g = pb.nlp["x"], pb.nlp["p"], pb.nlp["f"], pb.nlp["g"]
+    jac = ca.Function(name, [w, p], [f, ca.gradient(f, w), g, ca.jacobian(g, w)], ["x", "p"],
+                      ["f", "grad_f_x", "g", "jac_g_x"])
+    compiler = os.environ.get("CC", "gcc")
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
+        source = Path(tmp) / f"{name}.c"
+        gen = ca.CodeGenerator(source.name, {"with_header": False})
+        gen.add(jac)
+        gen.generate(tmp + os.sep)
+        out = Path(tmp) / lib.name
+        try:
+            subprocess.run([compiler, *_COMPILER_FLAGS, str(source), "-o", str(out)], check=True,
+                           capture_output=True, text=True)
+        except (OSError, subprocess.CalledProcessError) as exc:
+            log.warning("could not compile the OCP's Jacobian (%s); using the uncompiled one",
+                        getattr(exc, "stderr", None) or exc)
+            return False
+        os.replace(out, lib)  # atomic: a reader sees no library or a whole one
+    log.info("compiled %s in %.1f s", lib.name, time.perf_counter() - t0)
+    return True
+
+
+def gauss_newton_hessian(pb: StagedProblem) -> ca.Function:
+    """A convex Hessian of the Lagrangian: the cost's and the inequality constraints', not the dynamics'.
+
+    The cost and the inequality rows (consistency, decaying bound, Ω_ε) are convex quadratics, so their
+    curvature with multipliers clipped at 0 is positive semidefinite and exact; the RK4 dynamics' curvature is
+    dropped (Gauss–Newton). The exact Hessian of the whole Lagrangian is indefinite and stalls ``sqpmethod``;
+    the cost's alone ignores the soft constraints' curvature, which has weight ~100 while followers fly in.
+    """
+    w, par = pb.nlp["x"], pb.nlp["p"]
+    lam_f = ca.SX.sym("lam_f")
+    lam_g = ca.SX.sym("lam_g", pb.nlp["g"].numel())
+    ineq = [i for i, eq in enumerate(pb.equality) if not eq]
+    lagrangian = lam_f * pb.nlp["f"] + ca.dot(ca.fmax(lam_g[ineq], 0), pb.nlp["g"][ineq])
+    hess = ca.hessian(lagrangian, w)[0]
+    return ca.Function("hess_gn", [w, par, lam_f, lam_g], [hess], ["x", "p", "lam_f", "lam_g"],
+                       ["hess_gamma_x_x"])
+
+
+def solver_options(sc: SolverConfig, pb: StagedProblem,
+                   jac_fg: ca.Function | None = None) -> tuple[str, dict]:
+    """The ``nlpsol`` plugin and options for a solver configuration (``jac_fg``: a compiled Jacobian)."""
+    structure = {"N": pb.n, "nx": pb.nx, "nu": pb.nu, "ng": pb.ng}
+    common = {"expand": True, "print_time": False}
+    if sc.name == "ipopt":
+        ipopt = {"print_level": 0, "sb": "yes", "max_iter": sc.max_iter, "tol": sc.tol,
+                 "acceptable_tol": 1e-4, "acceptable_iter": 5}
+        if sc.warm_start:
+            ipopt.update({"warm_start_init_point": "yes", "mu_init": 1e-3})
+        return "ipopt", {**common, "ipopt": ipopt}
+    if sc.name == "fatrop":
+        fatrop = {"print_level": 0, "max_iter": sc.max_iter, "tol": sc.tol}
+        if sc.warm_start:
+            fatrop.update({"mu_init": 1e-3})
+        return "fatrop", {**common, "structure_detection": "manual", **structure, "fatrop": fatrop}
+    qp = sc.name.removeprefix("sqp-")
+    qp_opts: dict = {"error_on_fail": False}
+    if qp == "hpipm":
+        qp_opts.update({"N": pb.n, "nx": pb.nx, "nu": pb.nu, "ng": pb.ng,
+                        # speed mode with residuals of 1e-5: the default 1e-8 makes a few QPs of the transient
+                        # take 10x longer for no change of the SQP iterate (measured, orchestrator bench)
+                        "hpipm": {"mode": "speed", "iter_max": 50, "res_g_max": 1e-5, "res_b_max": 1e-6,
+                                  "res_d_max": 1e-5, "res_m_max": 1e-5}})
+    elif qp == "osqp":
+        qp_opts.update({"osqp": {"verbose": False, "eps_abs": 1e-8, "eps_rel": 1e-8, "max_iter": 10000,
+                                 "polish": True}, "warm_start_primal": True})
+    elif qp == "qrqp":
+        qp_opts.update({"print_iter": False, "print_header": False, "print_info": False})
+    opts = {
+        **common,
+        "qpsol": qp,
+        "qpsol_options": qp_opts,
+        "hess_lag": gauss_newton_hessian(pb),
+        "max_iter": 1 if sc.rti else sc.max_iter,
+        "tol_pr": sc.tol,
+        "tol_du": sc.tol_du,
+        "print_header": False,
+        "print_iteration": False,
+        "print_status": False,
+    }
+    if sc.rti:
+        opts["max_iter_ls"] = 0
+    if jac_fg is not None:
+        opts["jac_fg"] = jac_fg
+    return "sqpmethod", opts
+
+
+def make_solver(sc: SolverConfig, pb: StagedProblem) -> NlpSolver:
+    """The solver backend for ``sc``."""
+    return NlpSolver(sc, pb)

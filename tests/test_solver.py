@@ -1,0 +1,140 @@
+"""The solver options of the OCP: each one agrees with IPOPT on fixed instances; failures are reported."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from agents.config import OcpConfig, SolverConfig
+from agents.ocp import LocalOcp, OcpSolution, compiled_jacobian, recording_instances
+from network.config import ConfigError
+from plant.model import POS, load_airframe
+
+pytestmark = pytest.mark.unit
+AF = load_airframe("paper")
+N = 25
+
+
+def _ocp(solver: SolverConfig, horizon: int = N) -> LocalOcp:
+    return LocalOcp(dataclasses.replace(OcpConfig(), horizon_steps=horizon, solver=solver), AF, 0.2, 2)
+
+
+def _instance(shift: int = 0, horizon: int = N) -> tuple[np.ndarray, ...]:
+    """A follower 1 m below and behind a reference that flies along x at 1 m/s; (10) on, not binding."""
+    t = np.arange(shift, shift + horizon + 1) * 0.2
+    ref = np.zeros((horizon + 1, 12))
+    ref[:, 0], ref[:, 1], ref[:, 4] = t, 1.0, 5.0
+    x0 = np.zeros(12)
+    x0[0], x0[4] = t[0] - 1.0, 4.0
+    prev = ref[:, list(POS)].copy()
+    mask = np.ones(horizon + 1)
+    mask[0] = 0.0
+    return x0, ref, prev, mask
+
+
+@pytest.fixture(scope="module")
+def reference() -> OcpSolution:
+    sol = _ocp(SolverConfig(name="ipopt")).solve(*_instance(), None)
+    assert sol.success
+    return sol
+
+
+@pytest.mark.parametrize("solver", [
+    SolverConfig(name="fatrop"),
+    SolverConfig(name="sqp-hpipm"),
+    SolverConfig(name="sqp-hpipm", tol_du=1e-3),
+    SolverConfig(name="sqp-osqp"),
+    SolverConfig(name="sqp-qrqp"),
+], ids=lambda s: f"{s.name}-tol_du{s.tol_du:g}")
+def test_each_solver_agrees_with_ipopt(solver: SolverConfig, reference: OcpSolution) -> None:
+    sol = _ocp(solver).solve(*_instance(), None)
+    assert sol.success, sol.status
+    np.testing.assert_allclose(sol.states, reference.states, atol=1e-4)
+    np.testing.assert_allclose(sol.thrusts, reference.thrusts, atol=1e-3)
+    assert sol.consistency_slack == reference.consistency_slack == 0.0
+    assert sol.terminal_violation == reference.terminal_violation
+    assert sol.iterations >= 1
+
+
+def test_real_time_iteration_is_one_step_close_to_the_converged_solve() -> None:
+    ocp = _ocp(SolverConfig(name="sqp-hpipm", rti=True))
+    cold = ocp.solve(*_instance(), None)  # a cold start runs the full SQP
+    assert cold.success and cold.iterations > 1
+    shifted = (np.vstack([cold.states[1:], cold.states[-1:]]), np.vstack([cold.thrusts[1:], cold.thrusts[-1:]]))
+    x0, ref, prev, mask = _instance(shift=1)
+    x0 = cold.states[1]
+    step = ocp.solve(x0, ref, prev, mask, shifted)
+    converged = _ocp(SolverConfig(name="ipopt")).solve(x0, ref, prev, mask, shifted)
+    assert step.success and step.iterations == 1
+    assert np.abs(step.states[:, list(POS)] - converged.states[:, list(POS)]).max() < 0.05
+
+
+def test_warm_start_cuts_iterations() -> None:
+    ocp = _ocp(SolverConfig(name="sqp-hpipm", tol_du=1e-3))
+    first = ocp.solve(*_instance(), None)
+    shifted = (np.vstack([first.states[1:], first.states[-1:]]), np.vstack([first.thrusts[1:], first.thrusts[-1:]]))
+    x0, ref, prev, mask = _instance(shift=1)
+    again = ocp.solve(first.states[1], ref, prev, mask, shifted)
+    assert again.success and again.iterations < first.iterations
+
+
+@pytest.mark.parametrize("name", ["ipopt", "fatrop", "sqp-hpipm"])
+def test_an_iteration_limit_is_a_reported_failure(name: str) -> None:
+    sol = _ocp(SolverConfig(name=name, max_iter=1)).solve(*_instance(), None)
+    assert not sol.success
+    assert sol.status
+    assert np.all(np.isfinite(sol.states)) and np.all(np.isfinite(sol.thrusts))
+
+
+@pytest.mark.parametrize("solver", [SolverConfig(name="sqp-hpipm"), SolverConfig(name="sqp-hpipm", rti=True)],
+                         ids=["sqp", "rti"])
+def test_a_solver_error_is_a_reported_failure_not_an_exception(solver: SolverConfig) -> None:
+    x0, ref, prev, mask = _instance()
+    ref[3, 0] = np.nan  # casadi refuses NaN inputs: the solve fails, the agent runs its shifted plan
+    guess = (np.repeat(x0[None], N + 1, axis=0), np.full((N, 4), AF.hover_thrust_n))
+    sol = _ocp(solver).solve(x0, ref, prev, mask, guess)
+    assert not sol.success
+    assert sol.status
+    assert np.all(np.isfinite(sol.states)) and np.all(np.isfinite(sol.thrusts))
+
+
+def test_rti_needs_an_sqp_solver() -> None:
+    with pytest.raises(ConfigError):
+        SolverConfig(name="ipopt", rti=True)
+
+
+def test_compiled_jacobian_matches_and_is_cached(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("EDMPC_CACHE", str(tmp_path))
+    short = 4  # a short horizon compiles in about a second
+    plain = _ocp(SolverConfig(name="sqp-hpipm"), horizon=short)
+    jac = compiled_jacobian(plain.problem)
+    if jac is None:
+        pytest.fail("no working C compiler (gcc) for the compiled Jacobian")
+    libs = list(tmp_path.glob("jac_fg-*.so"))
+    assert len(libs) == 1
+    stamp = libs[0].stat().st_mtime_ns
+    jit = _ocp(SolverConfig(name="sqp-hpipm", jit=True), horizon=short)
+    assert jit.compiled
+    assert libs[0].stat().st_mtime_ns == stamp  # the second build loaded the cached library
+    inst = _instance(horizon=short)
+    a, b = plain.solve(*inst, None), jit.solve(*inst, None)
+    assert a.success and b.success
+    np.testing.assert_allclose(a.states, b.states, atol=1e-8)
+    other = dataclasses.replace(OcpConfig(), horizon_steps=short, consistency_bound_m=2.0,
+                                solver=SolverConfig(name="sqp-hpipm", jit=True))
+    assert LocalOcp(other, AF, 0.2, 2).compiled
+    assert len(list(tmp_path.glob("jac_fg-*.so"))) == 2  # another OCP, another key
+
+
+def test_recording_instances_replays_the_same_solve() -> None:
+    ocp = _ocp(SolverConfig(name="sqp-hpipm"))
+    with recording_instances() as log:
+        sol = ocp.solve(*_instance(), None)
+    assert len(log) == 1 and log[0].owner == id(ocp) and log[0].guess is None
+    ocp.reset_warm_start()
+    again = ocp.replay(log[0])
+    np.testing.assert_allclose(again.states, sol.states, atol=1e-10)
+    ocp.solve(*_instance(), None)
+    assert len(log) == 1  # outside the block nothing is recorded
