@@ -227,6 +227,10 @@ class Scenario:
 
 
 def _scenario_text(name_or_path: str) -> tuple[str, str]:
+    if name_or_path.startswith("gen:"):  # a generated formation, e.g. gen:v:40 (orchestrator/generate.py)
+        from orchestrator.generate import scenario_text
+
+        return scenario_text(name_or_path), name_or_path
     path = Path(name_or_path)
     if path.suffix == ".toml":
         if not path.exists():

@@ -1,0 +1,216 @@
+"""Scenario generator: larger formations for scaling runs, built on the paper scenario.
+
+A leader and N − 1 followers on a ``v`` (two arms trailing the leader) or a ``grid`` (rows behind a front row
+that holds the leader in its middle), offsets in the formation frame (forward, left, up) ``spacing_m`` apart.
+The topology is a tree rooted at the leader with out-degree at most ``fanout`` (≤ 3): vehicles are attached
+in order of their distance to the leader, each to the vehicle with a free slot that minimises link length
+plus two spacings per hop that vehicle is from the leader. Plan age grows with every hop (the
+nearest-neighbour chain along a V arm has 20 hops at N = 40) and a long link multiplies the formation frame's
+error by its length (the shallowest tree links across the V, 20 m): the trade-off gives 7 hops and 3 m links
+for ``v`` at N = 40, 4 hops and 2.8 m for ``grid``. Followers start on the ground at ``start_scale`` times
+their offset (the paper's start 10 offsets out; the leader's path heads along +x at t = 0, so the formation
+frame starts aligned with the world's x and y). Everything else (OCP, trigger, delays, duration) comes from
+the base scenario through ``extends``.
+
+On the command line a generated scenario is named ``gen:SHAPE:N`` with optional ``:key=value,...``
+(``--scenario gen:v:40``, ``--scenario gen:grid:20:spacing=1.5,fanout=2``);
+``python -m orchestrator.generate v 40 --out v40.toml`` writes it as a TOML file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from network.config import ConfigError, check
+from orchestrator.scenario import Scenario, load_scenario
+
+SHAPES = ("v", "grid")
+PREFIX = "gen:"
+
+
+@dataclass(frozen=True)
+class FormationSpec:
+    """A generated formation.
+
+    Attributes:
+        shape: ``v`` or ``grid``.
+        vehicles: number of vehicles, the leader included.
+        spacing_m: distance between neighbouring slots of the formation (m).
+        fanout: largest out-degree of the topology tree (1 … 3).
+        start_scale: initial positions are this many times the offsets (on the ground).
+        v_half_angle_deg: half opening angle of the V (degrees).
+        base: the scenario the generated one extends.
+    """
+
+    shape: str
+    vehicles: int
+    spacing_m: float = 1.0
+    fanout: int = 3
+    start_scale: float = 2.0
+    v_half_angle_deg: float = 40.0
+    base: str = "paper"
+
+    def __post_init__(self) -> None:
+        check(self.shape in SHAPES, "shape", f"{self.shape!r} is not one of {', '.join(SHAPES)}")
+        check(self.vehicles >= 1, "vehicles", f"must be >= 1, got {self.vehicles}")
+        check(self.spacing_m > 0, "spacing_m", f"must be positive, got {self.spacing_m}")
+        check(1 <= self.fanout <= 3, "fanout", f"must lie in [1, 3], got {self.fanout}")
+        check(self.start_scale >= 1, "start_scale", f"must be >= 1, got {self.start_scale}")
+        check(0 < self.v_half_angle_deg < 90, "v_half_angle_deg",
+              f"must lie in (0, 90), got {self.v_half_angle_deg}")
+
+    @property
+    def name(self) -> str:
+        """Scenario name, e.g. ``gen-v-40``."""
+        return f"gen-{self.shape}-{self.vehicles}"
+
+
+def offsets(spec: FormationSpec) -> list[tuple[float, float, float]]:
+    """Offsets e_i relative to the leader in the formation frame (forward, left, up), the leader's first."""
+    s, n = spec.spacing_m, spec.vehicles
+    if spec.shape == "v":
+        a = math.radians(spec.v_half_angle_deg)
+        out = [(0.0, 0.0, 0.0)]
+        for i in range(1, n):
+            rank, side = (i + 1) // 2, (1.0 if i % 2 else -1.0)
+            out.append((-rank * s * math.cos(a), side * rank * s * math.sin(a), 0.0))
+        return out
+    cols = max(1, math.ceil(math.sqrt(n)))
+    lead = (cols - 1) // 2
+    slots = [(-(k // cols) * s, ((k % cols) - lead) * s) for k in range(n)]
+    # the leader takes the slot of the front row's middle; the others keep row-major order
+    order = [lead] + [k for k in range(n) if k != lead]
+    return [(slots[k][0], slots[k][1], 0.0) for k in order]
+
+
+def tree_edges(points: list[tuple[float, float, float]], fanout: int,
+               hop_cost_m: float) -> list[tuple[int, int]]:
+    """Edges (parent index, child index) of a tree rooted at index 0 with out-degree ≤ ``fanout``.
+
+    Each point, nearest to the root first, joins the parent with a free slot that minimises the link length
+    plus ``hop_cost_m`` per hop the parent already is from the root.
+    """
+    order = sorted(range(1, len(points)), key=lambda i: (_dist(points[i], points[0]), i))
+    placed, degree, depth, edges = [0], {0: 0}, {0: 0}, []
+    for i in order:
+        parent = min((j for j in placed if degree[j] < fanout),
+                     key=lambda j: (_dist(points[i], points[j]) + hop_cost_m * depth[j], j))
+        edges.append((parent, i))
+        degree[parent] += 1
+        degree[i], depth[i] = 0, depth[parent] + 1
+        placed.append(i)
+    return edges
+
+
+def _dist(a: tuple[float, ...], b: tuple[float, ...]) -> float:
+    return math.dist(a, b)
+
+
+def formation_mapping(spec: FormationSpec) -> dict[str, Any]:
+    """The scenario mapping that differs from the base: name, vehicles, topology (``extends`` the base)."""
+    e = offsets(spec)
+    vehicles = [
+        {"id": i + 1,
+         "initial_position_m": [round(spec.start_scale * o[0], 6), round(spec.start_scale * o[1], 6), 0.0],
+         "offset_m": [round(o[0], 6), round(o[1], 6), round(o[2], 6)]}
+        for i, o in enumerate(e)
+    ]
+    edges = [[p + 1, c + 1] for p, c in tree_edges(e, spec.fanout, 2.0 * spec.spacing_m)]
+    return {
+        "extends": spec.base,
+        "name": spec.name,
+        "description": (f"generated: leader + {spec.vehicles - 1} followers on a {spec.shape}, "
+                        f"{spec.spacing_m:g} m apart, tree topology of out-degree <= {spec.fanout}"),
+        "vehicles": vehicles,
+        "topology": {"edges": edges},
+    }
+
+
+def to_toml(mapping: dict[str, Any]) -> str:
+    """TOML text of a :func:`formation_mapping` (strings, numbers, lists and the vehicle tables)."""
+    lines = ["# Generated by orchestrator/generate.py: only what differs from the scenario it extends."]
+    for key in ("extends", "name", "description"):
+        lines.append(f"{key} = {_toml_value(mapping[key])}")
+    for v in mapping["vehicles"]:
+        lines += ["", "[[vehicles]]"] + [f"{k} = {_toml_value(val)}" for k, val in v.items()]
+    lines += ["", "[topology]", f"edges = {_toml_value(mapping['topology']['edges'])}", ""]
+    return "\n".join(lines)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, int):
+        return str(value)
+    return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+
+
+def parse_name(name: str) -> FormationSpec:
+    """``gen:SHAPE:N[:key=value,...]`` → the spec (keys: the fields of :class:`FormationSpec`)."""
+    parts = name.removeprefix(PREFIX).split(":")
+    check(name.startswith(PREFIX) and len(parts) in (2, 3) and parts[1].isdigit(), "scenario",
+          f"{name!r} is not gen:SHAPE:N[:key=value,...] with SHAPE one of {', '.join(SHAPES)}")
+    fields: dict[str, Any] = {"shape": parts[0], "vehicles": int(parts[1])}
+    types = {"spacing_m": float, "spacing": float, "fanout": int, "start_scale": float,
+             "v_half_angle_deg": float, "base": str}
+    for item in filter(None, (parts[2].split(",") if len(parts) == 3 else [])):
+        key, sep, raw = item.partition("=")
+        check(bool(sep) and key in types, "scenario", f"{item!r}: keys are {', '.join(types)}")
+        try:
+            fields["spacing_m" if key == "spacing" else key] = types[key](raw)
+        except ValueError:
+            raise ConfigError("scenario", f"{item!r}: {raw!r} is not a {types[key].__name__}") from None
+    return FormationSpec(**fields)
+
+
+def scenario_text(name: str) -> str:
+    """The TOML text of the generated scenario ``gen:...`` (what ``--scenario gen:...`` loads)."""
+    return to_toml(formation_mapping(parse_name(name)))
+
+
+def generate(spec: FormationSpec, overrides: tuple[str, ...] = (), **fields: Any) -> Scenario:
+    """The validated scenario of ``spec`` (``overrides`` and ``fields`` as for :func:`load_scenario`)."""
+    name = f"{PREFIX}{spec.shape}:{spec.vehicles}:" + ",".join(
+        f"{k}={getattr(spec, k)}" for k in ("spacing_m", "fanout", "start_scale", "v_half_angle_deg", "base"))
+    return load_scenario(name, overrides, **fields)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m orchestrator.generate SHAPE N [--out FILE]``: print or write the generated scenario."""
+    parser = argparse.ArgumentParser(prog="python -m orchestrator.generate",
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument("shape", choices=SHAPES)
+    parser.add_argument("vehicles", type=int, help="number of vehicles, the leader included")
+    parser.add_argument("--spacing", type=float, default=1.0, help="slot spacing (m, default 1)")
+    parser.add_argument("--fanout", type=int, default=3, help="largest out-degree (default 3)")
+    parser.add_argument("--start-scale", type=float, default=2.0, help="start position / offset (default 2)")
+    parser.add_argument("--base", default="paper", help="scenario to extend (default paper)")
+    parser.add_argument("--out", type=Path, help="write the TOML here (default: stdout)")
+    ns = parser.parse_args(argv)
+    try:
+        spec = FormationSpec(ns.shape, ns.vehicles, ns.spacing, ns.fanout, ns.start_scale, base=ns.base)
+        text = to_toml(formation_mapping(spec))
+        load_scenario(f"{PREFIX}{spec.shape}:{spec.vehicles}:spacing={spec.spacing_m},fanout={spec.fanout},"
+                      f"start_scale={spec.start_scale},base={spec.base}")  # validate before writing
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if ns.out is None:
+        sys.stdout.write(text)
+    else:
+        ns.out.write_text(text)
+        print(ns.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
