@@ -77,7 +77,7 @@ class NetworkNode:
         self._outstanding: dict[tuple[int, int], int] = {}  # (src, seq) -> deliveries still scheduled
         self._ticks: dict[int, list[tuple[int, int]]] = {}  # lockstep: step -> plans it names
         self._record_seq = itertools.count()
-        self._timers: list[tuple[float, int, int, int, int, int]] = []  # realtime heap
+        self._timers: list[tuple[float, int, int, int, int, int, float]] = []  # realtime heap
         self._step = 0
         for src in self.senders:
             bus.subscribe(keys.tx(src), self._on_plan)
@@ -165,16 +165,16 @@ class NetworkNode:
         for rec in self._schedule(msg.id, msg.seq, msg.k):
             delay_s = delay_s_of(rec, self.cfg.dt_s) / self.cfg.realtime_factor
             heapq.heappush(self._timers, (now + delay_s, rec.dst, rec.src, rec.seq, rec.sent_step,
-                                          rec.delivered_step))
+                                          rec.delivered_step, rec.jitter_ms))
 
     def poll(self) -> float | None:
         """Realtime: release the deliveries that are due; return seconds until the next one (None if none)."""
         now = time.monotonic()
         while self._timers and self._timers[0][0] <= now:
-            due, dst, src, seq, sent, step = heapq.heappop(self._timers)
+            due, dst, src, seq, sent, step, jitter_ms = heapq.heappop(self._timers)
             self.bus.publish(self.keys.rx(dst, src), self._plans[(src, seq)])
-            late_ms = (now - due) * 1e3
-            self._publish_record(src, dst, seq, sent, step, (step - sent) * self.cfg.dt_s * 1e3 + late_ms)
+            delay_ms = (step - sent) * self.cfg.dt_s * 1e3 + jitter_ms + (now - due) * 1e3  # late release too
+            self._publish_record(src, dst, seq, sent, step, delay_ms)
             self._delivered(src, seq)
         if not self._timers:
             return None
