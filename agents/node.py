@@ -103,3 +103,6 @@ class AgentNode:
             counters={"rejected": self.agent.rejected, "discarded": self.agent.store.discarded,
                       "solver_failures": self.agent.solver_failures},
         )
+
+    def close(self) -> None:
+        """Nothing to release."""

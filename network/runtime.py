@@ -38,6 +38,10 @@ class Node(Protocol):
         """The node's account (counters) for its final status message."""
         ...
 
+    def close(self) -> None:
+        """Release what the node holds (the PX4 vehicles, for the plant)."""
+        ...
+
 
 @dataclass(frozen=True)
 class ProcessOptions:
@@ -128,31 +132,42 @@ def run_process(opts: ProcessOptions, make_node: Callable[[dict[str, Any], Zenoh
         except (ConfigError, wire.WireError) as exc:
             log.error("bad configuration slice: %s", exc)
             return EXIT_CONFIG
+        except Exception:  # a backend that cannot start (PX4 not reachable, ...): a failed process, logged
+            log.exception("%s %d could not start", opts.role, opts.id)
+            return EXIT_FAILED
+        try:
+            return _serve(opts, node, bus, keys, stop)
+        finally:
+            node.close()
 
-        def on_stop(_key: str, data: bytes) -> None:
-            try:
-                stop.set(wire.decode(data, wire.StopMessage).reason or "stop")
-            except wire.WireError as exc:
-                log.debug("rejected stop: %s", exc)
 
-        orphaned_at: list[float | None] = [None]
+def _serve(opts: ProcessOptions, node: Node, bus: ZenohBus, keys: KeySpace, stop: _StopFlag) -> int:
+    """Pump the bus for the node until a stop message, a signal, or the orchestrator is gone."""
 
-        def on_orchestrator(_key: str, alive: bool) -> None:
-            orphaned_at[0] = None if alive else time.monotonic()
+    def on_stop(_key: str, data: bytes) -> None:
+        try:
+            stop.set(wire.decode(data, wire.StopMessage).reason or "stop")
+        except wire.WireError as exc:
+            log.debug("rejected stop: %s", exc)
 
-        bus.subscribe(keys.stop(), on_stop)
-        bus.watch_liveliness(keys.alive("orchestrator", "*"), on_orchestrator)
-        bus.declare_token(keys.alive(opts.role, opts.id))
-        ready = wire.StatusMessage(id=opts.id, seq=0, k=0, role=opts.role, state="ready")
-        bus.publish(keys.status(opts.role, opts.id), wire.encode(ready))
-        log.info("%s %d ready in run %s", opts.role, opts.id, opts.run_id)
-        while not stop.reason:
-            wait = node.poll()
-            bus.pump(POLL_S if wait is None else min(max(wait, 0.0), POLL_S))
-            if orphaned_at[0] is not None and time.monotonic() - orphaned_at[0] > opts.orphan_grace_s:
-                log.error("the orchestrator is gone; stopping")
-                return EXIT_FAILED
-        final = node.status()
-        bus.publish(keys.status(opts.role, opts.id), wire.encode(final))
-        log.info("%s %d stopped (%s)", opts.role, opts.id, stop.reason)
+    orphaned_at: list[float | None] = [None]
+
+    def on_orchestrator(_key: str, alive: bool) -> None:
+        orphaned_at[0] = None if alive else time.monotonic()
+
+    bus.subscribe(keys.stop(), on_stop)
+    bus.watch_liveliness(keys.alive("orchestrator", "*"), on_orchestrator)
+    bus.declare_token(keys.alive(opts.role, opts.id))
+    ready = wire.StatusMessage(id=opts.id, seq=0, k=0, role=opts.role, state="ready")
+    bus.publish(keys.status(opts.role, opts.id), wire.encode(ready))
+    log.info("%s %d ready in run %s", opts.role, opts.id, opts.run_id)
+    while not stop.reason:
+        wait = node.poll()
+        bus.pump(POLL_S if wait is None else min(max(wait, 0.0), POLL_S))
+        if orphaned_at[0] is not None and time.monotonic() - orphaned_at[0] > opts.orphan_grace_s:
+            log.error("the orchestrator is gone; stopping")
+            return EXIT_FAILED
+    final = node.status()
+    bus.publish(keys.status(opts.role, opts.id), wire.encode(final))
+    log.info("%s %d stopped (%s)", opts.role, opts.id, stop.reason)
     return EXIT_INTERRUPTED if stop.signalled else EXIT_OK

@@ -32,6 +32,8 @@ def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--listen", metavar="ENDPOINT", help="endpoint of the router to start (default: a free loopback port)")
     p.add_argument("--connect", metavar="ENDPOINT", help="join an existing Zenoh router instead of starting one")
     p.add_argument("--quiet", action="store_true", help="no live progress")
+    p.add_argument("--ready-timeout", type=float, default=120.0, metavar="S",
+                   help="seconds every process may take to become ready (120; PX4 start-up can need more)")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -93,7 +95,8 @@ def cmd_up(ns: argparse.Namespace) -> int:
     if sc.plant == "px4" and sc.clock == "lockstep":
         raise ConfigError("clock", "the px4 plant needs --clock realtime (PX4 SITL runs on the wall clock)")
     outcome = execute(RunRequest(scenario=sc, out=ns.out, run_id=ns.run_id, listen=ns.listen, connect=ns.connect,
-                                 external=_external(ns.external), quiet=ns.quiet))
+                                 external=_external(ns.external), quiet=ns.quiet,
+                                 timeouts={"ready_timeout_s": ns.ready_timeout}))
     print(summary(outcome))
     return outcome.exit_code
 
@@ -107,7 +110,8 @@ def cmd_compare(ns: argparse.Namespace) -> int:
         if c not in CONTROLLERS:
             raise ConfigError("--controllers", f"{c!r} is not one of {', '.join(CONTROLLERS)}")
     scenarios = {c: _load(ns, c) for c in controllers}
-    return compare(scenarios, ns.out, quiet=ns.quiet, listen=ns.listen, connect=ns.connect)
+    return compare(scenarios, ns.out, quiet=ns.quiet, listen=ns.listen, connect=ns.connect,
+                   ready_timeout_s=ns.ready_timeout)
 
 
 def cmd_report(ns: argparse.Namespace) -> int:

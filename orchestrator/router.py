@@ -37,6 +37,7 @@ def main(listen: str, run_id: str, grace_s: float) -> int:
     with start_router(listen) as session, ZenohBus(session) as bus:
         bus.declare_token(keys.alive("router", 0))
         bus.watch_liveliness(keys.alive("orchestrator", "*"), on_orchestrator)
+        bus.subscribe(keys.stop(), lambda _key, _payload: stop.set())  # the run is over: a normal exit
         print("ready", flush=True)
         log.info("router listening on %s for run %s", listen, run_id)
         while not stop.wait(0.1):
@@ -46,10 +47,15 @@ def main(listen: str, run_id: str, grace_s: float) -> int:
     return 0
 
 
+def parser() -> argparse.ArgumentParser:
+    """The router's command line."""
+    p = argparse.ArgumentParser(prog="python -m orchestrator.router", description=__doc__)
+    p.add_argument("--listen", required=True, help="endpoint to listen on, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--run", required=True, help="the run id")
+    p.add_argument("--orphan-grace", type=float, default=2.0, help="seconds to outlive the orchestrator")
+    return p
+
+
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(prog="python -m orchestrator.router", description=__doc__)
-    parser.add_argument("--listen", required=True, help="endpoint to listen on, e.g. tcp/127.0.0.1:7447")
-    parser.add_argument("--run", required=True, help="the run id")
-    parser.add_argument("--orphan-grace", type=float, default=2.0, help="seconds to outlive the orchestrator")
-    ns = parser.parse_args()
+    ns = parser().parse_args()
     sys.exit(main(ns.listen, ns.run, ns.orphan_grace))

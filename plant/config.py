@@ -71,13 +71,11 @@ class Px4Config:
 
     Attributes:
         system_address_base: MAVSDK address of vehicle 1; vehicle i uses port base + i − 1.
-        mavsdk_server_port_base: gRPC port of the mavsdk_server for vehicle 1 (0: let MAVSDK pick).
         takeoff_altitude_m: altitude reached by PX4's own takeoff before offboard control starts (m).
         connect_timeout_s: how long to wait for each vehicle's telemetry to become healthy (s).
     """
 
-    system_address_base: str = "udp://:14540"
-    mavsdk_server_port_base: int = 50051
+    system_address_base: str = "udpin://0.0.0.0:14540"
     takeoff_altitude_m: float = 2.0
     connect_timeout_s: float = 60.0
 
@@ -96,8 +94,8 @@ class PlantConfig:
         vehicles: the vehicles, in id order.
         disturbance: the disturbance model.
         seed: the run's seed.
-        realtime_factor: wall-clock speed-up in realtime mode (1 = real time).
-            (s); 0 means the whole period Δt / realtime_factor.
+        realtime_factor: wall-clock speed-up in realtime mode (1 = real time); a control must arrive within
+            its period Δt / realtime_factor or it is a deadline miss. PX4 SITL needs 1.
         px4: PX4 backend settings.
     """
 
@@ -119,3 +117,5 @@ class PlantConfig:
         check(self.realtime_factor > 0, "realtime_factor", f"must be positive, got {self.realtime_factor}")
         check(len(self.vehicles) >= 1, "vehicles", "needs at least one vehicle")
         check(not (self.backend == "px4" and self.clock == "lockstep"), "clock", "the px4 backend needs realtime")
+        check(not (self.backend == "px4" and self.realtime_factor != 1.0), "realtime_factor",
+              f"PX4 SITL runs at wall-clock speed: needs 1, got {self.realtime_factor}")

@@ -129,3 +129,7 @@ class PlantNode:
             id=0, seq=self._seq, k=self.k, role="plant", state="done" if self.done else "running",
             counters={"rejected": self.rejected, **{f"deadline_misses/{i}": n for i, n in self.deadline_misses.items()}},
         )
+
+    def close(self) -> None:
+        """Release the backend (PX4: the vehicles leave offboard control)."""
+        self.backend.close()

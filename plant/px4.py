@@ -4,8 +4,7 @@ MAVSDK 4.x
     Since 4.0 the ``mavsdk`` package is the native binding (ctypes over the C++ library): there is no
     ``mavsdk_server`` process and no ``System(mavsdk_server_address, port)``; a ``Mavsdk`` instance gets a
     connection and hands out the systems it discovers, and every plugin is built from a system
-    (``TelemetryAsync(system)``, ``ActionAsync(system)``, ``OffboardAsync(system)``). So
-    ``Px4Config.mavsdk_server_port_base`` is unused here (it only meant something for the gRPC wrapper, now
+    (``TelemetryAsync(system)``, ``ActionAsync(system)``, ``OffboardAsync(system)``; the gRPC wrapper is now
     ``mavsdk-grpc``). Code written for ``mavsdk`` < 4 does not run against this module and vice versa.
 
 Vehicles, ports, origins
@@ -311,9 +310,7 @@ def validate(cfg: PlantConfig) -> tuple[str, ...]:
     """
     px4 = cfg.px4
     check(cfg.backend == "px4", "backend", f"the PX4 backend got backend {cfg.backend!r}")
-    check(cfg.clock == "realtime", "clock", "the px4 backend needs realtime (PX4 runs on the wall clock)")
-    check(cfg.realtime_factor == 1.0, "realtime_factor",
-          f"PX4 SITL runs at wall-clock speed; got {cfg.realtime_factor}, needs 1")
+    # realtime clock at factor 1 is PlantConfig's own check
     for name in ("takeoff_altitude_m", "connect_timeout_s"):
         value = getattr(px4, name)
         check(value > 0, f"px4.{name}", f"must be positive, got {value}")

@@ -259,7 +259,7 @@ def test_vehicle_addresses() -> None:
 
 
 def test_validate() -> None:
-    assert validate(plant_config(3)) == ("udp://:14540", "udp://:14541", "udp://:14542")
+    assert validate(plant_config(3)) == ("udpin://0.0.0.0:14540", "udpin://0.0.0.0:14541", "udpin://0.0.0.0:14542")
     with pytest.raises(ConfigError, match="clock"):  # PlantConfig itself refuses px4 with lockstep
         PlantConfig(backend="px4", clock="lockstep", dt_s=0.2, steps=1, rk4_substeps=1, airframe=AF,
                     vehicles=(VehicleSpec(1, (0.0,) * 12),))
