@@ -17,6 +17,7 @@ when a run failed (a process died or the run did not complete), 0 otherwise, 2 o
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import datetime as dt
@@ -24,11 +25,13 @@ import itertools
 import logging
 import math
 import multiprocessing
+import os
 import re
 import signal
 import sys
+import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,7 +59,11 @@ SPIKE_P = 0.2  # the spike probability of ``spikes`` when the item does not give
 RESERVED = {"network.profile": "--profiles/--max-delay/--loss", "controller": "--controllers",
             "seed": "--seeds"}  # keys that dedicated options own
 COST = {"dmpc": 0, "edmpc": 1, "decoupled": 2}  # longest first: the pool ends with the short runs
-STATUSES = ("completed", "diverged", "failed")
+STATUSES = ("completed", "diverged", "failed", "interrupted")  # interrupted: only when the sweep is
+PARENT_POLL_S = 1.0  # how often a worker looks whether the sweep is still there (s)
+STOP_GRACE_S = 60.0  # how long a worker whose sweep died waits for its run to stop before it exits (s)
+_IDLE = threading.Event()  # in a worker: set while no run is in progress
+_IDLE.set()
 
 
 # ---------------------------------------------------------------------------------------------- the grid
@@ -430,9 +437,24 @@ def row_metrics(metrics: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def _worker_init() -> None:
-    """Workers leave Ctrl-C to the run they make (``run_processes`` turns it into an interrupted run)."""
+def _worker_init(parent_pid: int) -> None:
+    """Set a worker up: Ctrl-C is left to the run it makes, and it stops its run if the sweep dies.
+
+    ``run_processes`` turns SIGINT/SIGTERM into an interrupted run that stops its processes; the sweep sends
+    its workers SIGINT when it is interrupted itself.
+    """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    threading.Thread(target=_watch_parent, args=(parent_pid,), name="parent-watch", daemon=True).start()
+
+
+def _watch_parent(parent_pid: int) -> None:
+    """Once the sweep process is gone (the worker is re-parented), stop the run in progress and exit."""
+    while os.getppid() == parent_pid:
+        time.sleep(PARENT_POLL_S)  # a bounded poll of a condition no event reports
+    if not _IDLE.is_set():
+        os.kill(os.getpid(), signal.SIGTERM)  # run_processes stops the run's processes
+        _IDLE.wait(STOP_GRACE_S)
+    os._exit(EXIT_INTERRUPTED)
 
 
 def execute_task(task: RunTask) -> RunResult:
@@ -440,16 +462,20 @@ def execute_task(task: RunTask) -> RunResult:
     from orchestrator.run import RunRequest, execute
 
     t0 = time.monotonic()
+    _IDLE.clear()
     try:
         outcome = execute(RunRequest(scenario=task.scenario, out=task.run_dir, run_id=task.run_id, quiet=True,
                                      plots=task.plots))
     except Exception as exc:  # a run that raises is a failed run, not a failed sweep
         log.exception("run %s raised", task.run_dir)
         return RunResult(task.index, "failed", f"{type(exc).__name__}: {exc}", {}, time.monotonic() - t0)
-    status = outcome.status
-    failure = outcome.failure or ("" if status in STATUSES else f"run {status}")
-    if status != "diverged" and (status != "completed" or not outcome.metrics):
-        status, failure = "failed", failure or "nothing recorded"
+    finally:
+        _IDLE.set()
+    status, failure = outcome.status, outcome.failure
+    if status == "completed" and not outcome.metrics:
+        status, failure = "failed", "nothing recorded"
+    elif status not in STATUSES:
+        status, failure = "failed", failure or f"run {status}"
     return RunResult(task.index, status, failure, row_metrics(outcome.metrics), time.monotonic() - t0)
 
 
@@ -521,34 +547,66 @@ def _result(future: Future[RunResult], index: int) -> RunResult:
         return RunResult(index, "failed", f"worker: {type(exc).__name__}: {exc}", {}, 0.0)
 
 
-def run_tasks(tasks: Sequence[RunTask], jobs: int, labels: Sequence[str],
-              progress: Progress) -> list[RunResult]:
-    """Run the tasks ``jobs`` at a time in worker processes; on Ctrl-C return what finished.
+def _stop_workers() -> None:
+    """Stop the workers' runs with SIGINT (a terminal's Ctrl-C reaches them, a SIGTERM to the sweep not)."""
+    for child in multiprocessing.active_children():
+        if child.pid is not None:
+            try:
+                os.kill(child.pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass
+
+
+def run_tasks(tasks: Sequence[RunTask], jobs: int, on_result: Callable[[RunResult], None]) -> list[RunResult]:
+    """Run the tasks ``jobs`` at a time in worker processes, calling ``on_result`` as each run ends.
 
     Raises:
-        KeyboardInterrupt: after the pending runs are cancelled and the running ones have stopped (the
-            results so far are in the exception's ``results`` attribute).
+        KeyboardInterrupt: on SIGINT or SIGTERM, once the pending runs are cancelled and the running ones
+            stopped; the results so far are in the exception's ``results`` attribute.
     """
     results: list[RunResult] = []
     context = multiprocessing.get_context("spawn")  # no fork of a process that may hold Zenoh threads
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=_worker_init) as pool:
-        pending = {pool.submit(execute_task, t): t.index for t in tasks}
+    with _interruptible(), ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=_worker_init,
+                                               initargs=(os.getpid(),)) as pool:
+        queue = iter(tasks)
+        pending: dict[Future[RunResult], int] = {}
         try:
+            # no more than ``jobs`` submitted at a time: nothing waits in the pool's queue when we stop
+            for task in itertools.islice(queue, jobs):
+                pending[pool.submit(execute_task, task)] = task.index
             while pending:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for future in done:
                     result = _result(future, pending.pop(future))
                     results.append(result)
-                    progress.update(labels[result.index], result)
+                    on_result(result)
+                    if (task := next(queue, None)) is not None:
+                        pending[pool.submit(execute_task, task)] = task.index
         except KeyboardInterrupt as exc:
-            for future in pending:
-                future.cancel()
-            for future, index in pending.items():  # the running ones end as interrupted runs (SIGINT too)
-                if not future.cancelled():
-                    results.append(_result(future, index))
+            _stop_workers()
+            for future, index in pending.items():  # the running ones end as interrupted runs
+                results.append(_result(future, index))
             exc.results = results  # type: ignore[attr-defined]
             raise
     return results
+
+
+@contextlib.contextmanager
+def _interruptible() -> Iterator[None]:
+    """SIGTERM (and SIGINT, unless the shell started the sweep with it ignored) raise KeyboardInterrupt."""
+
+    def interrupt(signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    for sig, handler in previous.items():
+        if handler is not signal.SIG_IGN:
+            signal.signal(sig, interrupt)
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 # ------------------------------------------------------------------------------------------------ outputs
@@ -558,7 +616,7 @@ class Row:
 
     Attributes:
         point: the grid point.
-        status: ``completed``, ``diverged`` or ``failed``.
+        status: ``completed``, ``diverged``, ``failed`` (or ``interrupted`` with the sweep).
         run_dir: the run folder.
         failure: what failed, if anything.
         fields: the metrics columns (:func:`row_metrics`; empty for a run without metrics).
@@ -616,7 +674,7 @@ def _mean(rows: Sequence[Row], key: str) -> float | None:
 
 
 def _error_cell(rows: Sequence[Row]) -> str:
-    failed = sum(r.status == "failed" for r in rows)
+    failed = sum(r.status in ("failed", "interrupted") for r in rows)
     errors = [r.error for r in rows if r.error is not None]
     if not errors:
         return "failed" if failed else "–"
@@ -646,7 +704,7 @@ def breaks_at(rows: Sequence[Row], tolerance_m: float) -> dict[tuple[str, float]
     cells = _cells(rows)
     for controller, tau, p in sorted(cells):
         out.setdefault((controller, p), None)
-        broke = any(r.status != "completed" or (r.error is not None and r.error > tolerance_m)
+        broke = any(r.status in ("failed", "diverged") or (r.error is not None and r.error > tolerance_m)
                     for r in cells[(controller, tau, p)])
         if broke and out[(controller, p)] is None:
             out[(controller, p)] = tau
@@ -694,7 +752,9 @@ def write_markdown(path: Path, cfg: StressConfig, rows: Sequence[Row], seconds: 
     lines = [
         f"# Stress sweep: scenario {cfg.scenario}", "",
         f"{len(rows)} grid points, {runs} runs ({counts['completed']} completed, "
-        f"{counts['diverged']} diverged, {counts['failed']} failed) in {seconds / 60:.1f} min "
+        f"{counts['diverged']} diverged, {counts['failed']} failed"
+        + (f", {counts['interrupted']} interrupted" if counts["interrupted"] else "")
+        + f") in {seconds / 60:.1f} min "
         f"with {cfg.jobs} jobs. "
         f"Controllers {', '.join(cfg.controllers)}; seeds 0–{cfg.seeds - 1}; "
         f"duration {'the scenario’s' if cfg.duration_s is None else f'{cfg.duration_s:g} s'}"
@@ -713,7 +773,7 @@ def write_markdown(path: Path, cfg: StressConfig, rows: Sequence[Row], seconds: 
             lines += [f"### {controller}", ""]
             for title_, cell in PIVOTS:
                 lines += _pivot(title_, cells, controller, taus, losses, cell)
-    failed = [r for r in rows if r.status == "failed"]
+    failed = [r for r in rows if r.status in ("failed", "interrupted")]
     if failed:
         lines += ["## Failed runs", "", *(f"- `{r.run_dir}`: {r.failure}" for r in failed), ""]
     path.write_text("\n".join(lines))
@@ -814,7 +874,10 @@ def default_out(scenario: str) -> Path:
 
 
 def sweep(cfg: StressConfig) -> tuple[list[Row], int]:
-    """Run the grid of ``cfg``, write stress.csv, stress.md and stress.png; return the rows and exit code."""
+    """Run the grid of ``cfg``, write stress.csv, stress.md and stress.png; return the rows and exit code.
+
+    ``stress.csv`` is rewritten as each run ends, so an interrupted or killed sweep leaves what it made.
+    """
     points = expand(cfg)
     out = cfg.out or default_out(cfg.scenario)
     out.mkdir(parents=True, exist_ok=True)
@@ -824,28 +887,38 @@ def sweep(cfg: StressConfig) -> tuple[list[Row], int]:
         labels[index] = labels[index] or _label(point)
     progress = Progress(len(tasks), cfg.quiet)
     progress.start(cfg, len(tasks), len(points))
+    by_index: dict[int, RunResult] = {}
+
+    def rows() -> list[Row]:
+        return [Row(p, by_index[i].status, tasks[i].run_dir, by_index[i].failure, by_index[i].fields)
+                for p, i in zip(points, run_of, strict=True) if i in by_index]
+
+    def on_result(result: RunResult) -> None:
+        by_index[result.index] = result
+        progress.update(labels[result.index], result)
+        write_csv(out / "stress.csv", rows(), cfg.sweep_keys)
+
     interrupted = False
     try:
-        results = run_tasks(tasks, cfg.jobs, labels, progress)
+        results = run_tasks(tasks, cfg.jobs, on_result)
     except KeyboardInterrupt as exc:
         results, interrupted = getattr(exc, "results", []), True
-    by_index = {r.index: r for r in results}
-    rows = [Row(p, by_index[i].status if by_index[i].status in STATUSES else "failed", tasks[i].run_dir,
-                by_index[i].failure, by_index[i].fields)
-            for p, i in zip(points, run_of, strict=True) if i in by_index]
+    by_index.update({r.index: r for r in results})
+    final = rows()
     divergence = tasks[0].scenario.divergence_m if tasks else None
-    paths = [write_csv(out / "stress.csv", rows, cfg.sweep_keys),
-             write_markdown(out / "stress.md", cfg, rows, time.monotonic() - progress.t0)]
-    if rows:
-        paths.append(write_plot(out / "stress.png", rows, divergence))
+    paths = [write_csv(out / "stress.csv", final, cfg.sweep_keys),
+             write_markdown(out / "stress.md", cfg, final, time.monotonic() - progress.t0)]
+    if final:
+        paths.append(write_plot(out / "stress.png", final, divergence))
     if not cfg.quiet:
         print("\n".join(str(p) for p in paths), flush=True)
     if interrupted:
-        return rows, EXIT_INTERRUPTED
-    failed = sorted({(str(r.run_dir), r.failure) for r in rows if r.status == "failed"})
+        print(f"interrupted after {len(results)} of {len(tasks)} runs", file=sys.stderr)
+        return final, EXIT_INTERRUPTED
+    failed = sorted({(str(r.run_dir), r.failure) for r in final if r.status in ("failed", "interrupted")})
     for run_dir, failure in failed:
         print(f"failed: {run_dir}: {failure}", file=sys.stderr)
-    return rows, EXIT_FAILED if failed else EXIT_OK
+    return final, EXIT_FAILED if failed else EXIT_OK
 
 
 def run(ns: argparse.Namespace) -> int:
