@@ -107,29 +107,16 @@ class ReferenceSection:
 
 
 @dataclass(frozen=True)
-class LinkOverride:
-    """A per-link delay profile (links may be asymmetric).
-
-    Attributes:
-        src: sender id. dst: receiver id. profile: ``LAW[+LOSS]`` (SPEC section 3).
-    """
-
-    src: int
-    dst: int
-    profile: str
-
-
-@dataclass(frozen=True)
 class NetworkSection:
     """The emulated network.
 
     Attributes:
         profile: the default delay profile of every link (``--delay-profile`` replaces it).
-        links: per-link overrides.
+        links: per-link overrides (asymmetric links: one entry per direction).
     """
 
     profile: str = "uniform:min=1,max=4"
-    links: tuple[LinkOverride, ...] = ()
+    links: tuple[LinkSpec, ...] = ()
 
 
 @dataclass(frozen=True)

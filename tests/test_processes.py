@@ -121,6 +121,13 @@ def _running(run) -> tuple[str, str]:  # noqa: ANN001
     return m["zenoh"]["endpoint"], m["run_id"]
 
 
+def _wait_until_step(run, k: int) -> None:  # noqa: ANN001
+    """Block until the run's plant has published step ``k`` (an event on the run's own keys)."""
+    bus, reached = _on_step(*_running(run), k)
+    with bus:
+        assert reached.wait(120), f"the run did not reach step {k}"
+
+
 def _junk(keys: KeySpace) -> list[tuple[str, bytes]]:
     good_plan = wire.PlanMessage(id=1, seq=1000, k=3, states=np.zeros((37, 12)),
                                  frames=np.repeat(np.eye(3)[None], 37, axis=0), genuine=26)
@@ -164,12 +171,9 @@ def test_junk_traffic_is_rejected_and_changes_nothing(cli, tmp_path: Path) -> No
 def test_killing_an_agent_ends_the_run_with_exit_3(cli, tmp_path: Path) -> None:
     run_dir = tmp_path / "kill"
     run = cli("up", "--quiet", out=run_dir)
-    endpoint, run_id = _running(run)
-    bus, reached = _on_step(endpoint, run_id, 20)
-    with bus:
-        assert reached.wait(120)
-        victim = next(p for p in run.manifest()["processes"] if p["role"] == "agent" and p["id"] == 3)
-        os.kill(victim["pid"], signal.SIGKILL)
+    _wait_until_step(run, 20)
+    victim = next(p for p in run.manifest()["processes"] if p["role"] == "agent" and p["id"] == 3)
+    os.kill(victim["pid"], signal.SIGKILL)
     assert run.wait(30) == 3, run.output()
     manifest = json.loads((run_dir / "manifest.json").read_text())
     assert manifest["status"] == "failed" and "agent 3" in manifest["failure"]
@@ -180,10 +184,7 @@ def test_killing_an_agent_ends_the_run_with_exit_3(cli, tmp_path: Path) -> None:
 
 def test_a_killed_orchestrator_leaves_no_process_behind(cli, tmp_path: Path) -> None:
     run = cli("up", "--quiet", out=tmp_path / "orphans")
-    endpoint, run_id = _running(run)
-    bus, reached = _on_step(endpoint, run_id, 5)
-    with bus:
-        assert reached.wait(120)
+    _wait_until_step(run, 5)
     pids = run.child_pids()
     os.kill(run.proc.pid, signal.SIGKILL)  # only the orchestrator; its children are in their own group
     run.proc.wait()
@@ -193,10 +194,7 @@ def test_a_killed_orchestrator_leaves_no_process_behind(cli, tmp_path: Path) -> 
 def test_ctrl_c_stops_the_run_and_keeps_what_was_recorded(cli, tmp_path: Path) -> None:
     run_dir = tmp_path / "int"
     run = cli("up", "--quiet", out=run_dir)
-    endpoint, run_id = _running(run)
-    bus, reached = _on_step(endpoint, run_id, 20)
-    with bus:
-        assert reached.wait(120)
+    _wait_until_step(run, 20)
     run.proc.send_signal(signal.SIGINT)
     assert run.wait(60) == 130, run.output()
     manifest = json.loads((run_dir / "manifest.json").read_text())
