@@ -415,17 +415,24 @@ class NlpSolver:
         plugin, opts = solver_options(sc, pb, jac_fg)
         self.function = ca.nlpsol(name, plugin, pb.nlp, opts)
         self.cold = self.function
+        # the bounds never change: convert them once (a numpy argument is converted on every call)
+        self._bounds = {k: ca.DM(v) for k, v in (("lbx", pb.lbw), ("ubx", pb.ubw), ("lbg", pb.lbg),
+                                                  ("ubg", pb.ubg))}
         if sc.rti:
             full = dataclasses.replace(sc, rti=False)
             plugin, opts = solver_options(full, pb, jac_fg)
             self.cold = ca.nlpsol(name + "_cold", plugin, pb.nlp, opts)
+
+    def _infeasibility(self, w: np.ndarray, g: np.ndarray) -> float:
+        pb = self.pb
+        return max(_violation(w, pb.lbw, pb.ubw), _violation(g, pb.lbg, pb.ubg))
 
     def solve(self, w0: np.ndarray, p: np.ndarray, lam: tuple[np.ndarray, np.ndarray] | None,
               cold: bool = False) -> SolveResult:
         """One solve from ``w0`` with parameters ``p`` and, if given, the previous solve's multipliers."""
         pb = self.pb
         fn = self.cold if cold else self.function
-        args = {"x0": w0, "p": p, "lbx": pb.lbw, "ubx": pb.ubw, "lbg": pb.lbg, "ubg": pb.ubg}
+        args = {"x0": w0, "p": p, **self._bounds}
         if lam is not None:
             args["lam_x0"], args["lam_g0"] = lam
         try:
@@ -436,17 +443,27 @@ class NlpSolver:
             return SolveResult(nan, nan, np.full(len(pb.lbg), np.nan), False, 0, _first_line(exc))
         stats = fn.stats()
         status = str(stats.get("return_status", ""))
+        w = np.array(out["x"]).ravel()
         success = bool(stats.get("success", False)) or status == "Solved_To_Acceptable_Level"
+        if status == "Search_Direction_Becomes_Too_Small":
+            # sqpmethod: a zero QP step at a feasible point is a KKT point of the NLP (the step's optimality
+            # conditions do not involve the Hessian); it stops there when the dual estimate lags, e.g. a cold
+            # start that already sits at the optimum (hover on the reference)
+            success = self._infeasibility(w, np.array(out["g"]).ravel()) <= 10 * self.sc.tol
         if self.sc.rti and not cold:
             success = status in ("Maximum_Iterations_Exceeded", "Solve_Succeeded")
         return SolveResult(
-            w=np.array(out["x"]).ravel(),
+            w=w,
             lam_x=np.array(out["lam_x"]).ravel(),
             lam_g=np.array(out["lam_g"]).ravel(),
             success=success,
             iterations=int(stats.get("iter_count", 0)),
             status=status,
         )
+
+
+def _violation(value: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
+    return float(max(np.max(lo - value, initial=0.0), np.max(value - hi, initial=0.0)))
 
 
 def _first_line(exc: Exception) -> str:
@@ -476,13 +493,17 @@ def compiled_jacobian(pb: StagedProblem) -> ca.Function | None:
     root = cache_dir()
     lib = root / f"jac_fg-{key}.so"
     name = "jac_fg"
-    if not lib.exists():
-        root.mkdir(parents=True, exist_ok=True)
-        with open(root / f"jac_fg-{key}.lock", "w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)  # another process may be compiling this very key
-            if not lib.exists() and not _compile(pb, name, lib):
-                return None
-    return ca.external(name, str(lib))
+    try:
+        if not lib.exists():
+            root.mkdir(parents=True, exist_ok=True)
+            with open(root / f"jac_fg-{key}.lock", "w") as lock:
+                fcntl.flock(lock, fcntl.LOCK_EX)  # another process may be compiling this very key
+                if not lib.exists() and not _compile(pb, name, lib):
+                    return None
+        return ca.external(name, str(lib))
+    except (OSError, RuntimeError) as exc:  # an unwritable cache, a library that does not load
+        log.warning("compiled Jacobian unavailable (%s); using the uncompiled one", exc)
+        return None
 
 
 def _compile(pb: StagedProblem, name: str, lib: Path) -> bool:
@@ -531,7 +552,7 @@ def solver_options(sc: SolverConfig, pb: StagedProblem,
                    jac_fg: ca.Function | None = None) -> tuple[str, dict]:
     """The ``nlpsol`` plugin and options for a solver configuration (``jac_fg``: a compiled Jacobian)."""
     structure = {"N": pb.n, "nx": pb.nx, "nu": pb.nu, "ng": pb.ng}
-    common = {"expand": True, "print_time": False}
+    common = {"expand": True, "print_time": False, "calc_lam_p": False}  # ∂/∂p of the solution: unused
     if sc.name == "ipopt":
         ipopt = {"print_level": 0, "sb": "yes", "max_iter": sc.max_iter, "tol": sc.tol,
                  "acceptable_tol": 1e-4, "acceptable_iter": 5}

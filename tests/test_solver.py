@@ -34,6 +34,10 @@ def _instance(shift: int = 0, horizon: int = N) -> tuple[np.ndarray, ...]:
     return x0, ref, prev, mask
 
 
+def _shifted(sol: OcpSolution) -> tuple[np.ndarray, np.ndarray]:
+    return np.vstack([sol.states[1:], sol.states[-1:]]), np.vstack([sol.thrusts[1:], sol.thrusts[-1:]])
+
+
 @pytest.fixture(scope="module")
 def reference() -> OcpSolution:
     sol = _ocp(SolverConfig(name="ipopt")).solve(*_instance(), None)
@@ -58,11 +62,28 @@ def test_each_solver_agrees_with_ipopt(solver: SolverConfig, reference: OcpSolut
     assert sol.iterations >= 1
 
 
+@pytest.mark.parametrize("solver", [SolverConfig(name="ipopt"), SolverConfig(name="fatrop"),
+                                    SolverConfig(name="sqp-hpipm"), SolverConfig(name="sqp-hpipm", rti=True)],
+                         ids=lambda s: solver_id(s))
+def test_a_cold_start_at_the_optimum_is_a_success(solver: SolverConfig) -> None:
+    # hovering on the reference: the guess is the solution; sqpmethod stops on a zero step, not its tolerances
+    ref = np.zeros((N + 1, 12))
+    ref[:, 4] = 5.0
+    sol = _ocp(solver).solve(ref[0], ref, np.zeros((N + 1, 3)), np.zeros(N + 1), None)
+    assert sol.success, sol.status
+    np.testing.assert_allclose(sol.thrusts, AF.hover_thrust_n, atol=1e-4)
+    np.testing.assert_allclose(sol.states, ref, atol=1e-4)
+
+
+def solver_id(s: SolverConfig) -> str:
+    return s.name + ("-rti" if s.rti else "")
+
+
 def test_real_time_iteration_is_one_step_close_to_the_converged_solve() -> None:
     ocp = _ocp(SolverConfig(name="sqp-hpipm", rti=True))
     cold = ocp.solve(*_instance(), None)  # a cold start runs the full SQP
     assert cold.success and cold.iterations > 1
-    shifted = (np.vstack([cold.states[1:], cold.states[-1:]]), np.vstack([cold.thrusts[1:], cold.thrusts[-1:]]))
+    shifted = _shifted(cold)
     x0, ref, prev, mask = _instance(shift=1)
     x0 = cold.states[1]
     step = ocp.solve(x0, ref, prev, mask, shifted)
@@ -74,7 +95,7 @@ def test_real_time_iteration_is_one_step_close_to_the_converged_solve() -> None:
 def test_warm_start_cuts_iterations() -> None:
     ocp = _ocp(SolverConfig(name="sqp-hpipm", tol_du=1e-3))
     first = ocp.solve(*_instance(), None)
-    shifted = (np.vstack([first.states[1:], first.states[-1:]]), np.vstack([first.thrusts[1:], first.thrusts[-1:]]))
+    shifted = _shifted(first)
     x0, ref, prev, mask = _instance(shift=1)
     again = ocp.solve(first.states[1], ref, prev, mask, shifted)
     assert again.success and again.iterations < first.iterations
