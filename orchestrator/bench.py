@@ -1,14 +1,540 @@
-"""Benchmarks (placeholder until the speed issue lands)."""
+"""Benchmarks against the speed targets: solver, real-time iteration, full runs, scaling, transport, start-up.
+
+Sections (each can be skipped with ``--skip``):
+
+- ``solver``: OCP instances recorded from an in-memory closed-loop run of the scenario (DMPC, so every agent
+  solves every step) with the configured solver, then replayed, interleaved instance by instance, through the
+  configured solver, the IPOPT reference (``nlpsol``, ``expand``, MUMPS, primal-dual warm start: the fastest
+  honest IPOPT) and the real-time-iteration option, each agent's instances in order so warm starts chain as
+  in the loop. Wall time of each solve (ms); ``first_ms`` is the first, cold solve; ``speedup`` is the
+  reference median over the solver median;
+- ``accuracy`` (not with ``--quick``): formation metrics of in-memory runs (EDMPC and DMPC) with the
+  configured solver against the same runs with IPOPT;
+- ``run``: a full lockstep run each of EDMPC and DMPC through the real processes (``orchestrator.run``);
+  ``rtf`` is simulated seconds per wall second of the stepping phase;
+- ``scaling``: EDMPC runs of generated formations (``gen:SHAPE:N``) through the processes: wall time per
+  simulated second, peak RSS of the agent processes (VmHWM from ``/proc``), and the exponent of a power law
+  fitted to wall time against N;
+- ``transport``: msgpack encode + decode of a plan message, and Zenoh publish → receive (half the measured
+  round trip through a router on loopback);
+- ``startup_s``: time from ``up`` to the first step of the EDMPC run, with warm caches (the solver section,
+  or a build before the runs, fills the compiled-solver cache first).
+
+Targets (issue 5) are reported, never asserted: the exit code is 0 when every section ran, 3 when a run
+failed, 2 on a bad option.
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
+import json
+import logging
+import math
+import os
+import shutil
+import tempfile
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.config import SolverConfig
+from agents.ocp import LocalOcp, OcpInstance, recording_instances
+from network import wire
+from network.bus import ZenohOptions, transport_latency
+from network.config import ConfigError, check
+from network.runtime import EXIT_FAILED, EXIT_OK
+from orchestrator.scenario import Scenario, load_scenario, resolve
+
+log = logging.getLogger(__name__)
+
+SECTIONS = ("solver", "accuracy", "run", "scaling", "transport")
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """What to measure.
+
+    Attributes:
+        scenario: scenario name or path (``--scenario``); ``overrides``: ``--set`` assignments.
+        instance_duration_s: simulated seconds of the DMPC run whose solves are replayed.
+        run_duration_s: simulated seconds of each full run (None: the scenario's).
+        scaling: formation sizes N of the scaling runs.
+        scaling_shape: ``v`` or ``grid``.
+        scaling_duration_s: simulated seconds of each scaling run.
+        transport_messages: messages of each transport measurement.
+        skip: sections left out.
+        out: where run folders go (None: a temporary folder, removed at the end).
+        quick: the reduced settings (reported in the output).
+    """
+
+    scenario: str = "paper"
+    overrides: tuple[str, ...] = ()
+    instance_duration_s: float = 60.0
+    run_duration_s: float | None = None
+    scaling: tuple[int, ...] = (5, 10, 20, 40)
+    scaling_shape: str = "v"
+    scaling_duration_s: float = 60.0
+    transport_messages: int = 1000
+    skip: tuple[str, ...] = ()
+    out: Path | None = None
+    quick: bool = False
+
+    def __post_init__(self) -> None:
+        check(self.instance_duration_s > 0, "--instance-duration", "must be positive")
+        check(all(n >= 1 for n in self.scaling), "--scaling", f"sizes must be >= 1, got {self.scaling}")
+        check(self.scaling_duration_s > 0, "--scaling-duration", "must be positive")
+        check(self.transport_messages >= 10, "--transport-messages", "must be >= 10")
+        for s in self.skip:
+            check(s in SECTIONS, "--skip", f"{s!r} is not one of {', '.join(SECTIONS)}")
+
+
+QUICK = {"instance_duration_s": 3.0, "run_duration_s": 10.0, "scaling": (5, 10), "scaling_duration_s": 6.0,
+         "transport_messages": 200, "skip_extra": ("accuracy",)}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``bench`` options."""
+    parser.add_argument("--scenario", default="paper", help="scenario name or TOML path (default: paper)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="dotted.key=VALUE",
+                        help="override a scenario field, e.g. ocp.solver.name=fatrop (repeatable)")
+    parser.add_argument("--quick", action="store_true",
+                        help="a reduced bench for CI: 3 s of instances, 10 s runs, N = 5 and 10 for 6 s, "
+                             "no accuracy runs")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    parser.add_argument("--instance-duration", type=float, help="simulated s of replayed DMPC solves (60)")
+    parser.add_argument("--duration", type=float, help="simulated s of each full run (the scenario's)")
+    parser.add_argument("--scaling", help="comma-separated formation sizes (5,10,20,40)")
+    parser.add_argument("--shape", choices=("v", "grid"), default="v", help="formation of the scaling runs")
+    parser.add_argument("--scaling-duration", type=float, help="simulated s of each scaling run (60)")
+    parser.add_argument("--transport-messages", type=int, help="messages per transport measurement (1000)")
+    parser.add_argument("--skip", default="", help=f"comma-separated sections to leave out: {', '.join(SECTIONS)}")
+    parser.add_argument("--out", type=Path, help="keep the run folders here (default: a temporary folder)")
+
+
+def config_from_args(ns: argparse.Namespace) -> BenchConfig:
+    """The bench configuration from the command line (``--quick`` first, explicit options over it)."""
+    base: dict[str, Any] = {}
+    skip = [s.strip() for s in ns.skip.split(",") if s.strip()]
+    if ns.quick:
+        base = {k: v for k, v in QUICK.items() if k != "skip_extra"}
+        skip += [s for s in QUICK["skip_extra"] if s not in skip]
+    explicit = {"instance_duration_s": ns.instance_duration, "run_duration_s": ns.duration,
+                "scaling_duration_s": ns.scaling_duration, "transport_messages": ns.transport_messages}
+    base.update({k: v for k, v in explicit.items() if v is not None})
+    if ns.scaling:
+        try:
+            base["scaling"] = tuple(int(x) for x in ns.scaling.split(",") if x.strip())
+        except ValueError:
+            raise ConfigError("--scaling", f"{ns.scaling!r} is not a comma-separated list of sizes") from None
+    return BenchConfig(scenario=ns.scenario, overrides=tuple(ns.overrides), scaling_shape=ns.shape,
+                       skip=tuple(skip), out=ns.out, quick=ns.quick, **base)
+
+
+# ---------------------------------------------------------------------------------------------------- solver
+
+
+def _stats(name: str, ms: Sequence[float], iterations: Sequence[int], failures: int) -> dict[str, Any]:
+    a = np.asarray(ms, dtype=float)
+    return {"name": name, "solves": len(a), "first_ms": float(a[0]), "median_ms": float(np.median(a)),
+            "p95_ms": float(np.percentile(a, 95)), "max_ms": float(a.max()),
+            "iterations_median": float(np.median(iterations)), "failures": failures}
+
+
+def solver_label(sc: SolverConfig) -> str:
+    """``sqp-hpipm+rti+jit``-style name of a solver configuration."""
+    return sc.name + ("+rti" if sc.rti else "") + ("+jit" if sc.jit else "")
+
+
+def reference_solver(sc: SolverConfig) -> SolverConfig:
+    """The IPOPT reference: nlpsol, expand, MUMPS, primal-dual warm start, the configured limits."""
+    return SolverConfig(name="ipopt", max_iter=max(sc.max_iter, 200), tol=1e-6, warm_start=True)
+
+
+def rti_solver(sc: SolverConfig) -> SolverConfig:
+    """The real-time-iteration variant of the configured solver (``sqp-hpipm`` when it is not an SQP)."""
+    if sc.name.startswith("sqp-"):
+        return dataclasses.replace(sc, rti=True)
+    return SolverConfig(name="sqp-hpipm", rti=True, jit=True, tol_du=1e-3)
+
+
+def record_instances(sc: Scenario, duration_s: float) -> list[OcpInstance]:
+    """The OCP instances of an in-memory DMPC run of ``sc`` (every agent solves every step)."""
+    from orchestrator.harness import run_in_memory
+
+    dmpc = dataclasses.replace(sc, controller="dmpc", duration_s=duration_s, clock="lockstep", plant="sim")
+    with recording_instances() as instances:
+        run_in_memory(resolve(dmpc), run_id="bench")
+    return instances
+
+
+def bench_solver(sc: Scenario, duration_s: float) -> dict[str, Any]:
+    """Replay recorded instances through the configured solver, the IPOPT reference and the RTI option."""
+    agent = resolve(sc).agents[0]
+    configured = sc.ocp.solver
+    solvers = {"solver": configured, "reference": reference_solver(configured), "rti": rti_solver(configured)}
+    build_s, ocps = {}, {}
+    for key, solver in solvers.items():
+        t0 = time.perf_counter()
+        ocps[key] = LocalOcp(dataclasses.replace(sc.ocp, solver=solver), agent.airframe, agent.dt_s,
+                             agent.rk4_substeps)
+        build_s[key] = time.perf_counter() - t0
+    instances = record_instances(sc, duration_s)
+    owners: dict[int, list[OcpInstance]] = {}
+    for inst in instances:
+        owners.setdefault(inst.owner, []).append(inst)
+    ms: dict[str, list[float]] = {k: [] for k in solvers}
+    its: dict[str, list[int]] = {k: [] for k in solvers}
+    fails = dict.fromkeys(solvers, 0)
+    for sequence in owners.values():
+        for ocp in ocps.values():
+            ocp.reset_warm_start()
+        for inst in sequence:
+            for key, ocp in ocps.items():  # interleaved: every solver sees the same machine load
+                sol = ocp.replay(inst)
+                ms[key].append(sol.solve_ms)
+                its[key].append(sol.iterations)
+                fails[key] += not sol.success
+    out: dict[str, Any] = {}
+    for key, solver in solvers.items():
+        out[key] = _stats(solver_label(solver), ms[key], its[key], fails[key])
+        out[key]["build_s"] = build_s[key]
+        out[key]["compiled"] = ocps[key].compiled
+    out["speedup"] = out["reference"]["median_ms"] / out["solver"]["median_ms"]
+    out["instances"] = {"count": len(instances), "agents": len(owners),
+                        "source": f"{sc.name} dmpc {duration_s:g} s"}
+    return out  # solver, reference, rti, speedup, instances
+
+
+def bench_accuracy(sc: Scenario) -> dict[str, Any]:
+    """Formation metrics of in-memory EDMPC and DMPC runs: configured solver against IPOPT."""
+    from orchestrator.harness import run_in_memory
+    from orchestrator.metrics import compute_metrics
+
+    keys = ("distance_error_min_m", "distance_error_max_m", "shape_error_max_m")
+    reference_ocp = dataclasses.replace(sc.ocp, solver=reference_solver(sc.ocp.solver))
+    out: dict[str, Any] = {}
+    for controller in ("edmpc", "dmpc"):
+        row: dict[str, Any] = {}
+        for label, ocp in (("solver", sc.ocp), ("reference", reference_ocp)):
+            run = dataclasses.replace(sc, controller=controller, ocp=ocp, clock="lockstep", plant="sim")
+            row[label] = {k: compute_metrics(run_in_memory(resolve(run), run_id="bench"))["formation"][k]
+                          for k in keys}
+        row["max_abs_difference_m"] = max(abs(row["solver"][k] - row["reference"][k]) for k in keys)
+        out[controller] = row
+    out["max_abs_difference_m"] = max(out[c]["max_abs_difference_m"] for c in ("edmpc", "dmpc"))
+    return out
+
+
+# ------------------------------------------------------------------------------------------- runs, scaling
+
+
+class RssSampler:
+    """Peak RSS (VmHWM) of the agent processes of one run, read from ``/proc`` while the run goes."""
+
+    def __init__(self, run_id: str, period_s: float = 0.25) -> None:
+        self.needle = f"--run\0{run_id}\0".encode()
+        self.period_s = period_s
+        self.peak_kb: dict[int, int] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+
+    def __enter__(self) -> RssSampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.period_s):
+            self.sample()
+
+    def sample(self) -> None:
+        """Read VmHWM of every agent process of the run."""
+        for entry in os.scandir("/proc"):
+            if not entry.name.isdigit():
+                continue
+            try:
+                cmdline = Path(entry.path, "cmdline").read_bytes()
+                if b"-m\0agents\0" not in cmdline or self.needle not in cmdline:
+                    continue
+                for line in Path(entry.path, "status").read_text().splitlines():
+                    if line.startswith("VmHWM:"):
+                        kb = int(line.split()[1])
+                        self.peak_kb[int(entry.name)] = max(kb, self.peak_kb.get(int(entry.name), 0))
+            except (OSError, ValueError):
+                continue  # the process ended between the listing and the read
+
+    def summary(self) -> dict[str, Any]:
+        """Peak RSS per agent: the largest and the mean (MB), and how many agent processes were seen."""
+        peaks = [kb / 1024 for kb in self.peak_kb.values()]
+        return {"peak_rss_mb_per_agent": max(peaks) if peaks else None,
+                "mean_peak_rss_mb": float(np.mean(peaks)) if peaks else None, "agents_sampled": len(peaks)}
+
+
+def _execute(sc: Scenario, folder: Path, run_id: str, sample_rss: bool = False) -> dict[str, Any]:
+    from orchestrator.run import RunRequest, execute
+
+    t0 = time.perf_counter()
+    with RssSampler(run_id) if sample_rss else contextlib.nullcontext() as rss:
+        outcome = execute(RunRequest(scenario=sc, out=folder, run_id=run_id, quiet=True, plots=False,
+                                     timeouts={"ready_timeout_s": 300.0}))
+    timing = outcome.metrics.get("timing", {}) if outcome.metrics else {}
+    wall = timing.get("wall_s")
+    out = {"status": outcome.status, "exit_code": outcome.exit_code, "elapsed_s": time.perf_counter() - t0,
+           "duration_s": sc.duration_s, "wall_s": wall, "startup_s": timing.get("startup_s"),
+           "rtf": sc.duration_s / wall if wall else None,
+           "transport_ms_per_step": timing.get("transport_ms_per_step"),
+           "solves": (outcome.metrics.get("totals") or {}).get("solves") if outcome.metrics else None}
+    if outcome.failure:
+        out["failure"] = outcome.failure
+    if rss is not None:
+        out.update(rss.summary())
+    return out
+
+
+def bench_runs(sc: Scenario, duration_s: float | None, root: Path) -> dict[str, Any]:
+    """One lockstep run each of EDMPC and DMPC through the real processes."""
+    t0 = time.perf_counter()
+    runs = {}
+    for controller in ("edmpc", "dmpc"):
+        run = dataclasses.replace(sc, controller=controller, clock="lockstep", plant="sim",
+                                  duration_s=duration_s or sc.duration_s)
+        runs[controller] = _execute(run, root / f"run-{controller}", f"bench-{controller}-{os.getpid()}")
+    e, d = runs["edmpc"], runs["dmpc"]
+    return {"duration_s": e["duration_s"], "wall_s": time.perf_counter() - t0, "rtf_edmpc": e["rtf"],
+            "rtf_dmpc": d["rtf"], "transport_ms_per_step": e["transport_ms_per_step"],
+            "transport_ms_per_step_dmpc": d["transport_ms_per_step"], "startup_s": e["startup_s"],
+            "edmpc": e, "dmpc": d}
+
+
+def fit_exponent(n: Sequence[float], y: Sequence[float]) -> float | None:
+    """b of y = a n^b, least squares in log-log (None with fewer than two usable points)."""
+    pts = [(math.log(a), math.log(b)) for a, b in zip(n, y, strict=True) if a and b and a > 0 and b > 0]
+    if len(pts) < 2 or len({p[0] for p in pts}) < 2:
+        return None
+    x, z = np.array(pts).T
+    return float(np.polyfit(x, z, 1)[0])
+
+
+def bench_scaling(sc: Scenario, cfg: BenchConfig, root: Path) -> dict[str, Any]:
+    """EDMPC runs of generated formations of each size through the processes (``scaling`` rows, exponent)."""
+    from orchestrator.generate import FormationSpec, generate
+
+    rows = []
+    for n in cfg.scaling:
+        spec = FormationSpec(cfg.scaling_shape, n, base=cfg.scenario if "/" not in cfg.scenario else "paper")
+        run = generate(spec, cfg.overrides, controller="edmpc", duration_s=cfg.scaling_duration_s,
+                       clock="lockstep", plant="sim")
+        r = _execute(run, root / f"scaling-{n}", f"bench-n{n}-{os.getpid()}", sample_rss=True)
+        rows.append({"n": n, "scenario": run.name, "wall_s": r["wall_s"],
+                     "wall_per_sim_s": r["wall_s"] / run.duration_s if r["wall_s"] else None, "rtf": r["rtf"],
+                     "startup_s": r["startup_s"], "peak_rss_mb_per_agent": r.get("peak_rss_mb_per_agent"),
+                     "mean_peak_rss_mb": r.get("mean_peak_rss_mb"), "status": r["status"],
+                     "transport_ms_per_step": r["transport_ms_per_step"]})
+    exponent = fit_exponent([r["n"] for r in rows], [r["wall_per_sim_s"] for r in rows])
+    return {"scaling": rows, "scaling_exponent": exponent,
+            "scaling_settings": {"shape": cfg.scaling_shape, "duration_s": cfg.scaling_duration_s}}
+
+
+# ---------------------------------------------------------------------------------------------- transport
+
+
+def plan_message(sc: Scenario) -> wire.PlanMessage:
+    """A plan message of the size the agents broadcast (N+1 genuine samples plus the padding)."""
+    agent = resolve(sc).agents[0]
+    samples = sc.ocp.horizon_steps + 1 + agent.broadcast.pad_steps
+    rng = np.random.default_rng(0)
+    return wire.PlanMessage(id=1, seq=1, k=0, states=rng.normal(size=(samples, 12)),
+                            frames=np.repeat(np.eye(3)[None], samples, axis=0),
+                            genuine=sc.ocp.horizon_steps + 1)
+
+
+def bench_transport(sc: Scenario, messages: int) -> dict[str, Any]:
+    """msgpack encode + decode and Zenoh publish → receive of a plan message."""
+    msg = plan_message(sc)
+    payload = wire.encode(msg)
+    codec = []
+    for _ in range(messages):
+        t0 = time.perf_counter()
+        wire.decode(wire.encode(msg), wire.PlanMessage, sender=1)
+        codec.append((time.perf_counter() - t0) * 1e3)
+    rtt = np.asarray(transport_latency(messages, payload, ZenohOptions()))
+    one_way = rtt / 2
+    return {"bytes": len(payload),
+            "msgpack": {"median_ms": float(np.median(codec)), "p99_ms": float(np.percentile(codec, 99))},
+            "zenoh": {"median_ms": float(np.median(one_way)), "p99_ms": float(np.percentile(one_way, 99)),
+                      "round_trip_median_ms": float(np.median(rtt)), "messages": messages}}
+
+
+# ------------------------------------------------------------------------------------------------- report
+
+
+def _target(name: str, value: float | None, op: str, bound: float, unit: str) -> dict[str, Any]:
+    met = None if value is None else (value <= bound if op == "<=" else value >= bound)
+    return {"name": name, "value": value, "target": f"{op} {bound:g}{unit}", "met": met}
+
+
+def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
+    """The issue's targets against the measured values (those measured in this bench)."""
+    out = []
+    if "solver" in result:
+        out += [_target("solver median", result["solver"]["median_ms"], "<=", 5, " ms"),
+                _target("solver p95", result["solver"]["p95_ms"], "<=", 12, " ms"),
+                _target("speedup over IPOPT", result["speedup"], ">=", 4, "x"),
+                _target("RTI median", result["rti"]["median_ms"], "<=", 3, " ms")]
+    a = result.get("accuracy")
+    if a:
+        out.append(_target("closed-loop metrics vs IPOPT", a["max_abs_difference_m"], "<=", 0.01, " m"))
+    r = result.get("run")
+    if r:
+        out += [_target(f"RTF EDMPC ({r['duration_s']:g} s run)", r["rtf_edmpc"], ">=", 20, ""),
+                _target(f"RTF DMPC ({r['duration_s']:g} s run)", r["rtf_dmpc"], ">=", 8, ""),
+                _target("start-up (warm caches)", result.get("startup_s"), "<=", 5, " s")]
+    rows = result.get("scaling")
+    if rows:
+        big = max(rows, key=lambda row: row["n"])
+        peaks = [row["peak_rss_mb_per_agent"] for row in rows if row["peak_rss_mb_per_agent"] is not None]
+        out += [_target(f"RTF at N = {big['n']}", big["rtf"], ">=", 1, ""),
+                _target("wall-time exponent in N", result.get("scaling_exponent"), "<=", 1, ""),
+                _target("peak RSS per agent", max(peaks) if peaks else None, "<=", 250, " MB")]
+    t = result.get("transport")
+    if t:
+        out.append(_target("plan publish->receive median", t["zenoh"]["median_ms"], "<=", 1, " ms"))
+    return out
+
+
+def _f(v: Any, spec: str = ".2f") -> str:
+    return "n/a" if v is None else format(v, spec) if isinstance(v, (int, float)) else str(v)
+
+
+def format_table(result: dict[str, Any]) -> str:
+    """The readable report."""
+    lines = [f"bench: scenario {result['scenario']}, solver {result['solver_config']}"
+             + (" (--quick)" if result["quick"] else ""), ""]
+    if "solver" in result:
+        s = result
+        lines += [f"OCP solves ({s['instances']['count']} instances of {s['instances']['agents']} agents: "
+                  f"{s['instances']['source']}), wall ms per solve",
+                  f"  {'':10s} {'name':22s} {'first':>8s} {'median':>8s} {'p95':>8s} {'max':>8s} "
+                  f"{'iter':>5s} {'fail':>5s} {'build s':>8s}"]
+        for key in ("solver", "reference", "rti"):
+            r = s[key]
+            lines.append(f"  {key:10s} {r['name']:22s} {_f(r['first_ms'], '8.2f')} "
+                         f"{_f(r['median_ms'], '8.2f')} {_f(r['p95_ms'], '8.2f')} {_f(r['max_ms'], '8.2f')} "
+                         f"{_f(r['iterations_median'], '5.1f')} {r['failures']:5d} {_f(r['build_s'], '8.2f')}")
+        lines += [f"  speedup (reference median / solver median): {s['speedup']:.1f}x", ""]
+    a = result.get("accuracy")
+    if a:
+        lines.append("closed-loop formation metrics, solver vs IPOPT (m): "
+                     "min / max distance error, max shape error")
+        for c in ("edmpc", "dmpc"):
+            row = a[c]
+            fmt = " / ".join(f"{row['solver'][k]:+.4f} vs {row['reference'][k]:+.4f}" for k in row["solver"])
+            lines.append(f"  {c:6s} {fmt}  (max |diff| {row['max_abs_difference_m'] * 100:.2f} cm)")
+        lines.append("")
+    r = result.get("run")
+    if r:
+        lines.append(f"full lockstep runs through the processes ({r['duration_s']:g} s)")
+        for c in ("edmpc", "dmpc"):
+            x = r[c]
+            lines.append(f"  {c:6s} {x['status']:9s} wall {_f(x['wall_s'])} s  RTF {_f(x['rtf'], '.1f')}  "
+                         f"start-up {_f(x['startup_s'])} s  "
+                         f"transport {_f(x['transport_ms_per_step'])} ms/step  solves {_f(x['solves'], 'd')}")
+        lines.append("")
+    if result.get("scaling"):
+        settings = result["scaling_settings"]
+        lines.append(f"scaling: EDMPC, {settings['shape']} formations, {settings['duration_s']:g} s runs")
+        lines.append(f"  {'N':>4s} {'status':9s} {'wall/sim s':>10s} {'RTF':>6s} {'start-up s':>10s} "
+                     f"{'transport ms':>12s} {'peak RSS MB/agent':>18s}")
+        for row in result["scaling"]:
+            lines.append(f"  {row['n']:4d} {row['status']:9s} {_f(row['wall_per_sim_s'], '10.3f')} "
+                         f"{_f(row['rtf'], '6.1f')} {_f(row['startup_s'], '10.2f')} "
+                         f"{_f(row['transport_ms_per_step'], '12.2f')} "
+                         f"{_f(row['peak_rss_mb_per_agent'], '18.0f')}")
+        lines += [f"  fitted exponent of wall time in N: {_f(result.get('scaling_exponent'))}", ""]
+    t = result.get("transport")
+    if t:
+        lines += [f"transport of a plan message ({t['bytes']} bytes)",
+                  f"  msgpack encode+decode  median {t['msgpack']['median_ms']:.3f} ms  p99 "
+                  f"{t['msgpack']['p99_ms']:.3f} ms",
+                  f"  zenoh publish->receive median {t['zenoh']['median_ms']:.3f} ms  "
+                  f"p99 {t['zenoh']['p99_ms']:.3f} ms  (half of the round trip, {t['zenoh']['messages']} messages)",
+                  ""]
+    if result.get("startup_s") is not None:
+        lines += [f"start-up (up -> first step, warm caches): {result['startup_s']:.2f} s", ""]
+    lines.append("targets (reported, not asserted)")
+    for tg in result["targets"]:
+        mark = {True: "met", False: "MISSED", None: "n/a"}[tg["met"]]
+        lines.append(f"  {tg['name']:36s} {_f(tg['value'], '.3g'):>10s}  {tg['target']:>10s}  {mark}")
+    return "\n".join(lines)
+
+
+@contextlib.contextmanager
+def _folder(out: Path | None) -> Iterator[Path]:
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        yield out
+        return
+    tmp = Path(tempfile.mkdtemp(prefix="edmpc-bench-"))
+    try:
+        yield tmp
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def bench(cfg: BenchConfig) -> dict[str, Any]:
+    """Run the sections of ``cfg``; returns the JSON-able result."""
+    sc = load_scenario(cfg.scenario, cfg.overrides)
+    result: dict[str, Any] = {"scenario": sc.name, "solver_config": solver_label(sc.ocp.solver),
+                              "quick": cfg.quick, "skipped": list(cfg.skip)}
+    t0 = time.perf_counter()
+    if "solver" not in cfg.skip:
+        result.update(bench_solver(sc, cfg.instance_duration_s))
+    else:  # warm the compiled-solver cache so the runs' start-up is measured warm
+        agent = resolve(sc).agents[0]
+        LocalOcp(sc.ocp, agent.airframe, agent.dt_s, agent.rk4_substeps)
+    if "accuracy" not in cfg.skip:
+        result["accuracy"] = bench_accuracy(sc)
+    with _folder(cfg.out) as root:
+        if "run" not in cfg.skip:
+            result["run"] = bench_runs(sc, cfg.run_duration_s, root)
+            result["startup_s"] = result["run"]["startup_s"]
+        if "scaling" not in cfg.skip:
+            result.update(bench_scaling(sc, cfg, root))
+    if "transport" not in cfg.skip:
+        result["transport"] = bench_transport(sc, cfg.transport_messages)
+    result["bench_s"] = time.perf_counter() - t0
+    result["targets"] = targets(result)
+    return result
+
+
+def _failed_runs(result: dict[str, Any]) -> list[str]:
+    runs = result.get("run") or {}
+    bad = [f"run {c}" for c in ("edmpc", "dmpc") if runs and runs[c]["status"] == "failed"]
+    bad += [f"scaling N = {row['n']}" for row in result.get("scaling") or [] if row["status"] == "failed"]
+    return bad
 
 
 def run(ns: argparse.Namespace) -> int:
-    """Run the benchmarks."""
-    raise NotImplementedError
+    """Run the benchmarks and print the table (or, with ``--json``, one JSON object)."""
+    cfg = config_from_args(ns)
+    result = bench(cfg)
+    if ns.json:
+        print(json.dumps(result, default=float))
+    else:
+        print(format_table(result))
+    failed = _failed_runs(result)
+    if failed:
+        log.error("bench: %s failed (see the run folders%s)", ", ".join(failed),
+                  f" in {cfg.out}" if cfg.out else "; rerun with --out DIR to keep them")
+        return EXIT_FAILED
+    return EXIT_OK

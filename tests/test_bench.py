@@ -1,0 +1,176 @@
+"""``bench``: the JSON it produces (no timing assertions), its parts, and the scenario generator it uses."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import tomllib
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from network.config import ConfigError
+from orchestrator import bench
+from orchestrator.generate import FormationSpec, formation_mapping, main, offsets, to_toml, tree_edges
+from orchestrator.scenario import load_scenario, resolve
+
+STATS = ("name", "first_ms", "median_ms", "p95_ms", "max_ms", "iterations_median", "failures")
+
+
+@pytest.mark.integration
+def test_quick_bench_json_has_every_key(cli: Callable[..., object]) -> None:
+    run = cli("bench", "--quick", "--json")
+    code = run.wait(600)  # type: ignore[attr-defined]
+    out = run.output()  # type: ignore[attr-defined]
+    assert code == 0, out
+    result = json.loads(next(line for line in reversed(out.splitlines()) if line.startswith("{")))
+    for key in ("solver", "reference", "rti"):
+        assert set(STATS) <= set(result[key]), key
+        assert result[key]["failures"] == 0
+    assert result["reference"]["name"] == "ipopt"
+    assert result["speedup"] > 0
+    assert {"wall_s", "rtf_edmpc", "rtf_dmpc", "transport_ms_per_step"} <= set(result["run"])
+    assert [row["n"] for row in result["scaling"]] == [5, 10]
+    for row in result["scaling"]:
+        assert row["status"] == "completed"
+        assert row["wall_per_sim_s"] > 0 and row["peak_rss_mb_per_agent"] > 0
+    assert result["scaling_exponent"] is not None
+    for part in ("msgpack", "zenoh"):
+        assert {"median_ms", "p99_ms"} <= set(result["transport"][part])
+    assert result["startup_s"] > 0
+    assert {t["name"] for t in result["targets"]} >= {"solver median", "RTI median", "peak RSS per agent"}
+
+
+def _ns(*argv: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    bench.add_arguments(parser)
+    return parser.parse_args(list(argv))
+
+
+@pytest.mark.unit
+def test_quick_settings_and_explicit_options() -> None:
+    cfg = bench.config_from_args(_ns("--quick", "--scaling", "5,8", "--skip", "transport"))
+    assert cfg.quick and cfg.scaling == (5, 8) and cfg.run_duration_s == 10.0
+    assert set(cfg.skip) == {"transport", "accuracy"}
+    full = bench.config_from_args(_ns())
+    assert full.scaling == (5, 10, 20, 40) and full.skip == () and full.run_duration_s is None
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("argv", [("--skip", "bogus"), ("--scaling", "5,x"), ("--scaling", "0")])
+def test_bad_options_name_the_option(argv: tuple[str, ...]) -> None:
+    with pytest.raises(ConfigError):
+        bench.config_from_args(_ns(*argv))
+
+
+@pytest.mark.unit
+def test_fit_exponent() -> None:
+    n = [5, 10, 20, 40]
+    assert bench.fit_exponent(n, [0.3 * x**1.2 for x in n]) == pytest.approx(1.2)
+    assert bench.fit_exponent([5], [1.0]) is None
+    assert bench.fit_exponent([5, 10], [1.0, None]) is None  # type: ignore[list-item]
+
+
+@pytest.mark.unit
+def test_targets_are_reported_met_or_missed() -> None:
+    stats = dict.fromkeys(STATS, 1.0)
+    result = {"solver": {**stats, "median_ms": 4.0, "p95_ms": 20.0}, "reference": stats, "speedup": 5.0,
+              "rti": {**stats, "median_ms": 2.0}, "transport": {"zenoh": {"median_ms": 0.2}}}
+    marks = {t["name"]: t["met"] for t in bench.targets(result)}
+    assert marks == {"solver median": True, "solver p95": False, "speedup over IPOPT": True,
+                     "RTI median": True, "plan publish->receive median": True}
+
+
+@pytest.mark.unit
+def test_plan_message_has_the_broadcast_size_and_round_trips() -> None:
+    from network import wire
+
+    sc = load_scenario("paper")
+    msg = bench.plan_message(sc)
+    assert msg.states.shape == (sc.ocp.horizon_steps + 1 + resolve(sc).agents[0].broadcast.pad_steps, 12)
+    back = wire.decode(wire.encode(msg), wire.PlanMessage, sender=1)
+    assert back.genuine == msg.genuine and (back.states == msg.states).all()
+
+
+@pytest.mark.unit
+def test_rss_sampler_finds_the_agent_processes_of_its_run() -> None:
+    code = "import sys, time; sys.stdout.write('up\\n'); sys.stdout.flush(); time.sleep(30)"
+    mine, other = (subprocess.Popen([sys.executable, "-c", code, "-m", "agents", "--run", run],
+                                    stdout=subprocess.PIPE) for run in ("r1", "r2"))
+    try:
+        assert mine.stdout.readline() == b"up\n" and other.stdout.readline() == b"up\n"  # type: ignore[union-attr]
+        sampler = bench.RssSampler("r1")
+        sampler.sample()
+        assert set(sampler.peak_kb) == {mine.pid}
+        summary = sampler.summary()
+        assert summary["agents_sampled"] == 1 and summary["peak_rss_mb_per_agent"] > 1
+    finally:
+        for p in (mine, other):
+            p.kill()
+            p.wait()
+
+
+# ------------------------------------------------------------------------------------- scenario generator
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("shape", ["v", "grid"])
+@pytest.mark.parametrize("n", [1, 2, 5, 10, 40])
+def test_generated_formation_is_a_shallow_tree_of_out_degree_at_most_three(shape: str, n: int) -> None:
+    sc = load_scenario(f"gen:{shape}:{n}")
+    ids = [v.id for v in sc.vehicles]
+    assert ids == list(range(1, n + 1)) and sc.leader_id == 1
+    assert sc.vehicles[0].offset_m == (0.0, 0.0, 0.0)
+    edges = sc.topology.edges
+    assert len(edges) == n - 1
+    assert sorted(dst for _, dst in edges) == ids[1:]  # one parent each: a tree
+    assert max((sum(1 for s, _ in edges if s == i) for i in ids), default=0) <= 3
+    depth = {1: 0}
+    for src, dst in edges:  # parents come first, so depth is defined along the list
+        depth[dst] = depth[src] + 1
+    assert max(depth.values()) <= max(1, math.ceil(math.log(max(n, 2), 2)) + 2)
+    pos = [v.offset_m for v in sc.vehicles]
+    assert min((math.dist(a, b) for i, a in enumerate(pos) for b in pos[i + 1:]), default=1.0) >= 1.0 - 1e-5
+    assert all(v.initial_position_m[2] == 0.0 for v in sc.vehicles)
+    resolve(sc)  # every slice validates
+
+
+@pytest.mark.unit
+def test_generated_scenario_inherits_the_paper_and_takes_options() -> None:
+    paper = load_scenario("paper")
+    sc = load_scenario("gen:grid:20:spacing=1.5,fanout=2", ("duration_s=10",))
+    assert sc.name == "gen-grid-20" and sc.duration_s == 10.0 and sc.ocp == paper.ocp
+    assert max(sum(1 for s, _ in sc.topology.edges if s == v.id) for v in sc.vehicles) <= 2
+    assert max(abs(v.offset_m[0]) for v in sc.vehicles) == pytest.approx(1.5 * 3)  # 5 columns, 4 rows
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("name", ["gen:x:5", "gen:v:0", "gen:v", "gen:v:5:fanout=4", "gen:v:5:colour=red",
+                                  "gen:v:five"])
+def test_bad_generated_names_are_config_errors(name: str) -> None:
+    with pytest.raises(ConfigError):
+        load_scenario(name)
+
+
+@pytest.mark.unit
+def test_toml_text_round_trips_and_the_cli_writes_it(tmp_path: Path) -> None:
+    spec = FormationSpec("v", 7)
+    mapping = formation_mapping(spec)
+    assert tomllib.loads(to_toml(mapping)) == mapping
+    out = tmp_path / "v7.toml"
+    assert main(["v", "7", "--out", str(out)]) == 0
+    assert load_scenario(str(out)).topology.edges == load_scenario("gen:v:7").topology.edges
+    assert main(["v", "0"]) == 2
+
+
+@pytest.mark.unit
+def test_tree_edges_prefer_short_links_over_depth() -> None:
+    line = [(float(-i), 0.0, 0.0) for i in range(6)]
+    assert tree_edges(line, 3, hop_cost_m=0.0) == [(0, 1), (1, 2), (2, 3), (3, 4), (4, 5)]  # a chain
+    shallow = tree_edges(line, 3, hop_cost_m=100.0)
+    assert [p for p, _ in shallow].count(0) == 3  # depth costs more than length: the root fills up first
+    assert len(offsets(FormationSpec("grid", 9))) == 9
