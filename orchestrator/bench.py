@@ -114,7 +114,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shape", choices=("v", "grid"), default="v", help="formation of the scaling runs")
     parser.add_argument("--scaling-duration", type=float, help="simulated s of each scaling run (60)")
     parser.add_argument("--transport-messages", type=int, help="messages per transport measurement (1000)")
-    parser.add_argument("--skip", default="", help=f"comma-separated sections to leave out: {', '.join(SECTIONS)}")
+    parser.add_argument("--skip", default="", help=f"sections to leave out: {','.join(SECTIONS)}")
     parser.add_argument("--out", type=Path, help="keep the run folders here (default: a temporary folder)")
 
 
@@ -149,12 +149,12 @@ def _stats(name: str, ms: Sequence[float], iterations: Sequence[int], failures: 
 
 def solver_label(sc: SolverConfig) -> str:
     """``sqp-hpipm+rti+jit``-style name of a solver configuration."""
-    return sc.name + ("+rti" if sc.rti else "") + ("+jit" if sc.jit else "")
+    return sc.name + ("+rti" if sc.rti else "") + ("+jit" if sc.jit and sc.name.startswith("sqp-") else "")
 
 
 def reference_solver(sc: SolverConfig) -> SolverConfig:
     """The IPOPT reference: nlpsol, expand, MUMPS, primal-dual warm start, the configured limits."""
-    return SolverConfig(name="ipopt", max_iter=max(sc.max_iter, 200), tol=1e-6, warm_start=True)
+    return SolverConfig(name="ipopt", max_iter=max(sc.max_iter, 200), tol=1e-6, warm_start=True, jit=False)
 
 
 def rti_solver(sc: SolverConfig) -> SolverConfig:
@@ -430,7 +430,8 @@ def format_table(result: dict[str, Any]) -> str:
             r = s[key]
             lines.append(f"  {key:10s} {r['name']:22s} {_f(r['first_ms'], '8.2f')} "
                          f"{_f(r['median_ms'], '8.2f')} {_f(r['p95_ms'], '8.2f')} {_f(r['max_ms'], '8.2f')} "
-                         f"{_f(r['iterations_median'], '5.1f')} {r['failures']:5d} {_f(r['build_s'], '8.2f')}")
+                         f"{_f(r['iterations_median'], '5.1f')} {r['failures']:5d} "
+                         f"{_f(r['build_s'], '8.2f')}")
         lines += [f"  speedup (reference median / solver median): {s['speedup']:.1f}x", ""]
     a = result.get("accuracy")
     if a:
@@ -467,7 +468,8 @@ def format_table(result: dict[str, Any]) -> str:
                   f"  msgpack encode+decode  median {t['msgpack']['median_ms']:.3f} ms  p99 "
                   f"{t['msgpack']['p99_ms']:.3f} ms",
                   f"  zenoh publish->receive median {t['zenoh']['median_ms']:.3f} ms  "
-                  f"p99 {t['zenoh']['p99_ms']:.3f} ms  (half of the round trip, {t['zenoh']['messages']} messages)",
+                  f"p99 {t['zenoh']['p99_ms']:.3f} ms  "
+                  f"(half of the round trip, {t['zenoh']['messages']} messages)",
                   ""]
     if result.get("startup_s") is not None:
         lines += [f"start-up (up -> first step, warm caches): {result['startup_s']:.2f} s", ""]
