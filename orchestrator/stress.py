@@ -913,7 +913,8 @@ def sweep(cfg: StressConfig) -> tuple[list[Row], int]:
     if not cfg.quiet:
         print("\n".join(str(p) for p in paths), flush=True)
     if interrupted:
-        print(f"interrupted after {len(results)} of {len(tasks)} runs", file=sys.stderr)
+        finished = sum(r.status != "interrupted" for r in results)
+        print(f"interrupted: {finished} of {len(tasks)} runs finished", file=sys.stderr)
         return final, EXIT_INTERRUPTED
     failed = sorted({(str(r.run_dir), r.failure) for r in final if r.status in ("failed", "interrupted")})
     for run_dir, failure in failed:

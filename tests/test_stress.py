@@ -1,0 +1,222 @@
+"""``python -m orchestrator stress``: option parsing and grid expansion, the outputs and exit codes with a
+stand-in for the runs, and (marker ``stress``) a reduced sweep through real processes."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import signal
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import pytest
+
+from orchestrator import stress
+from orchestrator.__main__ import main
+from tests.conftest import Cli, pid_alive, wait_for
+
+
+def parse(*argv: str) -> stress.StressConfig:
+    parser = argparse.ArgumentParser()
+    stress.add_arguments(parser)
+    return stress.config_from_args(parser.parse_args(list(argv)))
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+# ------------------------------------------------------------------------------------------ grid and options
+@pytest.mark.unit
+def test_defaults_are_the_full_sweep() -> None:
+    cfg = parse()
+    assert cfg.max_delays == (1, 2, 4, 6, 8, 12) and cfg.losses == (0.0, 0.1, 0.3)
+    assert cfg.controllers == ("edmpc", "dmpc") and cfg.seeds == 3 and cfg.scenario == "paper"
+    assert [t.text for t in cfg.profiles] == ["uniform"]
+    points = stress.expand(cfg)
+    assert len(points) == 6 * 3 * 2 * 3 == len({p.run_key for p in points})
+    texts = {p.delay_profile for p in points}
+    assert {"none", "none+loss:p=0.1", "uniform:min=1,max=4", "uniform:min=1,max=12+loss:p=0.3"} <= texts
+    assert {p.seed for p in points} == {0, 1, 2}
+
+
+@pytest.mark.unit
+def test_each_law_is_instantiated_with_tau_bar_and_composed_with_loss() -> None:
+    cfg = parse("--profiles", "uniform,spikes:p=0.1,reorder,constant", "--max-delay", "1,4",
+                "--loss", "0,0.2", "--controllers", "edmpc", "--seeds", "2")
+    points = stress.expand(cfg)
+    assert len(points) == 4 * 2 * 2 * 2
+    by = {(p.profile, p.max_delay_steps, p.loss): p.delay_profile for p in points}
+    assert by[("uniform", 4, 0.0)] == "uniform:min=1,max=4"
+    assert by[("spikes:p=0.1", 4, 0.2)] == "spikes:base=1,max=4,p=0.1+loss:p=0.2"
+    assert by[("reorder", 4, 0.2)] == "reorder:min=1,max=4+loss:p=0.2"
+    assert by[("constant", 4, 0.0)] == "constant:tau=4"
+    assert {by[(t.text, 1, 0.2)] for t in cfg.profiles} == {"none+loss:p=0.2"}  # τ̄ = 1 is the ideal network
+    # τ̄ = 1 is one run whatever the law: the grid points share it
+    tasks, run_of = stress.plan_tasks(cfg, points, Path("/tmp/x"))
+    assert len(tasks) == 2 * 2 + 4 * 2 * 2
+    assert len({run_of[i] for i, p in enumerate(points) if p.max_delay_steps == 1}) == 2 * 2
+    assert all(t.scenario.controller == "edmpc" for t in tasks)
+    assert len({t.run_id for t in tasks}) == len({t.run_dir for t in tasks}) == len(tasks)
+
+
+@pytest.mark.unit
+def test_profile_items_keep_their_parameters_and_extra_parts() -> None:
+    assert stress._items("spikes:p=0.1,base=2,uniform") == ["spikes:p=0.1,base=2", "uniform"]
+    assert stress._items("uniform+burst:p_gb=0.05,p_bg=0.3,reorder") == ["uniform+burst:p_gb=0.05,p_bg=0.3",
+                                                                         "reorder"]
+    assert stress._items("uniform;spikes:p=0.3") == ["uniform", "spikes:p=0.3"]
+    t = stress.parse_template("uniform:min=2+burst:p_gb=0.05,p_bg=0.3")
+    assert t.instantiate(6) == "uniform:min=2,max=6+burst:p_gb=0.05,p_bg=0.3"
+    assert t.instantiate(1) == "none+burst:p_gb=0.05,p_bg=0.3"
+    assert stress.parse_template("none").instantiate(8) == "none"
+
+
+@pytest.mark.unit
+def test_sweep_values_are_applied_with_set_semantics() -> None:
+    cfg = parse("--max-delay", "4", "--loss", "0", "--controllers", "edmpc", "--seeds", "1",
+                "--sweep", "trigger.max_interval_steps=3;7", "--sweep", "broadcast.padding=hold;velocity",
+                "--set", "disturbance.bound=0.01", "--duration", "5")
+    points = stress.expand(cfg)
+    assert len(points) == 4
+    tasks, _ = stress.plan_tasks(cfg, points, Path("/tmp/x"))
+    got = {(t.scenario.trigger.max_interval_steps, t.scenario.broadcast.padding) for t in tasks}
+    assert got == {(3, "hold"), (3, "velocity"), (7, "hold"), (7, "velocity")}
+    assert all(t.scenario.disturbance.bound == 0.01 and t.scenario.duration_s == 5.0 for t in tasks)
+    assert stress.csv_columns(cfg.sweep_keys)[4:6] == ["trigger.max_interval_steps", "broadcast.padding"]
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize(("args", "option"), [
+    (["--max-delay", "0,4"], "--max-delay"),
+    (["--max-delay", "two"], "--max-delay"),
+    (["--loss", "1.5"], "--loss"),
+    (["--loss", "0,x"], "--loss"),
+    (["--profiles", "loss"], "--profiles"),
+    (["--profiles", "uniform:foo=1"], "--profiles"),
+    (["--profiles", "uniform:min=5", "--max-delay", "4"], "--profiles"),
+    (["--profiles", "uniform+loss:p=0.1", "--loss", "0.2"], "--profiles"),
+    (["--controllers", "edmpc,mpc"], "--controllers"),
+    (["--seeds", "0"], "--seeds"),
+    (["--jobs", "0"], "--jobs"),
+    (["--duration", "-1"], "--duration"),
+    (["--sweep", "trigger.max_interval_steps"], "--sweep"),
+    (["--sweep", "trigger.max_interval_steps=3;abc"], "--sweep"),
+    (["--sweep", "trigger.no_such_key=1;2"], "--sweep"),
+    (["--sweep", "network.profile=none;uniform:min=1,max=2"], "--sweep"),
+    (["--set", "seed=4"], "--set"),
+    (["--set", "trigger.zeta=[1]"], "--set"),
+    (["--scenario", "no-such-scenario"], "--scenario"),
+])
+def test_bad_options_exit_2_naming_the_option(args: list[str], option: str, tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["stress", "--out", str(tmp_path / "s"), *args]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {option}"), err
+    assert not (tmp_path / "s").exists()  # nothing ran
+
+
+# ------------------------------------------------------------------------------- outputs and exit codes
+def fake_fields(error: float, solves: int = 100) -> dict[str, float | int | None]:
+    return {**dict.fromkeys(stress.METRIC_COLUMNS, 0), "distance_error_min_m": -error / 2,
+            "distance_error_max_m": error, "distance_error_abs_max_m": error,
+            "distance_error_rms_m": error / 3, "solves": solves, "broadcasts": solves // 2,
+            "aoi_max_steps": 9}
+
+
+@pytest.mark.unit
+def test_outputs_and_exit_3_naming_the_failed_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    def fake_runs(tasks: Sequence[stress.RunTask], jobs: int,
+                  on_result: Callable[[stress.RunResult], None]) -> list[stress.RunResult]:
+        out = []
+        for t in tasks:
+            tau = t.scenario.network.profile
+            if "max=4" in tau and "loss" in tau:
+                result = stress.RunResult(t.index, "failed", "agent 3 (pid 1) exited with code 1", {}, 1.0)
+            elif "max=4" in tau:
+                result = stress.RunResult(t.index, "diverged", "", fake_fields(7.5), 1.0)
+            else:
+                result = stress.RunResult(t.index, "completed", "", fake_fields(0.05), 1.0)
+            on_result(result)
+            out.append(result)
+        return out
+
+    monkeypatch.setattr(stress, "run_tasks", fake_runs)
+    out = tmp_path / "s"
+    code = main(["stress", "--out", str(out), "--max-delay", "1,4", "--loss", "0,0.1", "--seeds", "1",
+                 "--controllers", "edmpc,dmpc"])
+    assert code == 3
+    captured = capsys.readouterr()
+    failed = [line for line in captured.err.splitlines() if line.startswith("failed:")]
+    assert len(failed) == 2 and all("agent 3" in line and "-t4-l0.1-" in line for line in failed)
+    assert "[8/8]" in captured.out
+    rows = read_csv(out / "stress.csv")
+    assert len(rows) == 8 and list(rows[0]) == stress.csv_columns(())
+    assert {(r["max_delay_steps"], r["loss"], r["status"]) for r in rows} == {
+        ("1", "0.0", "completed"), ("1", "0.1", "completed"), ("4", "0.0", "diverged"),
+        ("4", "0.1", "failed")}
+    md = (out / "stress.md").read_text()
+    assert "| 4 | **7.500** ✗ | failed |" in md
+    assert "edmpc, loss 0: holds up to τ̄ = 1, breaks at τ̄ = 4" in md
+    assert "## Failed runs" in md and md.count("exited with code 1") == 2
+    assert (out / "stress.png").stat().st_size > 10_000
+
+
+# ------------------------------------------------------------------------------ the reduced sweep (CI)
+@pytest.mark.stress
+def test_reduced_sweep_through_real_processes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "sweep"
+    code = main(["stress", "--controllers", "edmpc", "--max-delay", "1,4", "--loss", "0,0.3", "--seeds", "1",
+                 "--jobs", "2", "--duration", "20", "--set", "keeping_from_s=10", "--out", str(out)])
+    progress = capsys.readouterr().out
+    assert code == 0, progress
+    assert progress.count("/4] edmpc uniform") == 4
+    rows = read_csv(out / "stress.csv")
+    assert len(rows) == 4
+    assert {(r["delay_profile"], r["controller"], r["seed"]) for r in rows} == {
+        ("none", "edmpc", "0"), ("none+loss:p=0.3", "edmpc", "0"), ("uniform:min=1,max=4", "edmpc", "0"),
+        ("uniform:min=1,max=4+loss:p=0.3", "edmpc", "0")}
+    for r in rows:
+        assert r["status"] in ("completed", "diverged"), r
+        run_dir = Path(r["run_dir"])
+        metrics = json.loads((run_dir / "metrics.json").read_text())
+        assert float(r["distance_error_max_m"]) == metrics["formation"]["distance_error_max_m"]
+        assert int(r["solves"]) == metrics["totals"]["solves"] > 0
+        assert int(r["dropped"]) > 0 if r["loss"] == "0.3" else int(r["dropped"]) == 0
+        manifest = json.loads((run_dir / "manifest.json").read_text())
+        assert manifest["status"] == r["status"]
+        assert not [p["pid"] for p in manifest["processes"] if p["pid"] and pid_alive(p["pid"])]
+    ideal = next(r for r in rows if r["delay_profile"] == "none")
+    assert float(ideal["distance_error_abs_max_m"]) < 0.2
+    md = (out / "stress.md").read_text()
+    assert "| τ̄ (steps) | loss 0 | loss 0.3 |" in md and "### edmpc" in md
+    assert (out / "stress.png").stat().st_size > 10_000
+
+
+def _run_pids(out: Path) -> list[int]:
+    pids = []
+    for path in out.glob("runs/*/manifest.json"):
+        try:
+            pids += [p["pid"] for p in json.loads(path.read_text())["processes"] if p["pid"]]
+        except (json.JSONDecodeError, KeyError):
+            pass  # being rewritten
+    return pids
+
+
+@pytest.mark.stress
+def test_sigterm_stops_the_runs_and_writes_what_finished(tmp_path: Path, cli: Callable[..., Cli]) -> None:
+    out = tmp_path / "sweep"
+    c = cli("stress", "--controllers", "edmpc", "--max-delay", "1", "--loss", "0", "--seeds", "3",
+            "--jobs", "1", "--duration", "20", out=out)
+    wait_for(lambda: any(p for p in _run_pids(out)), 180, "the first run's processes")
+    os.kill(c.proc.pid, signal.SIGTERM)
+    assert c.wait(60) == 130
+    assert "interrupted: 0 of 3 runs finished" in c.output()
+    rows = read_csv(out / "stress.csv")
+    assert [r["status"] for r in rows] == ["interrupted"]
+    assert (out / "stress.md").exists()
+    assert not [pid for pid in _run_pids(out) if pid_alive(pid)]
