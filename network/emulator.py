@@ -186,3 +186,6 @@ class NetworkNode:
             id=0, seq=0, k=self._step, role="network", state="done",
             counters={"rejected": self.rejected, "pending": len(self._timers)},
         )
+
+    def close(self) -> None:
+        """Nothing to release."""
