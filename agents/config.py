@@ -60,6 +60,8 @@ class SolverConfig:
         jit: ``sqp-*`` only: compile the NLP's Jacobian to C with gcc once and keep it in the cache
             (``$EDMPC_CACHE`` or ``~/.cache/edmpc-sil``, keyed by a hash of the NLP and the casadi version);
             without a working compiler the uncompiled one is used.
+        fallback: ``ipopt``: a failed solve of another solver is retried by IPOPT from the same start
+            (``status`` then reads ``<status> -> ipopt: <IPOPT's status>``); ``none``: reported as failed.
     """
 
     name: SolverName = "ipopt"
@@ -69,6 +71,7 @@ class SolverConfig:
     tol_du: float = 1e-2
     warm_start: bool = True
     jit: bool = True
+    fallback: Literal["ipopt", "none"] = "ipopt"
 
     def __post_init__(self) -> None:
         check(self.max_iter >= 1, "max_iter", f"must be >= 1, got {self.max_iter}")

@@ -401,12 +401,15 @@ class NlpSolver:
     """The ``nlpsol`` of the stage-wise problem that :class:`SolverConfig` names.
 
     With ``rti`` it holds two: one SQP step per solve when warm, and the full SQP for a cold start (one step
-    from a held state would be a poor first plan).
+    from a held state would be a poor first plan). With ``fallback = "ipopt"`` a failed solve is retried by
+    IPOPT (the Gauss–Newton SQP converges linearly, slowly in the far-from-reference fly-ins of large
+    generated formations, where IPOPT needs up to 90 iterations too).
     """
 
     def __init__(self, sc: SolverConfig, pb: StagedProblem) -> None:
         self.sc, self.pb = sc, pb
         self.compiled = False
+        self._fallback: NlpSolver | None = None
         jac_fg = None
         if sc.jit and sc.name.startswith("sqp-"):
             jac_fg = compiled_jacobian(pb)
@@ -423,13 +426,30 @@ class NlpSolver:
             plugin, opts = solver_options(full, pb, jac_fg)
             self.cold = ca.nlpsol(name + "_cold", plugin, pb.nlp, opts)
 
+    def solve(self, w0: np.ndarray, p: np.ndarray, lam: tuple[np.ndarray, np.ndarray] | None,
+              cold: bool = False) -> SolveResult:
+        """One solve from ``w0`` with parameters ``p`` and, if given, the previous solve's multipliers.
+
+        When it fails and ``fallback`` is ``ipopt``, IPOPT solves the same instance from the same start (built
+        on the first failure); the status then reads ``<own status> -> ipopt: <IPOPT's status>``.
+        """
+        res = self._solve(w0, p, lam, cold)
+        if res.success or self.sc.fallback == "none" or self.sc.name == "ipopt":
+            return res
+        if self._fallback is None:
+            log.info("%s failed (%s): building the IPOPT fallback", self.sc.name, res.status)
+            self._fallback = NlpSolver(SolverConfig(name="ipopt", max_iter=max(self.sc.max_iter, 200),
+                                                    tol=self.sc.tol, warm_start=self.sc.warm_start), self.pb)
+        alt = self._fallback.solve(w0, p, lam)
+        return dataclasses.replace(alt, iterations=res.iterations + alt.iterations,
+                                   status=f"{res.status} -> ipopt: {alt.status}")
+
     def _infeasibility(self, w: np.ndarray, g: np.ndarray) -> float:
         pb = self.pb
         return max(_violation(w, pb.lbw, pb.ubw), _violation(g, pb.lbg, pb.ubg))
 
-    def solve(self, w0: np.ndarray, p: np.ndarray, lam: tuple[np.ndarray, np.ndarray] | None,
-              cold: bool = False) -> SolveResult:
-        """One solve from ``w0`` with parameters ``p`` and, if given, the previous solve's multipliers."""
+    def _solve(self, w0: np.ndarray, p: np.ndarray, lam: tuple[np.ndarray, np.ndarray] | None,
+               cold: bool) -> SolveResult:
         pb = self.pb
         fn = self.cold if cold else self.function
         args = {"x0": w0, "p": p, **self._bounds}
@@ -437,11 +457,11 @@ class NlpSolver:
             args["lam_x0"], args["lam_g0"] = lam
         try:
             out = fn(**args)
+            stats = fn.stats()
         except RuntimeError as exc:  # e.g. a QP that fails inside sqpmethod: a failed solve, not an error
             log.debug("%s raised: %s", self.sc.name, exc)
             nan = np.full(len(w0), np.nan)
             return SolveResult(nan, nan, np.full(len(pb.lbg), np.nan), False, 0, _first_line(exc))
-        stats = fn.stats()
         status = str(stats.get("return_status", ""))
         w = np.array(out["x"]).ravel()
         success = bool(stats.get("success", False)) or status == "Solved_To_Acceptable_Level"

@@ -140,11 +140,12 @@ def config_from_args(ns: argparse.Namespace) -> BenchConfig:
 # ---------------------------------------------------------------------------------------------------- solver
 
 
-def _stats(name: str, ms: Sequence[float], iterations: Sequence[int], failures: int) -> dict[str, Any]:
+def _stats(name: str, ms: Sequence[float], iterations: Sequence[int], failures: int,
+           fallbacks: int) -> dict[str, Any]:
     a = np.asarray(ms, dtype=float)
     return {"name": name, "solves": len(a), "first_ms": float(a[0]), "median_ms": float(np.median(a)),
             "p95_ms": float(np.percentile(a, 95)), "max_ms": float(a.max()),
-            "iterations_median": float(np.median(iterations)), "failures": failures}
+            "iterations_median": float(np.median(iterations)), "failures": failures, "fallbacks": fallbacks}
 
 
 def solver_label(sc: SolverConfig) -> str:
@@ -154,7 +155,8 @@ def solver_label(sc: SolverConfig) -> str:
 
 def reference_solver(sc: SolverConfig) -> SolverConfig:
     """The IPOPT reference: nlpsol, expand, MUMPS, primal-dual warm start, the configured limits."""
-    return SolverConfig(name="ipopt", max_iter=max(sc.max_iter, 200), tol=1e-6, warm_start=True, jit=False)
+    return SolverConfig(name="ipopt", max_iter=max(sc.max_iter, 200), tol=1e-6, warm_start=True, jit=False,
+                        fallback="none")
 
 
 def rti_solver(sc: SolverConfig) -> SolverConfig:
@@ -192,6 +194,7 @@ def bench_solver(sc: Scenario, duration_s: float) -> dict[str, Any]:
     ms: dict[str, list[float]] = {k: [] for k in solvers}
     its: dict[str, list[int]] = {k: [] for k in solvers}
     fails = dict.fromkeys(solvers, 0)
+    fallbacks = dict.fromkeys(solvers, 0)
     for sequence in owners.values():
         for ocp in ocps.values():
             ocp.reset_warm_start()
@@ -201,9 +204,10 @@ def bench_solver(sc: Scenario, duration_s: float) -> dict[str, Any]:
                 ms[key].append(sol.solve_ms)
                 its[key].append(sol.iterations)
                 fails[key] += not sol.success
+                fallbacks[key] += " -> ipopt" in sol.status
     out: dict[str, Any] = {}
     for key, solver in solvers.items():
-        out[key] = _stats(solver_label(solver), ms[key], its[key], fails[key])
+        out[key] = _stats(solver_label(solver), ms[key], its[key], fails[key], fallbacks[key])
         out[key]["build_s"] = build_s[key]
         out[key]["compiled"] = ocps[key].compiled
     out["speedup"] = out["reference"]["median_ms"] / out["solver"]["median_ms"]
@@ -425,12 +429,12 @@ def format_table(result: dict[str, Any]) -> str:
         lines += [f"OCP solves ({s['instances']['count']} instances of {s['instances']['agents']} agents: "
                   f"{s['instances']['source']}), wall ms per solve",
                   f"  {'':10s} {'name':22s} {'first':>8s} {'median':>8s} {'p95':>8s} {'max':>8s} "
-                  f"{'iter':>5s} {'fail':>5s} {'build s':>8s}"]
+                  f"{'iter':>5s} {'fail':>5s} {'fallb':>5s} {'build s':>8s}"]
         for key in ("solver", "reference", "rti"):
             r = s[key]
             lines.append(f"  {key:10s} {r['name']:22s} {_f(r['first_ms'], '8.2f')} "
                          f"{_f(r['median_ms'], '8.2f')} {_f(r['p95_ms'], '8.2f')} {_f(r['max_ms'], '8.2f')} "
-                         f"{_f(r['iterations_median'], '5.1f')} {r['failures']:5d} "
+                         f"{_f(r['iterations_median'], '5.1f')} {r['failures']:5d} {r['fallbacks']:5d} "
                          f"{_f(r['build_s'], '8.2f')}")
         lines += [f"  speedup (reference median / solver median): {s['speedup']:.1f}x", ""]
     a = result.get("accuracy")

@@ -103,14 +103,23 @@ def test_warm_start_cuts_iterations() -> None:
 
 @pytest.mark.parametrize("name", ["ipopt", "fatrop", "sqp-hpipm"])
 def test_an_iteration_limit_is_a_reported_failure(name: str) -> None:
-    sol = _ocp(SolverConfig(name=name, max_iter=1)).solve(*_instance(), None)
+    sol = _ocp(SolverConfig(name=name, max_iter=1, fallback="none")).solve(*_instance(), None)
     assert not sol.success
     assert sol.status
     assert np.all(np.isfinite(sol.states)) and np.all(np.isfinite(sol.thrusts))
 
 
-@pytest.mark.parametrize("solver", [SolverConfig(name="sqp-hpipm"), SolverConfig(name="sqp-hpipm", rti=True)],
-                         ids=["sqp", "rti"])
+def test_a_failed_solve_falls_back_to_ipopt(reference: OcpSolution) -> None:
+    ocp = _ocp(SolverConfig(name="sqp-hpipm", max_iter=1))  # fallback = "ipopt" by default
+    sol = ocp.solve(*_instance(), None)
+    assert sol.success
+    assert sol.status == "Maximum_Iterations_Exceeded -> ipopt: Solve_Succeeded"
+    np.testing.assert_allclose(sol.states, reference.states, atol=1e-6)
+
+
+@pytest.mark.parametrize("solver", [SolverConfig(name="sqp-hpipm"), SolverConfig(name="sqp-hpipm", rti=True),
+                                    SolverConfig(name="sqp-hpipm", fallback="none")],
+                         ids=["sqp", "rti", "no-fallback"])
 def test_a_solver_error_is_a_reported_failure_not_an_exception(solver: SolverConfig) -> None:
     x0, ref, prev, mask = _instance()
     ref[3, 0] = np.nan  # casadi refuses NaN inputs: the solve fails, the agent runs its shifted plan
