@@ -184,7 +184,9 @@ class NetworkNode:
         """The node's final account."""
         return wire.StatusMessage(
             id=0, seq=0, k=self._step, role="network", state="done",
-            counters={"rejected": self.rejected, "pending": len(self._timers)},
+            # link messages scheduled but not delivered when the run ended: counted as sent, not in messages.csv
+            counters={"rejected": self.rejected,
+                      "in_flight": self.scheduler.pending() if self.cfg.clock == "lockstep" else len(self._timers)},
         )
 
     def close(self) -> None:

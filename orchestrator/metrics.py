@@ -196,8 +196,10 @@ def network_metrics(rec: Recording, agents_total: dict[str, Any]) -> dict[str, A
         if longest > info.neighbour_timeout_s + _EPS:
             silent[name] = longest
     others = ("network", "plant")
+    in_flight = rec.counter("network", 0, "in_flight")
     return {
-        "sent": len(records),
+        "sent": len(records) + in_flight,
+        "in_flight": in_flight,
         "delivered": int(delays.size),
         "dropped": len(records) - int(delays.size),
         "rejected": agents_total["rejected"] + sum(rec.counter(r, 0, "rejected") for r in others),

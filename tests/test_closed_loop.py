@@ -35,6 +35,11 @@ def test_paper_edmpc_inside_the_papers_band() -> None:
     assert not m["diverged"] and m["min_separation_m"] is not None
     assert np.isfinite(rec.states).all()
     assert m["totals"]["solver_failures"] == 0
+    # one link message per broadcast per out-neighbour, delivered, dropped or still in flight at the end
+    per_agent, net = m["per_agent"], m["network"]
+    out_degree = {"1": 2, "2": 1, "3": 1, "4": 0, "5": 0}
+    assert net["sent"] == sum(per_agent[i]["broadcasts"] * d for i, d in out_degree.items())
+    assert net["sent"] == net["delivered"] + net["dropped"] + net["in_flight"]
     # every follower composes the formation: its own keeping-phase error is small too
     for fid, f in m["formation"]["per_follower"].items():
         assert abs(f["distance_error_max_m"]) < 0.19 and abs(f["distance_error_min_m"]) < 0.21, fid
