@@ -163,7 +163,7 @@ def rti_solver(sc: SolverConfig) -> SolverConfig:
     """The real-time-iteration variant of the configured solver (``sqp-hpipm`` when it is not an SQP)."""
     if sc.name.startswith("sqp-"):
         return dataclasses.replace(sc, rti=True)
-    return SolverConfig(name="sqp-hpipm", rti=True, jit=True, tol_du=1e-3)
+    return SolverConfig(name="sqp-hpipm", rti=True, jit=sc.jit, tol=sc.tol, tol_du=sc.tol_du)
 
 
 def record_instances(sc: Scenario, duration_s: float) -> list[OcpInstance]:
