@@ -169,5 +169,9 @@ def _serve(opts: ProcessOptions, node: Node, bus: ZenohBus, keys: KeySpace, stop
             return EXIT_FAILED
     final = node.status()
     bus.publish(keys.status(opts.role, opts.id), wire.encode(final))
+    # Linger until the orchestrator, which waits for every final status, lets go of its token: closing the
+    # session at once can lose the status still on its way (bounded: the orchestrator may be gone).
+    if not stop.signalled:
+        bus.pump_until(lambda: orphaned_at[0] is not None, opts.orphan_grace_s + 3.0)
     log.info("%s %d stopped (%s)", opts.role, opts.id, stop.reason)
     return EXIT_INTERRUPTED if stop.signalled else EXIT_OK

@@ -320,7 +320,8 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
             t_end = time.monotonic()
             status = "completed"
             _stop_all(bus, keys, "completed")
-            bus.pump_until(lambda: set(expected) <= finals, opts.stop_timeout_s)
+            if not bus.pump_until(lambda: set(expected) <= finals, opts.stop_timeout_s):
+                log.warning("no final status from %s: their counters are missing", sorted(set(expected) - finals))
     except _Interrupted as exc:
         status, failure = "interrupted", f"interrupted by {exc}"
     except _RunFailed as exc:

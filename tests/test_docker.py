@@ -10,7 +10,6 @@ processes on the loopback, the router's address translated from ``router`` to 12
 from __future__ import annotations
 
 import argparse
-import ast
 import json
 import os
 import re
@@ -160,29 +159,14 @@ services:
 # Commands against the real parsers
 
 
-def router_parser() -> argparse.ArgumentParser:
-    """The parser ``python -m orchestrator.router`` builds, taken from its ``__main__`` block."""
-    import orchestrator.router as module
-
-    tree = ast.parse(Path(module.__file__).read_text())
-    main_block = next(node for node in tree.body
-                      if isinstance(node, ast.If) and "__main__" in ast.unparse(node.test))
-    statements = [s for s in main_block.body
-                  if "parse_args" not in ast.unparse(s) and "sys.exit" not in ast.unparse(s)]
-    namespace = dict(vars(module))
-    exec(compile(ast.Module(body=statements, type_ignores=[]), module.__file__, "exec"), namespace)  # noqa: S102
-    parser = namespace["parser"]
-    assert isinstance(parser, argparse.ArgumentParser)
-    return parser
-
-
 def parse(module: str, args: list[str]) -> argparse.Namespace:
     """``args`` parsed by the parser of ``python -m module``; an argparse error fails the test."""
+    from orchestrator import router
     from orchestrator.__main__ import _parser
 
     parsers = {
         "orchestrator": _parser,
-        "orchestrator.router": router_parser,
+        "orchestrator.router": router.parser,
         "network": lambda: process_parser("network", "", False),
         "plant": lambda: process_parser("plant", "", False),
         "agents": lambda: process_parser("agents", "", with_id=True),

@@ -149,18 +149,23 @@ def _junk(keys: KeySpace) -> list[tuple[str, bytes]]:
 
 def test_junk_traffic_is_rejected_and_changes_nothing(cli, tmp_path: Path) -> None:
     run_dir = tmp_path / "junk"
-    run = cli("up", "--duration", "20", "--quiet", out=run_dir)
+    run = cli("up", "--quiet", out=run_dir)
     endpoint, run_id = _running(run)
     bus, reached = _on_step(endpoint, run_id, 10)
-    with bus:
+    junk = _junk(KeySpace(run_id))
+    with bus:  # open until the run ends: closing a session can drop what it has not sent yet
         assert reached.wait(120), "the run did not reach step 10"
         for _ in range(3):
-            for key, payload in _junk(KeySpace(run_id)):
+            for key, payload in junk:
                 bus.publish(key, payload)
-    assert run.wait(300) == 0, run.output()
-    m, clean = _metrics(run_dir), harness_run("paper", "edmpc", duration_s=20.0)[0]
-    rejected = m["totals"]["rejected"] + m["network"]["rejected"]
-    assert rejected >= 3 * 10, m["network"]
+        assert run.wait(300) == 0, run.output()
+    m, clean = _metrics(run_dir), harness_run("paper", "edmpc")[0]
+    # who counts what: the network (tx, clock), agents 2, 3, 4 (their rx and state keys), every agent (the
+    # deliveries key), the plant (ctrl); the recorder drops telemetry junk without a count in metrics.json
+    counted = sum({"tx": 1, "rx": 1, "state": 1, "ctrl": 1, "clock": 1, "deliveries": 5}.get(key.split("/")[2], 0)
+                  for key, _ in junk)
+    assert m["network"]["rejected"] == 3 * counted, {i: a["rejected"] for i, a in m["per_agent"].items()}  # the agents' counts and the network's, plant's
+    assert m["totals"]["rejected"] == 3 * (counted - 4 - 1 - 2)  # the agents' alone: not tx, clock, ctrl
     assert m["formation"] == clean["formation"]
     for key in ("solves", "broadcasts", "bytes_sent"):
         assert m["totals"][key] == clean["totals"][key]
