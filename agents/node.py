@@ -88,9 +88,9 @@ class AgentNode:
         if out.plan is not None:
             self.bus.publish(self.keys.tx(self.id), wire.encode(out.plan))
             plan_seq = out.plan.seq
-        self.bus.publish(self.keys.telemetry(self.id), wire.encode(out.telemetry))
         ctrl = wire.ControlMessage(id=self.id, seq=state.k, k=state.k, thrust=out.control, plan_seq=plan_seq)
-        self.bus.publish(self.keys.ctrl(self.id), wire.encode(ctrl))
+        self.bus.publish(self.keys.ctrl(self.id), wire.encode(ctrl))  # the plan first, then the control: the
+        self.bus.publish(self.keys.telemetry(self.id), wire.encode(out.telemetry))  # step waits on nothing else
 
     def poll(self) -> float | None:
         """No timed work: an agent only reacts to its state and deliveries."""

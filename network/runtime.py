@@ -152,7 +152,8 @@ def _serve(opts: ProcessOptions, node: Node, bus: ZenohBus, keys: KeySpace, stop
 
     orphaned_at: list[float | None] = [None]
 
-    def on_orchestrator(_key: str, alive: bool) -> None:
+    def on_orchestrator(key: str, alive: bool) -> None:
+        log.debug("orchestrator token %s: %s", key, "alive" if alive else "gone")
         orphaned_at[0] = None if alive else time.monotonic()
 
     bus.subscribe(keys.stop(), on_stop)

@@ -262,20 +262,11 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
                 bus.serve(keys.config(role, pid_), lambda payload=payload: payload)
             bus.declare_token(keys.alive("orchestrator", 0))
             attach_recorder(bus, keys, rec)
-            ready: set[tuple[str, int]] = set()
-            finals: set[tuple[str, int]] = set()
 
-            def on_status(key: str, payload: bytes) -> None:
-                try:
-                    msg = wire.decode(payload, wire.StatusMessage)
-                except wire.WireError:
-                    return
-                if msg.state == "ready":
-                    ready.add((msg.role, msg.id))
-                elif msg.state in ("done", "error"):
-                    finals.add((msg.role, msg.id))
+            def reported(*states: str) -> set[tuple[str, int]]:
+                # from the recording itself: a second subscription could run later than the recorder's
+                return {key for key, msg in rec.status.items() if msg.state in states}
 
-            bus.subscribe(keys.status("*", "*"), on_status)
             for role, pid_ in expected:
                 if (role, pid_) not in external:
                     group.spawn(role, pid_, _command(role, pid_, opts.run_id, endpoint))
@@ -294,10 +285,10 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
                     raise _RunFailed(f"{child.role} {child.id} (pid {child.pid}) exited with code {child.exit_code}")
 
             deadline = time.monotonic() + opts.ready_timeout_s
-            while not set(expected) <= ready:
+            while not set(expected) <= reported("ready", "done"):
                 check()
                 if time.monotonic() > deadline:
-                    missing = sorted(set(expected) - ready)
+                    missing = sorted(set(expected) - reported("ready", "done"))
                     raise _RunFailed(f"not ready within {opts.ready_timeout_s:.0f} s: {missing}")
                 bus.pump(0.05)
             bus.publish(keys.status("orchestrator", 0),
@@ -305,7 +296,7 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
             progress = _Progress(rec, opts.quiet)
             last_progress, last_k = time.monotonic(), -1
             steps = resolved.info.steps
-            while not (("plant", 0) in finals and rec.steps_recorded >= steps):
+            while not (("plant", 0) in reported("done") and rec.steps_recorded >= steps):
                 check()
                 bus.pump(0.05)
                 k = rec.steps_recorded
@@ -320,8 +311,9 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
             t_end = time.monotonic()
             status = "completed"
             _stop_all(bus, keys, "completed")
-            if not bus.pump_until(lambda: set(expected) <= finals, opts.stop_timeout_s):
-                log.warning("no final status from %s: their counters are missing", sorted(set(expected) - finals))
+            if not bus.pump_until(lambda: set(expected) <= reported("done", "error"), opts.stop_timeout_s):
+                log.warning("no final status from %s: their counters are missing",
+                            sorted(set(expected) - reported("done", "error")))
     except _Interrupted as exc:
         status, failure = "interrupted", f"interrupted by {exc}"
     except _RunFailed as exc:

@@ -27,21 +27,24 @@ def main(listen: str, run_id: str, grace_s: float) -> int:
         signal.signal(sig, lambda *_: stop.set())
     keys = KeySpace(run_id)
     gone_at: list[float | None] = [None]
-    seen = threading.Event()
+    run_over = threading.Event()
 
     def on_orchestrator(_key: str, alive: bool) -> None:
-        if alive:
-            seen.set()
         gone_at[0] = None if alive else time.monotonic()
 
     with start_router(listen) as session, ZenohBus(session) as bus:
         bus.declare_token(keys.alive("router", 0))
         bus.watch_liveliness(keys.alive("orchestrator", "*"), on_orchestrator)
-        bus.subscribe(keys.stop(), lambda _key, _payload: stop.set())  # the run is over: a normal exit
+        # The run's stop message: the run is over, so going away with the orchestrator is then a normal exit.
+        # (The router stays up after it: the processes still send their final statuses through it.)
+        bus.subscribe(keys.stop(), lambda _key, _payload: run_over.set())
         print("ready", flush=True)
         log.info("router listening on %s for run %s", listen, run_id)
         while not stop.wait(0.1):
             if gone_at[0] is not None and time.monotonic() - gone_at[0] > grace_s:
+                if run_over.is_set():
+                    log.info("the run is over and the orchestrator gone; stopping")
+                    return 0
                 log.error("the orchestrator is gone; stopping")
                 return 3
     return 0

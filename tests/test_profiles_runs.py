@@ -159,7 +159,8 @@ def assert_log_complete(m: dict[str, Any], rec: Recording, tau_max: int) -> None
         assert 0 <= broadcasts - len(seqs) <= tau_max + 1, (src, dst, broadcasts, len(seqs))
     assert {link for link in by_link(rec)} == set(rec.info.links)
     n = m["network"]
-    assert n["sent"] == len(records) and n["delivered"] + n["dropped"] == n["sent"]
+    # sent counts the messages still in flight at the end too; messages.csv has the delivered and the dropped
+    assert n["sent"] == len(records) + n["in_flight"] and n["delivered"] + n["dropped"] == len(records)
     assert n["dropped"] == sum(r.delivered_step < 0 for r in records)
     for r in records:
         assert r.delivered_step < 0 or r.delivered_step > r.sent_step  # usable one step later at the earliest
