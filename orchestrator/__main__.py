@@ -29,7 +29,8 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
 
 
 def _run_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--listen", metavar="ENDPOINT", help="endpoint of the router to start (default: a free loopback port)")
+    p.add_argument("--listen", metavar="ENDPOINT",
+                   help="endpoint of the router to start (default: a free loopback port)")
     p.add_argument("--connect", metavar="ENDPOINT", help="join an existing Zenoh router instead of starting one")
     p.add_argument("--quiet", action="store_true", help="no live progress")
     p.add_argument("--ready-timeout", type=float, default=120.0, metavar="S",

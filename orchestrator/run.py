@@ -205,7 +205,8 @@ def summary(outcome: RunOutcome) -> str:
         t = m["totals"]
         lines.append(f"  solves {t['solves']}, broadcasts {t['broadcasts']}, bytes {t['bytes_sent']}, "
                      f"solver failures {t['solver_failures']}, min separation {_fmt(m['min_separation_m'])} m")
-        lines.append(f"  wall {m['timing'].get('wall_s') or 0:.1f} s, start-up {m['timing'].get('startup_s') or 0:.1f} s; "
+        timing = m["timing"]
+        lines.append(f"  wall {timing.get('wall_s') or 0:.1f} s, start-up {timing.get('startup_s') or 0:.1f} s; "
                      f"report: {outcome.run_dir / 'report.md'}")
     return "\n".join(lines)
 

@@ -11,16 +11,15 @@ from __future__ import annotations
 import copy
 import re
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from collections.abc import Callable
 from typing import Any, Literal, TypeVar
 
 from agents.config import (
     AgentConfig,
     BroadcastConfig,
-    ConsistencyWindow,
     LeaderPath,
     NeighbourSpec,
     OcpConfig,
@@ -225,9 +224,10 @@ def _scenario_text(name_or_path: str) -> tuple[str, str]:
         return path.read_text(), str(path)
     res = resources.files("orchestrator") / "scenarios" / f"{name_or_path}.toml"
     if not res.is_file():
-        available = sorted(p.name.removesuffix(".toml") for p in (resources.files("orchestrator") / "scenarios").iterdir()
-                           if p.name.endswith(".toml"))
-        raise ConfigError("scenario", f"no scenario {name_or_path!r} (available: {', '.join(available)}, or a .toml path)")
+        folder = resources.files("orchestrator") / "scenarios"
+        available = sorted(p.name.removesuffix(".toml") for p in folder.iterdir() if p.name.endswith(".toml"))
+        raise ConfigError("scenario",
+                          f"no scenario {name_or_path!r} (available: {', '.join(available)}, or a .toml path)")
     return res.read_text(), f"orchestrator/scenarios/{name_or_path}.toml"
 
 
@@ -278,7 +278,8 @@ def apply_override(data: dict[str, Any], path: list[str], value: Any) -> None:
     for n, part in enumerate(path):
         last = n == len(path) - 1
         if isinstance(node, list):
-            check(part.isdigit() and int(part) < len(node), dotted, f"{part!r} is not an index of a list of {len(node)}")
+            check(part.isdigit() and int(part) < len(node), dotted,
+                  f"{part!r} is not an index of a list of {len(node)}")
             if last:
                 node[int(part)] = value
             else:
@@ -349,10 +350,8 @@ def resolve(sc: Scenario) -> Resolved:
     """Resolve a scenario into the processes' slices for its ``controller``."""
     preset = sc.controllers[sc.controller]
     airframe = load_airframe(sc.airframe)
-    links = tuple(
-        LinkSpec(src, dst, next((o.profile for o in sc.network.links if (o.src, o.dst) == (src, dst)), sc.network.profile))
-        for src, dst in sc.topology.edges
-    )
+    overrides = {(o.src, o.dst): o.profile for o in sc.network.links}
+    links = tuple(LinkSpec(src, dst, overrides.get((src, dst), sc.network.profile)) for src, dst in sc.topology.edges)
     tau_max = max((parse_profile(link.profile).bounds()[1] for link in links), default=1)
     trigger = _within("trigger", lambda: TriggerConfig(kind=preset.trigger, **to_mapping(sc.trigger)))
     broadcast = BroadcastConfig(enabled=preset.broadcast, padding=sc.broadcast.padding,
@@ -361,7 +360,8 @@ def resolve(sc: Scenario) -> Resolved:
     offsets = {v.id: v.offset_m for v in sc.vehicles}
     agents = []
     for v in sorted(sc.vehicles, key=lambda v: v.id):
-        initial = (v.initial_position_m[0], 0.0, v.initial_position_m[1], 0.0, v.initial_position_m[2]) + (0.0,) * (NX - 5)
+        x, y, z = v.initial_position_m  # at rest and level
+        initial = (x, 0.0, y, 0.0, z) + (0.0,) * (NX - 5)
         agents.append(AgentConfig(  # its field names are the scenario's (trigger.max_interval_steps, ...)
                 id=v.id,
                 controller=sc.controller,

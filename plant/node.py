@@ -70,7 +70,8 @@ class PlantNode:
     def _publish_step(self) -> None:
         states = self.backend.states()
         for i in self.ids:
-            self.bus.publish(self.keys.state(i), wire.encode(wire.StateMessage(id=i, seq=self.k, k=self.k, state=states[i])))
+            msg = wire.StateMessage(id=i, seq=self.k, k=self.k, state=states[i])
+            self.bus.publish(self.keys.state(i), wire.encode(msg))
         if self.k >= self.cfg.steps:
             self._finish()
             return
@@ -127,7 +128,8 @@ class PlantNode:
         """The node's account."""
         return wire.StatusMessage(
             id=0, seq=self._seq, k=self.k, role="plant", state="done" if self.done else "running",
-            counters={"rejected": self.rejected, **{f"deadline_misses/{i}": n for i, n in self.deadline_misses.items()}},
+            counters={"rejected": self.rejected,
+                      **{f"deadline_misses/{i}": n for i, n in self.deadline_misses.items()}},
         )
 
     def close(self) -> None:

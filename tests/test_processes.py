@@ -164,7 +164,8 @@ def test_junk_traffic_is_rejected_and_changes_nothing(cli, tmp_path: Path) -> No
     # deliveries key), the plant (ctrl); the recorder drops telemetry junk without a count in metrics.json
     counted = sum({"tx": 1, "rx": 1, "state": 1, "ctrl": 1, "clock": 1, "deliveries": 5}.get(key.split("/")[2], 0)
                   for key, _ in junk)
-    assert m["network"]["rejected"] == 3 * counted, {i: a["rejected"] for i, a in m["per_agent"].items()}  # the agents' counts and the network's, plant's
+    # network.rejected: the agents' counts and the network's and the plant's
+    assert m["network"]["rejected"] == 3 * counted, {i: a["rejected"] for i, a in m["per_agent"].items()}
     assert m["totals"]["rejected"] == 3 * (counted - 4 - 1 - 2)  # the agents' alone: not tx, clock, ctrl
     assert m["formation"] == clean["formation"]
     for key in ("solves", "broadcasts", "bytes_sent"):
