@@ -26,7 +26,6 @@ import numpy as np
 from network import wire
 from network.bus import KeySpace, ZenohBus, ZenohOptions, free_tcp_port, open_session
 from network.config import to_mapping
-from network.runtime import EXIT_FAILED
 from orchestrator.harness import attach_recorder, record_timing
 from orchestrator.record import Recording
 from orchestrator.scenario import Resolved
@@ -178,7 +177,7 @@ class _Group:
             child.exit_code = child.popen.wait()
 
 
-def _wait_line(popen: subprocess.Popen[bytes], want: bytes, timeout_s: float) -> bool:
+def wait_line(popen: subprocess.Popen[bytes], want: bytes, timeout_s: float) -> bool:
     """Wait (bounded) until the child prints a line starting with ``want`` on its stdout."""
     assert popen.stdout is not None
     sel = selectors.DefaultSelector()
@@ -251,7 +250,7 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
     try:
         if opts.connect is None:
             router = group.spawn("router", 0, _command("router", 0, opts.run_id, endpoint), stdout=subprocess.PIPE)
-            if not _wait_line(router.popen, b"ready", opts.ready_timeout_s):  # type: ignore[arg-type]
+            if not wait_line(router.popen, b"ready", opts.ready_timeout_s):  # type: ignore[arg-type]
                 raise _RunFailed(f"the Zenoh router did not come up on {endpoint} (see logs/router-0.log)")
         connect = endpoint.replace("0.0.0.0", "127.0.0.1")
         with ZenohBus(open_session(ZenohOptions(mode="client", connect=(connect,))), inbox=True,
@@ -353,4 +352,4 @@ def _broadcast_stop(opts: LaunchOptions, keys: KeySpace, endpoint: str, reason: 
         log.debug("stop broadcast failed: %s", exc)
 
 
-__all__ = ["EXIT_FAILED", "LaunchOptions", "LaunchResult", "ProcessInfo", "config_slices", "run_processes"]
+__all__ = ["LaunchOptions", "LaunchResult", "ProcessInfo", "config_slices", "run_processes"]

@@ -13,11 +13,9 @@ import argparse
 import json
 import os
 import re
-import selectors
 import signal
 import subprocess
 import sys
-import time
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -26,6 +24,7 @@ import pytest
 
 from network.bus import free_tcp_port
 from network.runtime import process_parser
+from orchestrator.launch import wait_line
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
@@ -320,20 +319,6 @@ def test_dockerfile_builds_the_package() -> None:
 # The sim compose's command lines, run outside Docker
 
 
-def _wait_line(proc: subprocess.Popen[bytes], want: bytes, timeout_s: float) -> bool:
-    assert proc.stdout is not None
-    sel = selectors.DefaultSelector()
-    sel.register(proc.stdout, selectors.EVENT_READ)
-    deadline = time.monotonic() + timeout_s
-    while (left := deadline - time.monotonic()) > 0 and sel.select(left):
-        line = proc.stdout.readline()
-        if not line:
-            return False
-        if line.startswith(want):
-            return True
-    return False
-
-
 def _wait(proc: subprocess.Popen[bytes], timeout_s: float) -> int | None:
     try:
         return proc.wait(timeout=timeout_s)
@@ -377,7 +362,7 @@ def test_sim_compose_runs_outside_docker(tmp_path: Path) -> None:
     start("router", stdout=subprocess.PIPE)
     pgid = procs["router"].pid
     try:
-        assert _wait_line(procs["router"], b"ready", 60.0), "router not ready\n" + tails()
+        assert wait_line(procs["router"], b"ready", 60.0), "router not ready\n" + tails()
         health = local(mine["router"]["healthcheck"]["test"])
         assert health[:2] == ["CMD", "python"]
         probe = [sys.executable, *health[2:-1], health[-1].replace("7447", str(port))]

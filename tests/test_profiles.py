@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from statistics import NormalDist
 
 import numpy as np
 import pytest
@@ -17,33 +16,15 @@ import pytest
 from network import profiles
 from network.config import ConfigError
 from network.profiles import LinkSampler, Loss, ProfileSpec, Uniform, parse_profile
+from tests.stats import ALPHA, Z, binomial_ok, chi2_sf
 
 pytestmark = pytest.mark.unit
 
 SEED = 20240601
-ALPHA = 0.001  # 99.9 % acceptance: a correct sampler fails one check in a thousand seeds, never at this seed
-Z = NormalDist().inv_cdf(1 - ALPHA / 2)  # 3.2905
 
 
 def sampler(text: str, seed: int = SEED) -> LinkSampler:
     return LinkSampler(parse_profile(text), np.random.default_rng(seed))
-
-
-def binomial_ok(k: int, n: int, p: float) -> bool:
-    """Whether k successes in n trials lie in the two-sided 99.9 % normal-approximation interval."""
-    return abs(k - n * p) <= Z * math.sqrt(n * p * (1 - p))
-
-
-def chi2_sf(x: float, df: int) -> float:
-    """P(χ²_df > x) = 1 − P(df/2, x/2), the lower regularised gamma by its power series (exact to ~1e-12)."""
-    a, y = df / 2, x / 2
-    term = total = 1.0 / a
-    for n in range(1, 1000):
-        term *= y / (a + n)
-        total += term
-        if term < 1e-16 * total:
-            break
-    return 1.0 - math.exp(a * math.log(y) - y - math.lgamma(a)) * total
 
 
 def chi2_ok(counts: np.ndarray, probs: np.ndarray) -> bool:

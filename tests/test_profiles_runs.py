@@ -17,7 +17,6 @@ import json
 import math
 from collections import defaultdict
 from pathlib import Path
-from statistics import NormalDist
 from typing import Any
 
 import numpy as np
@@ -29,11 +28,10 @@ from orchestrator.metrics import compute_metrics
 from orchestrator.record import Recording
 from orchestrator.scenario import load_scenario, resolve
 from tests.conftest import pid_alive
+from tests.stats import ALPHA, Z, binomial_ok, chi2_sf
 
 pytestmark = pytest.mark.closed_loop
 
-ALPHA = 0.001
-Z = NormalDist().inv_cdf(1 - ALPHA / 2)
 STATS_S = 12.0  # DMPC: 60 steps × 4 links ≈ 240 link messages per run
 Link = tuple[int, int]
 
@@ -98,23 +96,6 @@ def discards_from_log(rec: Recording) -> dict[int, int]:
                 out[dst] += 1
             newest = max(newest, r.plan_seq)
     return dict(out)
-
-
-def binomial_ok(k: int, n: int, p: float) -> bool:
-    """Whether k successes in n trials lie in the two-sided 99.9 % normal-approximation interval."""
-    return abs(k - n * p) <= Z * math.sqrt(n * p * (1 - p))
-
-
-def chi2_sf(x: float, df: int) -> float:
-    """P(χ²_df > x): one minus the lower regularised gamma function, by its power series."""
-    a, y = df / 2, x / 2
-    term = total = 1.0 / a
-    for n in range(1, 2000):
-        term *= y / (a + n)
-        total += term
-        if term < 1e-16 * total:
-            break
-    return max(0.0, 1.0 - math.exp(a * math.log(y) - y - math.lgamma(a)) * total) if y > 0 else 1.0
 
 
 def fits(samples: np.ndarray, support: range, probs: np.ndarray) -> bool:
