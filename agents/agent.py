@@ -49,6 +49,10 @@ class _StoredPlan:
         j = k - self.k
         return self.thrusts[j] if 0 <= j < len(self.thrusts) else hover
 
+    def ahead(self, k: int) -> np.ndarray:
+        """The predicted states of steps k, k+1, … still on the plan (none once it is used up)."""
+        return self.states[max(k - self.k, 0):]
+
     def ref(self, k: int) -> np.ndarray:
         return self.reference[min(k - self.k, len(self.reference) - 1)]
 
@@ -66,11 +70,13 @@ class AgentOutput:
 
     Attributes:
         control: motor thrusts F1..F4 applied over [k, k+1) (N).
+        prediction: (n, 12) the stored plan's states from step k on (empty before the first solve).
         plan: the broadcast (5) made at this step, or None.
         telemetry: the agent's account of the step.
     """
 
     control: np.ndarray
+    prediction: np.ndarray
     plan: wire.PlanMessage | None
     telemetry: wire.TelemetryMessage
 
@@ -228,7 +234,9 @@ class Agent:
             deviation=deviation if np.isfinite(deviation) else -1.0,
         )
         self._telemetry_seq += 1
-        return AgentOutput(control=np.array(control, dtype=float), plan=msg, telemetry=telemetry)
+        prediction = plan.ahead(k) if plan is not None else np.zeros((0, len(state)))
+        return AgentOutput(control=np.array(control, dtype=float), prediction=prediction, plan=msg,
+                           telemetry=telemetry)
 
 
 def plan_from_message(msg: wire.PlanMessage) -> Plan:

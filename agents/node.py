@@ -88,7 +88,8 @@ class AgentNode:
         if out.plan is not None:
             self.bus.publish(self.keys.tx(self.id), wire.encode(out.plan))
             plan_seq = out.plan.seq
-        ctrl = wire.ControlMessage(id=self.id, seq=state.k, k=state.k, thrust=out.control, plan_seq=plan_seq)
+        ctrl = wire.ControlMessage(id=self.id, seq=state.k, k=state.k, thrust=out.control, plan_seq=plan_seq,
+                                   prediction=out.prediction)
         self.bus.publish(self.keys.ctrl(self.id), wire.encode(ctrl))  # the plan first, then the control: the
         self.bus.publish(self.keys.telemetry(self.id), wire.encode(out.telemetry))  # step waits on nothing else
 

@@ -163,8 +163,16 @@ def _serve(opts: ProcessOptions, node: Node, bus: ZenohBus, keys: KeySpace, stop
     bus.publish(keys.status(opts.role, opts.id), wire.encode(ready))
     log.info("%s %d ready in run %s", opts.role, opts.id, opts.run_id)
     while not stop.reason:
-        wait = node.poll()
-        bus.pump(POLL_S if wait is None else min(max(wait, 0.0), POLL_S))
+        try:
+            wait = node.poll()
+            bus.pump(POLL_S if wait is None else min(max(wait, 0.0), POLL_S))
+        except Exception as exc:  # the node cannot go on (an autopilot lost, ...): a failed process, said so
+            log.exception("%s %d failed", opts.role, opts.id)
+            failed = wire.StatusMessage(id=opts.id, seq=1, k=0, role=opts.role, state="error",
+                                        counters={}, detail=f"{exc}"[:wire.MAX_STRING])
+            bus.publish(keys.status(opts.role, opts.id), wire.encode(failed))
+            bus.pump_until(lambda: False, 0.5)  # bounded: let the status leave before the session closes
+            return EXIT_FAILED
         if orphaned_at[0] is not None and time.monotonic() - orphaned_at[0] > opts.orphan_grace_s:
             log.error("the orchestrator is gone; stopping")
             return EXIT_FAILED

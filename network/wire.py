@@ -16,7 +16,7 @@ from typing import Any, ClassVar, get_type_hints
 import msgpack
 import numpy as np
 
-VERSION = 1
+VERSION = 2  # 2: the control message carries the plan's prediction
 MAX_MESSAGE_BYTES = 1 << 20  # 1 MiB: a plan of 5 vehicles is about 7 kB
 MAX_ARRAY_ELEMENTS = 1 << 16
 MAX_STRING = 4096
@@ -27,9 +27,13 @@ class WireError(ValueError):
     """A message that must be dropped and counted as rejected."""
 
 
-def _array(shape: tuple[int | None, ...], dtype: str = "<f8") -> Any:
-    """Field metadata: an array of this shape (``None`` = any length) and dtype."""
-    return field(metadata={"shape": shape, "dtype": dtype})
+def _array(shape: tuple[int | None, ...], dtype: str = "<f8", empty: bool = False) -> Any:
+    """Field metadata: an array of this shape (``None`` = any length) and dtype; ``empty``: defaults to no rows."""
+    meta = {"shape": shape, "dtype": dtype}
+    if empty:
+        rows = tuple(0 if s is None else s for s in shape)
+        return field(default_factory=lambda: np.zeros(rows, dtype=dtype), metadata=meta)
+    return field(metadata=meta)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -95,16 +99,19 @@ class ClockMessage(Message):
 
 @dataclass(frozen=True, kw_only=True)
 class ControlMessage(Message):
-    """Agent ``id``'s motor thrusts for step k, held over [k, k+1).
+    """Agent ``id``'s motor thrusts for step k, held over [k, k+1), and the plan they come from.
 
     Attributes:
         thrust: F1..F4 (N).
         plan_seq: seq of the plan broadcast at this step, or −1.
+        prediction: (n, 12) the stored plan's predicted states ξ*(k), ξ*(k+1), … of the steps still ahead of
+            it (none before the first solve): what a plant that takes setpoints rather than thrusts (PX4) flies.
     """
 
     TYPE: ClassVar[str] = "control"
     thrust: np.ndarray = _array((4,))
     plan_seq: int = -1
+    prediction: np.ndarray = _array((None, 12), empty=True)
 
 
 @dataclass(frozen=True, kw_only=True)

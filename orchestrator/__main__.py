@@ -20,7 +20,11 @@ log = logging.getLogger("orchestrator")
 def _scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="paper", help="scenario name or TOML path (default: paper)")
     p.add_argument("--plant", choices=["sim", "px4"], help="plant backend (default: the scenario's, sim)")
-    p.add_argument("--clock", choices=["lockstep", "realtime"], help="clock (default: the scenario's, lockstep)")
+    p.add_argument("--clock", choices=["lockstep", "realtime"],
+                   help="clock (default: the scenario's, lockstep; realtime with --plant px4)")
+    p.add_argument("--px4-sitl", metavar="DIR", type=Path,
+                   help="with --plant px4: start one PX4 SITL per vehicle from this build folder (bin/px4, etc/); "
+                        "without it, connect to autopilots that run already")
     p.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's, 60)")
     p.add_argument("--seed", type=int, help="seed (default: the scenario's, 0)")
     p.add_argument("--delay-profile", metavar="LAW[+LOSS]", help="replaces network.profile, e.g. uniform:min=1,max=4")
@@ -80,8 +84,24 @@ def _external(text: str) -> tuple[tuple[str, int], ...]:
 
 
 def _load(ns: argparse.Namespace, controller: str | None) -> Scenario:
-    return load_scenario(ns.scenario, tuple(ns.overrides), ns.delay_profile, controller=controller,
-                         seed=ns.seed, duration_s=ns.duration, plant=ns.plant, clock=ns.clock)
+    overrides = tuple(ns.overrides)
+    if ns.px4_sitl is not None:
+        overrides += (f"px4.sitl_dir={json.dumps(str(ns.px4_sitl))}",)  # a TOML string literal
+    clock = ns.clock or ("realtime" if ns.plant == "px4" else None)  # PX4 SITL runs on the wall clock
+    return load_scenario(ns.scenario, overrides, ns.delay_profile, controller=controller,
+                         seed=ns.seed, duration_s=ns.duration, plant=ns.plant, clock=clock)
+
+
+def _check_plant(sc: Scenario) -> None:
+    """What can be said of the plant before anything starts (exit 2 naming the option)."""
+    from orchestrator.px4_sitl import check_build
+
+    if sc.plant == "px4" and sc.clock == "lockstep":
+        raise ConfigError("clock", "the px4 plant needs --clock realtime (PX4 SITL runs on the wall clock)")
+    if sc.px4.sitl_dir:
+        if sc.plant != "px4":
+            raise ConfigError("--px4-sitl", "starts PX4 autopilots: it needs --plant px4")
+        check_build(Path(sc.px4.sitl_dir))
 
 
 def cmd_up(ns: argparse.Namespace) -> int:
@@ -93,8 +113,7 @@ def cmd_up(ns: argparse.Namespace) -> int:
         sc = build(Scenario, manifest["scenario"])
     else:
         sc = _load(ns, ns.controller)
-    if sc.plant == "px4" and sc.clock == "lockstep":
-        raise ConfigError("clock", "the px4 plant needs --clock realtime (PX4 SITL runs on the wall clock)")
+    _check_plant(sc)
     outcome = execute(RunRequest(scenario=sc, out=ns.out, run_id=ns.run_id, listen=ns.listen, connect=ns.connect,
                                  external=_external(ns.external), quiet=ns.quiet,
                                  timeouts={"ready_timeout_s": ns.ready_timeout}))
@@ -111,6 +130,8 @@ def cmd_compare(ns: argparse.Namespace) -> int:
         if c not in CONTROLLERS:
             raise ConfigError("--controllers", f"{c!r} is not one of {', '.join(CONTROLLERS)}")
     scenarios = {c: _load(ns, c) for c in controllers}
+    for sc in scenarios.values():
+        _check_plant(sc)
     return compare(scenarios, ns.out, quiet=ns.quiet, listen=ns.listen, connect=ns.connect,
                    ready_timeout_s=ns.ready_timeout)
 

@@ -27,12 +27,13 @@ from network import wire
 from network.bus import KeySpace, ZenohBus, ZenohOptions, free_tcp_port, open_session
 from network.config import to_mapping
 from orchestrator.harness import attach_recorder, record_timing
+from orchestrator.px4_sitl import autopilots as start_plan
 from orchestrator.record import Recording
 from orchestrator.scenario import Resolved
 
 log = logging.getLogger(__name__)
 
-ROLES = ("router", "network", "plant", "agent")
+ROLES = ("router", "network", "plant", "agent", "px4")
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,7 @@ class LaunchOptions:
         stop_timeout_s: how long processes may take to exit after the stop message before they are killed (s).
         stall_timeout_s: lockstep: how long the run may make no progress before it is declared failed (s).
         quiet: no live progress.
+        px4_sitl: a PX4 SITL build folder: start one autopilot per vehicle from it (None: they run already).
     """
 
     run_dir: Path
@@ -61,6 +63,7 @@ class LaunchOptions:
     stop_timeout_s: float = 10.0
     stall_timeout_s: float = 60.0
     quiet: bool = False
+    px4_sitl: Path | None = None
 
 
 @dataclass
@@ -73,6 +76,7 @@ class ProcessInfo:
     command: list[str]
     exit_code: int | None = None
     external: bool = False
+    signalled: bool = False  # ended by SIGTERM once the others are done (router, autopilots), not by the stop message
     popen: subprocess.Popen[bytes] | None = field(default=None, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
@@ -130,16 +134,18 @@ class _Group:
         self.pgid: int | None = None
         self.children: list[ProcessInfo] = []
 
-    def spawn(self, role: str, pid_: int, command: list[str], stdout: int | None = None) -> ProcessInfo:
+    def spawn(self, role: str, pid_: int, command: list[str], stdout: int | None = None, cwd: Path | None = None,
+              env: dict[str, str] | None = None, signalled: bool = False) -> ProcessInfo:
         log_path = self.logs / f"{role}-{pid_}.log"
         with open(log_path, "ab") as log_file:
             popen = subprocess.Popen(
                 command, stdin=subprocess.DEVNULL, stdout=stdout if stdout is not None else log_file,
-                stderr=log_file, process_group=self.pgid or 0, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                stderr=log_file, process_group=self.pgid or 0, cwd=cwd,
+                env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
             )
         if self.pgid is None:
             self.pgid = popen.pid
-        info = ProcessInfo(role, pid_, popen.pid, command, popen=popen)
+        info = ProcessInfo(role, pid_, popen.pid, command, popen=popen, signalled=signalled)
         self.children.append(info)
         return info
 
@@ -151,15 +157,20 @@ class _Group:
                 return child
         return None
 
-    def stop(self, timeout_s: float, keep_last: int = 0) -> None:
-        """Wait for the children to exit (they were told to stop), then kill what is left of the group."""
+    def stop(self, timeout_s: float) -> None:
+        """Wait for the children told to stop to exit, then end the signalled ones (the autopilots, and the
+        router that carried the others' final words) with SIGTERM, then kill what is left of the group."""
         deadline = time.monotonic() + timeout_s
-        for child in self.children[keep_last:]:
-            self._wait(child, deadline)
-        for child in self.children[:keep_last]:
+        for child in self.children:
+            if not child.signalled:
+                self._wait(child, deadline)
+        signalled = [c for c in self.children if c.signalled]
+        for child in signalled:
             if child.popen is not None and child.popen.poll() is None:
                 child.popen.send_signal(signal.SIGTERM)
-            self._wait(child, time.monotonic() + timeout_s)
+        deadline = time.monotonic() + timeout_s
+        for child in signalled:
+            self._wait(child, deadline)
         if self.pgid is not None:
             try:
                 os.killpg(self.pgid, signal.SIGKILL)  # anything left, grandchildren included
@@ -243,13 +254,17 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
     t_up = time.monotonic()
     endpoint = opts.connect or opts.listen or f"tcp/127.0.0.1:{free_tcp_port()}"
     external = set(opts.external)
+    autopilots = []
+    if opts.px4_sitl is not None:
+        autopilots = start_plan(opts.px4_sitl, opts.run_dir, resolved.plant)
     expected = [("network", 0), ("plant", 0)] + [("agent", a.id) for a in resolved.agents]
     status, failure = "failed", ""
     first_step: float | None = None
     t_end: float | None = None
     try:
         if opts.connect is None:
-            router = group.spawn("router", 0, _command("router", 0, opts.run_id, endpoint), stdout=subprocess.PIPE)
+            router = group.spawn("router", 0, _command("router", 0, opts.run_id, endpoint), stdout=subprocess.PIPE,
+                                 signalled=True)
             if not wait_line(router.popen, b"ready", opts.ready_timeout_s):  # type: ignore[arg-type]
                 raise _RunFailed(f"the Zenoh router did not come up on {endpoint} (see logs/router-0.log)")
         connect = endpoint.replace("0.0.0.0", "127.0.0.1")
@@ -266,6 +281,8 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
                 # from the recording itself: a second subscription could run later than the recorder's
                 return {key for key, msg in rec.status.items() if msg.state in states}
 
+            for ap in autopilots:  # first: they take seconds to boot, the plant waits on their health
+                group.spawn("px4", ap.vehicle, list(ap.command), cwd=ap.cwd, env=ap.env, signalled=True)
             for role, pid_ in expected:
                 if (role, pid_) not in external:
                     group.spawn(role, pid_, _command(role, pid_, opts.run_id, endpoint))
@@ -281,7 +298,10 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
                 if stop_reason:
                     raise _Interrupted(stop_reason[0])
                 if (child := group.dead()) is not None:
-                    raise _RunFailed(f"{child.role} {child.id} (pid {child.pid}) exited with code {child.exit_code}")
+                    said = rec.status.get((child.role, child.id))
+                    why = f": {said.detail}" if said is not None and said.state == "error" and said.detail else ""
+                    raise _RunFailed(f"{child.role} {child.id} (pid {child.pid}) exited with code "
+                                     f"{child.exit_code}{why}")
 
             deadline = time.monotonic() + opts.ready_timeout_s
             while not set(expected) <= reported("ready", "done"):
@@ -322,7 +342,7 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
         record_timing(rec, t_end - (first_step or t_end), (first_step or t_end) - t_up)
         if status != "completed":
             _broadcast_stop(opts, keys, endpoint, status)
-        group.stop(opts.stop_timeout_s, keep_last=1 if opts.connect is None else 0)
+        group.stop(opts.stop_timeout_s)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     if failure:

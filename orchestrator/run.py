@@ -174,7 +174,9 @@ def execute(req: RunRequest) -> RunOutcome:
     resolved = resolve(sc)
     manifest = Manifest(run_dir / "manifest.json", sc, run_id)
     opts = LaunchOptions(run_dir=run_dir, run_id=run_id, listen=req.listen, connect=req.connect,
-                         external=req.external, quiet=req.quiet, **req.timeouts)
+                         external=req.external, quiet=req.quiet,
+                         px4_sitl=Path(sc.px4.sitl_dir) if sc.px4.sitl_dir else None,
+                         **req.timeouts)
     result: LaunchResult = run_processes(resolved, opts, started=manifest.processes)
     manifest.processes(result.processes, result.endpoint)
     metrics: dict[str, Any] = {}

@@ -65,19 +65,51 @@ class VehicleSpec:
         check(len(self.initial_state) == NX, "initial_state", f"needs {NX} entries, got {len(self.initial_state)}")
 
 
+Setpoint = Literal["position", "position-velocity", "attitude"]
+
+
 @dataclass(frozen=True)
 class Px4Config:
     """PX4 SITL backend settings (one PX4 instance per vehicle).
 
     Attributes:
-        system_address_base: MAVSDK address of vehicle 1; vehicle i uses port base + i − 1.
+        system_address_base: MAVSDK address of vehicle 1; vehicle i uses port base + i − 1, which PX4 SITL
+            instance ``port − 14540`` sends to (``up --px4-sitl`` starts those instances).
         takeoff_altitude_m: altitude reached by PX4's own takeoff before offboard control starts (m).
-        connect_timeout_s: how long to wait for each vehicle's telemetry to become healthy (s).
+        connect_timeout_s: how long each start-up phase of a vehicle may take (discovery and health, take-off,
+            heading) (s).
+        setpoint: what PX4 is sent, sampled from the plan's prediction at the wall-clock time: ``position``
+            (position, velocity and acceleration, PX4's position loop tracks the plan), ``position-velocity``
+            (no acceleration feed-forward: PX4's velocity loop makes its own), or ``attitude``
+            (attitude and collective thrust, PX4's attitude loop only; the MPC stays the position controller).
+        setpoint_rate_hz: how often each vehicle's setpoint is sampled and sent (Hz, wall clock).
+        setpoint_lead_s: the prediction is sampled this far ahead of the wall-clock time, against PX4's own
+            tracking lag (s).
+        telemetry_timeout_s: a vehicle whose telemetry is older than this fails the run (s, wall clock).
+        parameters: PX4 parameters set at start-up over those of ``plant/px4_params.toml`` and the SIH vehicle
+            derived from the airframe (name = value; integers are set as INT32, numbers with a point as FLOAT).
+        sitl_dir: a PX4 SITL build folder (``bin/px4``, ``etc/``) from which ``up`` starts one autopilot per
+            vehicle ("": connect to autopilots that run already; ``up --px4-sitl DIR`` sets it).
     """
 
     system_address_base: str = "udpin://0.0.0.0:14540"
-    takeoff_altitude_m: float = 2.0
+    takeoff_altitude_m: float = 5.0  # the leader's path starts at 5 m: the run does not open with a climb
     connect_timeout_s: float = 60.0
+    setpoint: Setpoint = "position"
+    setpoint_rate_hz: float = 50.0
+    setpoint_lead_s: float = 0.0
+    telemetry_timeout_s: float = 2.0
+    parameters: dict[str, int | float] = field(default_factory=dict)
+    sitl_dir: str = ""
+
+    def __post_init__(self) -> None:
+        for name in ("takeoff_altitude_m", "connect_timeout_s", "setpoint_rate_hz", "telemetry_timeout_s"):
+            value = getattr(self, name)
+            check(value > 0, name, f"must be positive, got {value}")
+        check(self.setpoint_lead_s >= 0, "setpoint_lead_s", f"must be >= 0, got {self.setpoint_lead_s}")
+        for name in self.parameters:
+            check(name.isascii() and name.replace("_", "").isalnum() and name.isupper() and len(name) <= 16,
+                  f"parameters.{name}", "is not a PX4 parameter name (upper case, at most 16 characters)")
 
 
 @dataclass(frozen=True)
@@ -95,7 +127,8 @@ class PlantConfig:
         disturbance: the disturbance model.
         seed: the run's seed.
         realtime_factor: wall-clock speed-up in realtime mode (1 = real time); a control must arrive within
-            its period Δt / realtime_factor or it is a deadline miss. PX4 SITL needs 1.
+            its period Δt / realtime_factor or it is a deadline miss. PX4 SITL must run at the same speed
+            (``PX4_SIM_SPEED_FACTOR``, which ``up --px4-sitl`` sets).
         px4: PX4 backend settings.
     """
 
@@ -117,5 +150,3 @@ class PlantConfig:
         check(self.realtime_factor > 0, "realtime_factor", f"must be positive, got {self.realtime_factor}")
         check(len(self.vehicles) >= 1, "vehicles", "needs at least one vehicle")
         check(not (self.backend == "px4" and self.clock == "lockstep"), "clock", "the px4 backend needs realtime")
-        check(not (self.backend == "px4" and self.realtime_factor != 1.0), "realtime_factor",
-              f"PX4 SITL runs at wall-clock speed: needs 1, got {self.realtime_factor}")

@@ -1,8 +1,10 @@
 """The plant node: owns the vehicles and, in lockstep, the time (SPEC section 4).
 
 Lockstep: publish the states of step k and the clock message naming the plans broadcast at k − 1; once every
-agent's control for k is in, integrate to k + 1. Realtime: publish on a wall-clock tick, and a control that has
-not arrived by its deadline is a counted deadline miss, the last received control held.
+agent's control for k is in, integrate to k + 1. Realtime: publish on a wall-clock tick, hand every control to
+the backend the moment it arrives (PX4 flies it at once), and a control that has not arrived by its deadline is a
+counted deadline miss, the last received control held. Nothing here waits on an agent or an autopilot: the
+backend's calls return at once (SPEC section 4).
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ class PlantNode:
         self.deadline_misses = {i: 0 for i in self.ids}
         self._controls: dict[int, wire.ControlMessage] = {}
         self._held = {i: np.full(4, cfg.airframe.hover_thrust_n) for i in self.ids}
+        self._step_read_at = 0.0  # time.monotonic() when the states of step k were read
         self._plans_prev: list[tuple[int, int]] = []
         self._seq = 0
         self._on_done = on_done
@@ -69,6 +72,7 @@ class PlantNode:
 
     def _publish_step(self) -> None:
         states = self.backend.states()
+        self._step_read_at = time.monotonic()
         for i in self.ids:
             msg = wire.StateMessage(id=i, seq=self.k, k=self.k, state=states[i])
             self.bus.publish(self.keys.state(i), wire.encode(msg))
@@ -86,11 +90,17 @@ class PlantNode:
             self.rejected += 1
             log.debug("rejected on %s: %s", key, exc)
             return
-        if self.done or msg.k != self.k or not np.all(np.isfinite(msg.thrust)):
+        if self.done or msg.k != self.k or msg.id in self._controls:
             return  # a late control (realtime) or a repeat: the step has moved on
         self._controls[msg.id] = msg
-        if self.cfg.clock == "lockstep" and len(self._controls) == len(self.ids):
-            self._integrate()
+        if self.cfg.clock == "lockstep":
+            if len(self._controls) == len(self.ids):
+                self._integrate()
+        else:
+            self.backend.command(msg.id, msg.k, self._clip(msg.thrust), msg.prediction, self._step_read_at)
+
+    def _clip(self, thrust: np.ndarray) -> np.ndarray:
+        return np.clip(thrust, self.cfg.airframe.thrust_min_n, self.cfg.airframe.thrust_max_n)
 
     def _integrate(self) -> None:
         thrusts = {}
@@ -99,7 +109,7 @@ class PlantNode:
             if msg is None:
                 self.deadline_misses[i] += 1  # realtime only: hold the last control received
             else:
-                self._held[i] = np.clip(msg.thrust, self.cfg.airframe.thrust_min_n, self.cfg.airframe.thrust_max_n)
+                self._held[i] = self._clip(msg.thrust)
             thrusts[i] = self._held[i]
         self._plans_prev = sorted((m.id, m.plan_seq) for m in self._controls.values() if m.plan_seq >= 0)
         self._controls.clear()
@@ -129,7 +139,8 @@ class PlantNode:
         return wire.StatusMessage(
             id=0, seq=self._seq, k=self.k, role="plant", state="done" if self.done else "running",
             counters={"rejected": self.rejected,
-                      **{f"deadline_misses/{i}": n for i, n in self.deadline_misses.items()}},
+                      **{f"deadline_misses/{i}": n for i, n in self.deadline_misses.items()},
+                      **self.backend.counters()},
         )
 
     def close(self) -> None:

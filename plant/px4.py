@@ -74,20 +74,23 @@ Threads
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import logging
 import math
 import re
 import threading
 import time
+import tomllib
 from collections.abc import AsyncIterator, Callable, Coroutine, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
 
 from network.config import check
 from plant.config import PlantConfig
-from plant.model import ANG, POS, Airframe, allocation_matrix, dynamics
+from plant.model import ANG, POS, VEL, Airframe, allocation_matrix
 
 log = logging.getLogger(__name__)
 
@@ -97,7 +100,7 @@ HEADING_TOLERANCE_DEG = 5.0  # start-up: heading error at which the vehicle coun
 TAKEOFF_FRACTION = 0.95  # start-up: share of takeoff_altitude_m at which the take-off counts as done
 TELEMETRY_RATE_HZ = 50.0  # requested rate of the position-velocity and attitude streams
 PARAM_TIMEOUT_S = 5.0  # longest the hover-throttle parameter read may take (else: no thrust rescaling)
-APPLY_TIMEOUT_S = 1.0  # longest apply() waits for the setpoints to be accepted
+PARAM_SET_TIMEOUT_S = 5.0  # longest one parameter write may take at start-up
 CLOSE_TIMEOUT_S = 5.0  # longest each close() step (stop offboard, land) may take per vehicle
 _COS_MIN = 1e-3  # clamp of cos θ in the Euler-rate kinematics (θ = ±90° is singular)
 _ADDRESS = re.compile(r"^(?P<scheme>[a-z]+)://(?P<host>\[[^\]]*\]|[^:/]*):(?P<port>\d+)$")
@@ -222,21 +225,9 @@ def enu_state_to_ned(xi: Sequence[float], origin_enu: Sequence[float] = (0.0, 0.
     )
 
 
-@dataclass(frozen=True)
-class RateCommand:
-    """An offboard attitude-rate setpoint (MAVSDK ``AttitudeRate``).
-
-    Attributes:
-        roll_deg_s: roll rate about body x, FRD (deg/s).
-        pitch_deg_s: pitch rate about body y, FRD (deg/s).
-        yaw_deg_s: yaw rate about body z, FRD (deg/s).
-        thrust: collective thrust, normalised to [0, 1].
-    """
-
-    roll_deg_s: float
-    pitch_deg_s: float
-    yaw_deg_s: float
-    thrust: float
+def model_hover_fraction(af: Airframe) -> float:
+    """The model's hover thrust as a fraction of its maximum, m g / (4 F_max)."""
+    return af.hover_thrust_n / af.thrust_max_n
 
 
 def thrust_fraction(collective_n: float, af: Airframe, hover_thrust_fraction: float | None = None) -> float:
@@ -256,34 +247,104 @@ def thrust_fraction(collective_n: float, af: Airframe, hover_thrust_fraction: fl
     return float(min(max(fraction, 0.0), 1.0))
 
 
-def model_hover_fraction(af: Airframe) -> float:
-    """The model's hover thrust as a fraction of its maximum, m g / (4 F_max)."""
-    return af.hover_thrust_n / af.thrust_max_n
+def sample_prediction(prediction: np.ndarray, steps: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The plan's state ``steps`` (fractional) sampling periods after its first row, and its acceleration.
 
-
-def thrusts_to_attitude_rate(xi: Sequence[float], thrusts: Sequence[float], af: Airframe, dt_s: float,
-                             hover_thrust_fraction: float | None = None) -> RateCommand:
-    """The attitude-rate setpoint that stands in for motor thrusts F over one step (see the module docstring).
+    Positions and velocities are interpolated linearly between the rows; the acceleration is the velocity's
+    change over the row interval (the zero-order-hold thrust of that step gives a constant acceleration).
+    Before the first row the first is used; past the last, the last, with no acceleration.
 
     Args:
-        xi: the vehicle's current state ξ (ENU).
-        thrusts: motor thrusts F1..F4 (N).
-        af: the model's airframe.
-        dt_s: the step Δt (s).
-        hover_thrust_fraction: PX4's hover throttle, or None.
+        prediction: (n, 12) states ξ(k), ξ(k+1), … (n ≥ 1).
+        steps: how far past step k (sampling periods, ≥ 0 is the useful range).
+        dt_s: the sampling period Δt (s).
 
     Returns:
-        Body rates (FRD, deg/s) the model reaches after Δt from the current rates, and the normalised thrust.
+        ξ at that time (12,) and (ẍ, ÿ, z̈) (m/s², ENU).
     """
-    x = np.asarray(xi, dtype=float)
-    f = np.asarray(thrusts, dtype=float)
-    xdot = dynamics(x, f, af)  # the one dynamics definition: φ̈, θ̈, ψ̈ with the gyroscopic terms
-    target_euler_rates = x[[7, 9, 11]] + xdot[[7, 9, 11]] * dt_s
-    omega_flu = euler_to_body_rates(x[6], x[8], target_euler_rates)
-    omega_frd = _S_BODY @ omega_flu
-    u4 = float((allocation_matrix(af) @ f)[3])
-    roll, pitch, yaw = np.degrees(omega_frd)
-    return RateCommand(float(roll), float(pitch), float(yaw), thrust_fraction(u4, af, hover_thrust_fraction))
+    n = len(prediction)
+    if n == 1 or steps >= n - 1:
+        return np.array(prediction[-1], dtype=float), np.zeros(3)
+    s = max(steps, 0.0)
+    j = int(s)
+    w = s - j
+    state = (1.0 - w) * prediction[j] + w * prediction[j + 1]
+    accel = (prediction[j + 1, list(VEL)] - prediction[j, list(VEL)]) / dt_s
+    return np.asarray(state, dtype=float), np.asarray(accel, dtype=float)
+
+
+@dataclass(frozen=True)
+class PositionSetpoint:
+    """An offboard position + velocity + acceleration setpoint in PX4's local frame (NED).
+
+    Attributes:
+        pos_ned: north, east, down relative to the vehicle's EKF origin (m).
+        vel_ned: velocity feed-forward (m/s).
+        acc_ned: acceleration feed-forward (m/s²).
+        yaw_deg: heading, clockwise from north (deg).
+    """
+
+    pos_ned: tuple[float, float, float]
+    vel_ned: tuple[float, float, float]
+    acc_ned: tuple[float, float, float]
+    yaw_deg: float
+
+
+@dataclass(frozen=True)
+class AttitudeSetpoint:
+    """An offboard attitude + collective thrust setpoint (MAVSDK ``Attitude``).
+
+    Attributes:
+        roll_deg, pitch_deg, yaw_deg: the FRD body's Z-Y-X Euler angles in NED (deg).
+        thrust: collective thrust, normalised to [0, 1].
+    """
+
+    roll_deg: float
+    pitch_deg: float
+    yaw_deg: float
+    thrust: float
+
+
+def position_setpoint(state: np.ndarray, accel_enu: np.ndarray, origin_enu: Sequence[float]) -> PositionSetpoint:
+    """PX4's position setpoint for our state ξ and acceleration (ENU, world) of a vehicle with this origin."""
+    ned = enu_state_to_ned(state, origin_enu)
+    ax, ay, az = (float(a) for a in accel_enu)
+    return PositionSetpoint(tuple(float(v) for v in ned.pos_ned), tuple(float(v) for v in ned.vel_ned),  # type: ignore[arg-type]
+                            (ay, ax, -az), float(ned.euler_ned_deg[2]))
+
+
+def attitude_setpoint(state: np.ndarray, thrusts: np.ndarray, af: Airframe,
+                      hover_thrust_fraction: float | None) -> AttitudeSetpoint:
+    """PX4's attitude setpoint: the plan's attitude at that time, the step's collective thrust U4 (2)."""
+    ned = enu_state_to_ned(state)
+    u4 = float((allocation_matrix(af) @ np.asarray(thrusts, dtype=float))[3])
+    roll, pitch, yaw = (float(a) for a in ned.euler_ned_deg)
+    return AttitudeSetpoint(roll, pitch, yaw, thrust_fraction(u4, af, hover_thrust_fraction))
+
+
+def sih_parameters(af: Airframe) -> dict[str, float]:
+    """PX4 SIH's vehicle made the airframe the MPC plans with (SIH's quadrotor X: rotor arm L, max thrust
+    T_max per rotor, max yaw torque Q_max per rotor = κ T_max), without the drag SIH adds and the model lacks."""
+    return {
+        "SIH_MASS": af.mass_kg, "SIH_IXX": af.ixx_kgm2, "SIH_IYY": af.iyy_kgm2, "SIH_IZZ": af.izz_kgm2,
+        "SIH_IXY": 0.0, "SIH_IXZ": 0.0, "SIH_IYZ": 0.0,
+        "SIH_L_ROLL": af.arm_m, "SIH_L_PITCH": af.arm_m, "SIH_T_MAX": af.thrust_max_n,
+        "SIH_Q_MAX": af.yaw_moment_ratio_m * af.thrust_max_n, "SIH_KDV": 0.0, "SIH_KDW": 0.0,
+        "MPC_THR_HOVER": model_hover_fraction(af),
+    }
+
+
+PARAMETERS_FILE = Path(__file__).with_name("px4_params.toml")
+
+
+def autopilot_parameters(cfg: PlantConfig) -> dict[str, int | float]:
+    """Every PX4 parameter the plant sets at start-up: ``px4_params.toml``, the SIH vehicle of the airframe when
+    the file asks for it, then the scenario's ``px4.parameters`` (later ones win)."""
+    data = tomllib.loads(PARAMETERS_FILE.read_text())
+    out: dict[str, int | float] = dict(sih_parameters(cfg.airframe)) if data.get("sih_vehicle_from_airframe") else {}
+    out.update(data.get("parameters", {}))
+    out.update(cfg.px4.parameters)
+    return out
 
 
 def vehicle_addresses(base: str, count: int) -> tuple[str, ...]:
@@ -302,6 +363,17 @@ def vehicle_addresses(base: str, count: int) -> tuple[str, ...]:
     return tuple(f"{m['scheme']}://{m['host']}:{port + i}" for i in range(count))
 
 
+MAVLINK_OFFBOARD_PORT_0 = 14540  # PX4 SITL instance n sends its offboard MAVLink stream to this port + n
+
+
+def instance_of(address: str) -> int:
+    """The PX4 SITL instance that sends to this MAVSDK address (``px4 -i N``): its port − 14540."""
+    m = _ADDRESS.match(address)
+    check(m is not None, "px4.system_address_base", f"{address!r} is not SCHEME://HOST:PORT")
+    assert m is not None
+    return int(m["port"]) - MAVLINK_OFFBOARD_PORT_0
+
+
 def validate(cfg: PlantConfig) -> tuple[str, ...]:
     """Check what the PX4 backend needs beyond :class:`PlantConfig`'s own checks; returns the addresses.
 
@@ -310,14 +382,13 @@ def validate(cfg: PlantConfig) -> tuple[str, ...]:
     """
     px4 = cfg.px4
     check(cfg.backend == "px4", "backend", f"the PX4 backend got backend {cfg.backend!r}")
-    # realtime clock at factor 1 is PlantConfig's own check
-    for name in ("takeoff_altitude_m", "connect_timeout_s"):
-        value = getattr(px4, name)
-        check(value > 0, f"px4.{name}", f"must be positive, got {value}")
     ids = [v.id for v in cfg.vehicles]
     check(ids == list(range(1, len(ids) + 1)), "vehicles",
           f"the PX4 backend maps vehicle i to SITL instance i − 1 and needs ids 1..N, got {ids}")
-    return vehicle_addresses(px4.system_address_base, len(ids))
+    addresses = vehicle_addresses(px4.system_address_base, len(ids))
+    check(instance_of(addresses[0]) >= 0, "px4.system_address_base",
+          f"ports below {MAVLINK_OFFBOARD_PORT_0} are no PX4 SITL instance's")
+    return addresses
 
 
 def origin_offsets(cfg: PlantConfig) -> dict[int, np.ndarray]:
@@ -327,6 +398,16 @@ def origin_offsets(cfg: PlantConfig) -> dict[int, np.ndarray]:
 
 # --------------------------------------------------------------------------------------------------------
 # The backend
+
+
+@dataclass
+class _Command:
+    """What a vehicle flies: the newest control received, on the wall clock of the step it belongs to."""
+
+    k: int
+    t0: float  # time.monotonic() when the states of step k were read
+    thrust: np.ndarray
+    prediction: np.ndarray
 
 
 @dataclass
@@ -347,15 +428,22 @@ class _Vehicle:
     pos_vel: Any = None
     euler: Any = None
     rates: Any = None
+    flight_mode: Any = None
     updated: float = 0.0
+    hold: Any = None  # the setpoint PX4 holds until the first plan arrives (the take-off point)
+    command: _Command | None = None
+    setpoints_sent: int = 0
+    setpoint_errors: int = 0
     tasks: list[asyncio.Task[None]] = field(default_factory=list)
 
 
 class Px4Plant:
     """The plant backend that drives one PX4 SITL per vehicle (see the module docstring).
 
-    Construction connects, arms, takes off and starts offboard control of every vehicle, and returns once all
-    hover at the take-off altitude with the scenario's initial heading.
+    Construction sets the autopilots' parameters, connects, arms, takes off and starts offboard control of
+    every vehicle, and returns once all hover at the take-off altitude with the scenario's initial heading.
+    From then on a setpoint streamer per vehicle samples the newest plan prediction at the wall-clock time and
+    sends it at ``px4.setpoint_rate_hz``; :meth:`command`, :meth:`apply` and :meth:`states` never wait on PX4.
 
     Raises:
         ConfigError: the configuration does not fit the PX4 backend.
@@ -367,6 +455,7 @@ class Px4Plant:
         import mavsdk.asyncio  # noqa: F401  (MAVSDK only when PX4 is used; fails here if it is missing)
 
         self.cfg = cfg
+        self.parameters = autopilot_parameters(cfg)
         origins = origin_offsets(cfg)
         self._vehicles = {
             v.id: _Vehicle(v.id, addr, origins[v.id], float(v.initial_state[ANG[2]]))
@@ -376,8 +465,13 @@ class Px4Plant:
         self._yaw: dict[int, float] = {}  # last published ψ per vehicle, for unwrapping
         self._stale_warned: set[int] = set()
         self._closed = False
+        self._streaming = False
         _route_mavsdk_log()
         self._loop = asyncio.new_event_loop()
+        # Every MAVSDK call runs in an executor thread: enough of them that a vehicle whose calls hang cannot
+        # starve the others' setpoints or telemetry.
+        self._loop.set_default_executor(concurrent.futures.ThreadPoolExecutor(
+            max_workers=8 * len(self._vehicles) + 4, thread_name_prefix="px4-mavsdk"))
         self._thread = threading.Thread(target=self._run_loop, name="px4-plant-loop", daemon=True)
         self._thread.start()
         if cfg.disturbance.bound > 0 or cfg.disturbance.gusts:
@@ -395,7 +489,7 @@ class Px4Plant:
         self._loop.run_forever()
 
     def _call(self, coro: Coroutine[Any, Any, T], timeout_s: float | None) -> T:
-        """Run ``coro`` on the loop thread and wait for its result (the coroutine bounds its own waits)."""
+        """Run ``coro`` on the loop thread and wait for its result (start-up and close only)."""
         future = asyncio.run_coroutine_threadsafe(coro, self._loop)
         try:
             return future.result(timeout=timeout_s)
@@ -413,8 +507,11 @@ class Px4Plant:
             for task in tasks:
                 task.cancel()  # once one vehicle failed, the others need not go on
             await asyncio.gather(*tasks, return_exceptions=True)
-        log.info("px4: %d vehicles hover at %.1f m in offboard mode", len(tasks),
-                 self.cfg.px4.takeoff_altitude_m)
+        for v in self._vehicles.values():
+            v.tasks.append(asyncio.ensure_future(self._stream(v)))
+        self._streaming = True
+        log.info("px4: %d vehicles hover at %.1f m in offboard mode; %s setpoints at %.0f Hz", len(tasks),
+                 self.cfg.px4.takeoff_altitude_m, self.cfg.px4.setpoint, self.cfg.px4.setpoint_rate_hz)
 
     async def _setup(self, v: _Vehicle) -> None:
         from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkError
@@ -424,7 +521,7 @@ class Px4Plant:
 
         timeout = self.cfg.px4.connect_timeout_s
         alt = self.cfg.px4.takeoff_altitude_m
-        where = f"vehicle {v.id} ({v.address}, PX4 SITL instance {v.id - 1})"
+        where = f"vehicle {v.id} ({v.address}, PX4 SITL instance {instance_of(v.address)})"
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout  # discovery and health share one bound
         try:
@@ -447,12 +544,14 @@ class Px4Plant:
                 self._follow(v, v.telemetry.subscribe_position_velocity_ned(), "pos_vel"),
                 self._follow(v, v.telemetry.subscribe_attitude_euler(), "euler"),
                 self._follow(v, v.telemetry.subscribe_attitude_angular_velocity_body(), "rates"),
+                self._follow(v, v.telemetry.subscribe_flight_mode(), "flight_mode"),
             )]
             health = await _first(v.telemetry.subscribe_health(),
                                   lambda h: h.is_armable and h.is_local_position_ok,
                                   max(deadline - loop.time(), 0.0), timeout,
                                   f"{where}: not armable with a valid local position")
             log.info("px4: %s healthy (%s)", where, _describe_health(health))
+            await self._set_parameters(v, where)  # before arming: the vehicle and the failsafes it flies with
             v.hover_fraction = await self._hover_fraction(v)
             await v.action.set_takeoff_altitude(alt)
             await v.action.arm()
@@ -462,8 +561,8 @@ class Px4Plant:
                               lambda pv: -pv.position.down_m >= TAKEOFF_FRACTION * alt,
                               timeout, timeout, f"{where}: take-off to {alt:.1f} m not reached")
             yaw_ned_deg = math.degrees(wrap_angle(math.pi / 2 - v.initial_yaw_rad))
-            await v.offboard.set_position_ned(PositionNedYaw(pv.position.north_m, pv.position.east_m, -alt,
-                                                             yaw_ned_deg))
+            v.hold = PositionNedYaw(pv.position.north_m, pv.position.east_m, -alt, yaw_ned_deg)
+            await v.offboard.set_position_ned(v.hold)
             await v.offboard.start()
             tolerance = math.radians(HEADING_TOLERANCE_DEG)
             await _first(v.telemetry.subscribe_attitude_euler(),
@@ -473,6 +572,20 @@ class Px4Plant:
             raise Px4Error(f"{where}: {exc}") from exc
         log.info("px4: %s in offboard hold, hover throttle %s", where,
                  "unknown" if v.hover_fraction is None else f"{v.hover_fraction:.3f}")
+
+    async def _set_parameters(self, v: _Vehicle, where: str) -> None:
+        """Write :func:`autopilot_parameters` (bounded per write; a refused one is a start-up error)."""
+        from mavsdk.asyncio import MavsdkError
+        from mavsdk.asyncio.plugins.param import ParamAsync
+
+        param = ParamAsync(v.system)
+        for name, value in self.parameters.items():
+            setter = param.set_param_int if isinstance(value, int) else param.set_param_float
+            try:
+                await asyncio.wait_for(setter(name, value), PARAM_SET_TIMEOUT_S)
+            except (MavsdkError, TimeoutError) as exc:
+                raise Px4Error(f"{where}: parameter {name} = {value!r} not set: {exc or 'timeout'}") from exc
+        log.info("px4: %s: %d parameters set", where, len(self.parameters))
 
     @staticmethod
     async def _request_rates(v: _Vehicle) -> None:
@@ -503,17 +616,69 @@ class Px4Plant:
         async for sample in stream:
             with self._lock:
                 setattr(v, attr, sample)
-                v.updated = time.monotonic()
+                if attr == "pos_vel":
+                    v.updated = time.monotonic()
+
+    # -- the setpoint streamer -------------------------------------------------------------------------
+
+    async def _stream(self, v: _Vehicle) -> None:
+        """Send vehicle v's setpoint at ``setpoint_rate_hz``: the newest plan sampled at the wall-clock time.
+
+        Each send is awaited before the next, so a vehicle that stops answering holds up only its own stream
+        (counted, logged once); the plant's clock never waits here.
+        """
+        from mavsdk.asyncio.plugins.offboard import AccelerationNed, Attitude, PositionNedYaw, VelocityNedYaw
+
+        px4 = self.cfg.px4
+        period = 1.0 / px4.setpoint_rate_hz
+        steps_per_s = self.cfg.realtime_factor / self.cfg.dt_s
+        next_at = time.monotonic()
+        while True:
+            with self._lock:
+                cmd = v.command
+            try:
+                if cmd is None or len(cmd.prediction) == 0:
+                    await v.offboard.set_position_ned(v.hold)  # no plan yet: the take-off point
+                else:
+                    steps = (time.monotonic() - cmd.t0 + px4.setpoint_lead_s) * steps_per_s
+                    state, accel = sample_prediction(cmd.prediction, steps, self.cfg.dt_s)
+                    if px4.setpoint == "attitude":
+                        a = attitude_setpoint(state, cmd.thrust, self.cfg.airframe, v.hover_fraction)
+                        await v.offboard.set_attitude(Attitude(a.roll_deg, a.pitch_deg, a.yaw_deg, a.thrust))
+                    elif px4.setpoint == "position-velocity":
+                        p = position_setpoint(state, accel, v.origin)
+                        await v.offboard.set_position_velocity_ned(
+                            PositionNedYaw(*p.pos_ned, p.yaw_deg), VelocityNedYaw(*p.vel_ned, p.yaw_deg))
+                    else:
+                        p = position_setpoint(state, accel, v.origin)
+                        await v.offboard.set_position_velocity_acceleration_ned(
+                            PositionNedYaw(*p.pos_ned, p.yaw_deg), VelocityNedYaw(*p.vel_ned, p.yaw_deg),
+                            AccelerationNed(*p.acc_ned))
+                v.setpoints_sent += 1
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:  # refused (PX4 left offboard, ...): counted; the state check reports it
+                v.setpoint_errors += 1
+                if v.setpoint_errors == 1:
+                    log.warning("px4: vehicle %d: setpoint refused: %s", v.id, exc)
+            next_at = max(next_at + period, time.monotonic())
+            await asyncio.sleep(next_at - time.monotonic())
 
     # -- the PlantBackend protocol ---------------------------------------------------------------------
 
     def _current(self, v: _Vehicle) -> np.ndarray:
         with self._lock:
-            pv, euler, rates, updated = v.pos_vel, v.euler, v.rates, v.updated
+            pv, euler, rates, updated, mode = v.pos_vel, v.euler, v.rates, v.updated, v.flight_mode
         if pv is None or euler is None or rates is None:
             raise Px4Error(f"vehicle {v.id}: no telemetry yet")
         age = time.monotonic() - updated
-        if age > 1.0 and v.id not in self._stale_warned:
+        if age > self.cfg.px4.telemetry_timeout_s:
+            raise Px4Error(f"vehicle {v.id} ({v.address}): no telemetry for {age:.1f} s "
+                           f"(px4.telemetry_timeout_s = {self.cfg.px4.telemetry_timeout_s:.1f} s): the autopilot "
+                           f"stopped answering")
+        if self._streaming and mode is not None and getattr(mode, "name", str(mode)) != "OFFBOARD":
+            raise Px4Error(f"vehicle {v.id} ({v.address}) left offboard control: flight mode {mode}")
+        if age > 0.5 and v.id not in self._stale_warned:
             self._stale_warned.add(v.id)
             log.warning("px4: vehicle %d: telemetry %.1f s old", v.id, age)
         return ned_to_enu_state(
@@ -525,7 +690,11 @@ class Px4Plant:
         )
 
     def states(self) -> dict[int, np.ndarray]:
-        """The latest state of every vehicle (ENU, origin offsets added, ψ unwrapped over time)."""
+        """The latest state of every vehicle (ENU, origin offsets added, ψ unwrapped over time).
+
+        Raises:
+            Px4Error: a vehicle's telemetry is older than ``px4.telemetry_timeout_s``, or it left offboard.
+        """
         out = {}
         for i, v in self._vehicles.items():
             xi = self._current(v)
@@ -534,40 +703,30 @@ class Px4Plant:
             out[i] = xi
         return out
 
+    def command(self, vehicle: int, k: int, thrust: np.ndarray, prediction: np.ndarray, t0: float) -> None:
+        """The vehicle's streamer flies this control from now on (returns at once)."""
+        cmd = _Command(k, t0, np.asarray(thrust, dtype=float), np.asarray(prediction, dtype=float))
+        with self._lock:
+            self._vehicles[vehicle].command = cmd
+
     def apply(self, k: int, thrusts: dict[int, np.ndarray]) -> None:
-        """Send every vehicle the attitude-rate setpoint that stands in for its thrusts over [k, k+1).
+        """Nothing to integrate: PX4 flies on the wall clock. A vehicle whose control for k did not arrive
+        keeps flying the newest plan it has (its prediction runs on; the sim plant holds the thrusts)."""
 
-        Raises:
-            Px4Error: a setpoint was refused (e.g. PX4 left offboard mode) or not accepted within 1 s.
-        """
-        commands = {}
+    def counters(self) -> dict[str, int]:
+        """Setpoints sent and refused per vehicle."""
+        out = {}
         for i, v in self._vehicles.items():
-            xi = self._current(v)  # the freshest telemetry, not the state published at the step's start
-            commands[i] = thrusts_to_attitude_rate(xi, thrusts[i], self.cfg.airframe, self.cfg.dt_s,
-                                                   v.hover_fraction)
-        try:
-            self._call(self._send(commands), timeout_s=APPLY_TIMEOUT_S)
-        except TimeoutError as exc:
-            raise Px4Error(f"step {k}: setpoints not accepted within {APPLY_TIMEOUT_S:.1f} s") from exc
-
-    async def _send(self, commands: dict[int, RateCommand]) -> None:
-        from mavsdk.asyncio import MavsdkError
-        from mavsdk.asyncio.plugins.offboard import AttitudeRate
-
-        async def one(i: int, c: RateCommand) -> None:
-            try:
-                await self._vehicles[i].offboard.set_attitude_rate(
-                    AttitudeRate(c.roll_deg_s, c.pitch_deg_s, c.yaw_deg_s, c.thrust))
-            except MavsdkError as exc:
-                raise Px4Error(f"vehicle {i}: attitude-rate setpoint refused: {exc}") from exc
-
-        await asyncio.gather(*(one(i, c) for i, c in commands.items()))
+            out[f"setpoints_sent/{i}"] = v.setpoints_sent
+            out[f"setpoint_errors/{i}"] = v.setpoint_errors
+        return out
 
     def close(self) -> None:
         """Stop offboard control, land, release MAVSDK and end the loop thread (idempotent, bounded)."""
         if self._closed:
             return
         self._closed = True
+        self._streaming = False
         if self._loop.is_running():
             try:
                 self._call(self._shutdown(), timeout_s=4 * CLOSE_TIMEOUT_S + 5.0)
@@ -581,15 +740,15 @@ class Px4Plant:
 
     async def _shutdown(self) -> None:
         async def one(v: _Vehicle) -> None:
+            for task in v.tasks:  # the streamer first: it must not send setpoints after offboard stops
+                task.cancel()
+            await asyncio.gather(*v.tasks, return_exceptions=True)
             if v.armed:  # PX4 holds on offboard stop, then lands; an unarmed vehicle is left alone
                 for step in (v.offboard.stop, v.action.land):
                     try:
                         await asyncio.wait_for(step(), CLOSE_TIMEOUT_S)
                     except Exception as exc:
                         log.debug("px4: vehicle %d: %s on close: %s", v.id, step.__name__, exc)
-            for task in v.tasks:
-                task.cancel()
-            await asyncio.gather(*v.tasks, return_exceptions=True)
 
         await asyncio.gather(*(one(v) for v in self._vehicles.values()), return_exceptions=True)
         # MAVSDK calls still blocked in executor threads (a command waiting for its ack) end by their own
@@ -698,7 +857,8 @@ def _unroute_mavsdk_log() -> None:
         log_unsubscribe()
 
 
-__all__ = ["NedState", "Px4Error", "Px4Plant", "RateCommand", "body_to_euler_rates", "enu_state_to_ned",
-           "euler_to_body_rates", "model_hover_fraction", "ned_to_enu_state", "origin_offsets",
-           "rotation_zyx", "thrust_fraction", "thrusts_to_attitude_rate", "unwrap_angle", "validate",
+__all__ = ["AttitudeSetpoint", "NedState", "PositionSetpoint", "Px4Error", "Px4Plant", "attitude_setpoint",
+           "autopilot_parameters", "body_to_euler_rates", "enu_state_to_ned", "euler_to_body_rates", "instance_of",
+           "model_hover_fraction", "ned_to_enu_state", "origin_offsets", "position_setpoint", "rotation_zyx",
+           "sample_prediction", "sih_parameters", "thrust_fraction", "unwrap_angle", "validate",
            "vehicle_addresses", "wrap_angle"]

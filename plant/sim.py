@@ -17,8 +17,25 @@ class PlantBackend(Protocol):
         """The current state ξ of every vehicle (ENU, SPEC section 2)."""
         ...
 
+    def command(self, vehicle: int, k: int, thrust: np.ndarray, prediction: np.ndarray, t0: float) -> None:
+        """Realtime: vehicle's control for step k has just arrived; a backend that flies on the wall clock
+        (PX4) acts on it at once, never blocking.
+
+        Args:
+            vehicle: the vehicle id.
+            k: the step.
+            thrust: F1..F4 (N), clipped to the airframe's bounds.
+            prediction: (n, 12) the plan's states for steps k, k+1, … (may be empty).
+            t0: ``time.monotonic()`` when the states of step k were read.
+        """
+        ...
+
     def apply(self, k: int, thrusts: dict[int, np.ndarray]) -> None:
-        """Apply each vehicle's motor thrusts over [k, k+1) and advance to step k + 1."""
+        """Apply each vehicle's motor thrusts over [k, k+1) and advance to step k + 1 (never blocks in realtime)."""
+        ...
+
+    def counters(self) -> dict[str, int]:
+        """The backend's own counts for the plant's final status (PX4: setpoints sent and refused)."""
         ...
 
     def close(self) -> None:
@@ -59,12 +76,19 @@ class SimPlant:
                 w[list(VEL)] += g.accel_mps2
         return w
 
+    def command(self, vehicle: int, k: int, thrust: np.ndarray, prediction: np.ndarray, t0: float) -> None:
+        """Nothing at once: the thrusts are integrated over the step by :meth:`apply`."""
+
     def apply(self, k: int, thrusts: dict[int, np.ndarray]) -> None:
         """Integrate every vehicle over [k, k+1)."""
         cfg = self.cfg
         for i, x in self._x.items():
             w = self._dist[i].draw() + self._gust(i, k * cfg.dt_s)
             self._x[i] = rk4_step(x, np.asarray(thrusts[i]), cfg.airframe, cfg.dt_s, cfg.rk4_substeps, disturbance=w)
+
+    def counters(self) -> dict[str, int]:
+        """None."""
+        return {}
 
     def close(self) -> None:
         """Nothing to release."""

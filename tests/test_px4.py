@@ -21,19 +21,23 @@ import pytest
 
 from network.config import ConfigError
 from plant.config import PlantConfig, Px4Config, VehicleSpec
-from plant.model import allocation_matrix, dynamics, load_airframe
+from plant.model import dynamics, load_airframe
 from plant.px4 import (
     Px4Error,
     Px4Plant,
+    attitude_setpoint,
+    autopilot_parameters,
     body_to_euler_rates,
     enu_state_to_ned,
     euler_to_body_rates,
     model_hover_fraction,
     ned_to_enu_state,
     origin_offsets,
+    position_setpoint,
     rotation_zyx,
+    sample_prediction,
+    sih_parameters,
     thrust_fraction,
-    thrusts_to_attitude_rate,
     unwrap_angle,
     validate,
     vehicle_addresses,
@@ -179,20 +183,6 @@ def test_model_thrust_points_along_px4_thrust(euler_deg: list[float]) -> None:
 # ---------------------------------------------------------------------------------------------- commands
 
 
-def thrusts_for(u: np.ndarray) -> np.ndarray:
-    return np.linalg.solve(allocation_matrix(AF), u)
-
-
-def test_level_hover_is_zero_rates_and_hover_thrust() -> None:
-    c = thrusts_to_attitude_rate(np.zeros(12), np.full(4, AF.hover_thrust_n), AF, 0.2)
-    assert (c.roll_deg_s, c.pitch_deg_s, c.yaw_deg_s) == pytest.approx((0.0, 0.0, 0.0), abs=1e-12)
-    assert c.thrust == pytest.approx(AF.mass_kg * AF.gravity_mps2 / (4 * AF.thrust_max_n))
-    assert c.thrust == pytest.approx(model_hover_fraction(AF))
-    scaled = thrusts_to_attitude_rate(np.zeros(12), np.full(4, AF.hover_thrust_n), AF, 0.2,
-                                      hover_thrust_fraction=0.6)
-    assert scaled.thrust == pytest.approx(0.6)  # the model's hover maps to PX4's hover throttle
-
-
 def test_thrust_fraction_scales_and_clips() -> None:
     assert thrust_fraction(4 * AF.thrust_max_n, AF) == pytest.approx(1.0)
     assert thrust_fraction(0.0, AF) == 0.0
@@ -200,47 +190,68 @@ def test_thrust_fraction_scales_and_clips() -> None:
     assert thrust_fraction(4 * AF.thrust_max_n, AF, hover_thrust_fraction=0.6) == 1.0  # clipped
     half = AF.mass_kg * AF.gravity_mps2 / 2
     assert thrust_fraction(half, AF, hover_thrust_fraction=0.6) == pytest.approx(0.3)
+    assert thrust_fraction(AF.mass_kg * AF.gravity_mps2, AF) == pytest.approx(model_hover_fraction(AF))
 
 
-@pytest.mark.parametrize(("axis", "inertia", "sign"), [(0, "ixx_kgm2", 1.0), (1, "iyy_kgm2", -1.0),
-                                                      (2, "izz_kgm2", -1.0)])
-def test_torque_becomes_rate_step(axis: int, inertia: str, sign: float) -> None:
-    """Level and at rest, a torque U_k gives the rate U_k / I Δt; FLU → FRD flips pitch and yaw."""
-    u = np.array([0.0, 0.0, 0.0, AF.mass_kg * AF.gravity_mps2])
-    u[axis] = 0.3
+def straight_plan(n: int, v: np.ndarray, dt: float, a: np.ndarray | None = None) -> np.ndarray:
+    """States of a point moving from (1, 2, 3) with velocity v and constant acceleration a."""
+    a = np.zeros(3) if a is None else a
+    t = np.arange(n)[:, None] * dt
+    p = np.array([1.0, 2.0, 3.0]) + v * t + 0.5 * a * t**2
+    x = np.zeros((n, 12))
+    x[:, [0, 2, 4]] = p
+    x[:, [1, 3, 5]] = v + a * t
+    x[:, 10] = 0.3
+    return x
+
+
+def test_sample_prediction_interpolates_and_holds_the_end() -> None:
     dt = 0.2
-    c = thrusts_to_attitude_rate(np.zeros(12), thrusts_for(u), AF, dt)
-    rates = np.array([c.roll_deg_s, c.pitch_deg_s, c.yaw_deg_s])
-    want = np.zeros(3)
-    want[axis] = sign * math.degrees(0.3 / getattr(AF, inertia) * dt)
-    np.testing.assert_allclose(rates, want, atol=1e-9)
-    assert c.thrust == pytest.approx(model_hover_fraction(AF))
+    a = np.array([0.5, -1.0, 2.0])
+    plan = straight_plan(6, np.array([1.0, 0.0, -0.5]), dt, a)
+    state, acc = sample_prediction(plan, 2.5, dt)
+    np.testing.assert_allclose(state, 0.5 * (plan[2] + plan[3]))
+    np.testing.assert_allclose(acc, a, atol=1e-12)  # the velocity's change over the row interval
+    np.testing.assert_allclose(sample_prediction(plan, -3.0, dt)[0], plan[0])  # before the plan: its start
+    end, end_acc = sample_prediction(plan, 9.0, dt)  # past its end: the last state, no acceleration
+    np.testing.assert_allclose(end, plan[-1])
+    np.testing.assert_allclose(end_acc, 0.0)
+    one, _ = sample_prediction(plan[:1], 0.7, dt)
+    np.testing.assert_allclose(one, plan[0])
 
 
-def test_current_rates_carry_over() -> None:
-    """With zero torque the setpoint is the vehicle's current body rate (level: Euler rates = body rates)."""
+def test_position_setpoint_is_the_state_in_px4s_frame() -> None:
     xi = np.zeros(12)
-    xi[[7, 9, 11]] = [0.1, -0.2, 0.3]  # φ̇, θ̇, ψ̇ in ENU/FLU
-    c = thrusts_to_attitude_rate(xi, np.full(4, AF.hover_thrust_n), AF, 0.2)
-    gyro = dynamics(xi, np.full(4, AF.hover_thrust_n), AF)[[7, 9, 11]] * 0.2  # the model's coupling terms
-    want_flu = xi[[7, 9, 11]] + gyro
-    np.testing.assert_allclose([c.roll_deg_s, c.pitch_deg_s, c.yaw_deg_s],
-                               np.degrees(S_BODY @ want_flu), atol=1e-9)
+    xi[[0, 1, 2, 3, 4, 5, 10]] = [3.0, 0.5, -1.0, 0.25, 5.0, -0.1, 0.0]  # ψ = 0: facing east
+    sp = position_setpoint(xi, np.array([0.1, 0.2, 0.3]), origin_enu=(1.0, 1.0, 0.0))
+    assert sp.pos_ned == pytest.approx((-2.0, 2.0, -5.0))  # north = y − oy, east = x − ox, down = −z
+    assert sp.vel_ned == pytest.approx((0.25, 0.5, 0.1))
+    assert sp.acc_ned == pytest.approx((0.2, 0.1, -0.3))
+    assert sp.yaw_deg == pytest.approx(90.0)  # east, clockwise from north
 
 
-def test_rate_command_round_trips_through_the_frames() -> None:
-    """The FRD setpoint, read back as PX4 telemetry, is the ENU Euler-rate target of the model."""
-    for _ in range(20):
-        xi = np.zeros(12)
-        xi[[6, 8, 10]] = RNG.uniform(-0.6, 0.6, 3)
-        xi[[7, 9, 11]] = RNG.uniform(-0.5, 0.5, 3)
-        f = RNG.uniform(2.0, 8.0, 4)
-        c = thrusts_to_attitude_rate(xi, f, AF, 0.2)
-        ned = enu_state_to_ned(xi)
-        back = ned_to_enu_state(ned.pos_ned, ned.vel_ned, ned.euler_ned_deg,
-                                np.radians([c.roll_deg_s, c.pitch_deg_s, c.yaw_deg_s]))
-        target = xi[[7, 9, 11]] + dynamics(xi, f, AF)[[7, 9, 11]] * 0.2
-        np.testing.assert_allclose(back[[7, 9, 11]], target, atol=1e-9)
+def test_attitude_setpoint_is_the_plans_attitude_and_collective_thrust() -> None:
+    xi = np.zeros(12)
+    xi[[6, 8, 10]] = [0.1, 0.2, math.pi / 2]  # ψ = 90°: facing north
+    sp = attitude_setpoint(xi, np.full(4, AF.hover_thrust_n), AF, hover_thrust_fraction=0.5)
+    assert (sp.roll_deg, sp.pitch_deg, sp.yaw_deg) == pytest.approx((math.degrees(0.1), -math.degrees(0.2), 0.0))
+    assert sp.thrust == pytest.approx(0.5)  # the model's hover is PX4's hover throttle
+
+
+def test_autopilot_parameters_file_then_scenario() -> None:
+    import dataclasses
+
+    cfg = plant_config(1)
+    params = autopilot_parameters(cfg)
+    assert params["COM_OBL_RC_ACT"] == 4 and isinstance(params["COM_OBL_RC_ACT"], int)
+    assert params["SIH_KDV"] == 0.0 and isinstance(params["SIH_KDV"], float)
+    over = autopilot_parameters(dataclasses.replace(cfg, px4=Px4Config(parameters={"SIH_KDV": 0.5, "MY_P": 2})))
+    assert over["SIH_KDV"] == 0.5 and over["MY_P"] == 2
+    sih = sih_parameters(AF)
+    assert sih["SIH_MASS"] == AF.mass_kg and sih["SIH_T_MAX"] == AF.thrust_max_n
+    assert sih["MPC_THR_HOVER"] == pytest.approx(model_hover_fraction(AF))
+    with pytest.raises(ConfigError, match="parameters.bad name"):
+        Px4Config(parameters={"bad name": 1})
 
 
 # ---------------------------------------------------------------------------------------------- config
@@ -265,9 +276,7 @@ def test_validate() -> None:
                     vehicles=(VehicleSpec(1, (0.0,) * 12),))
     cfg = plant_config(2)
     for bad, field in (
-        ({"realtime_factor": 2.0}, "realtime_factor"),
-        ({"px4": Px4Config(takeoff_altitude_m=0.0)}, "px4.takeoff_altitude_m"),
-        ({"px4": Px4Config(connect_timeout_s=-1.0)}, "px4.connect_timeout_s"),
+        ({"px4": Px4Config(system_address_base="udpin://0.0.0.0:14000")}, "px4.system_address_base"),
         ({"vehicles": (VehicleSpec(1, (0.0,) * 12), VehicleSpec(3, (0.0,) * 12))}, "vehicles"),
         ({"backend": "sim"}, "backend"),
     ):
@@ -277,6 +286,15 @@ def test_validate() -> None:
             validate(dataclasses.replace(cfg, **bad))  # type: ignore[arg-type]
         with pytest.raises(ConfigError, match=field):  # before any connection is tried
             Px4Plant(dataclasses.replace(cfg, **bad))  # type: ignore[arg-type]
+
+
+def test_px4_config_checks_its_fields() -> None:
+    for bad, field in (({"takeoff_altitude_m": 0.0}, "takeoff_altitude_m"), ({"connect_timeout_s": -1.0},
+                       "connect_timeout_s"), ({"setpoint_rate_hz": 0.0}, "setpoint_rate_hz"),
+                       ({"setpoint_lead_s": -0.1}, "setpoint_lead_s"), ({"telemetry_timeout_s": 0.0},
+                       "telemetry_timeout_s")):
+        with pytest.raises(ConfigError, match=field):
+            Px4Config(**bad)  # type: ignore[arg-type]
 
 
 def test_origin_offsets_are_the_initial_positions() -> None:
@@ -321,7 +339,7 @@ def test_no_sitl_fails_clearly_within_the_timeout() -> None:
     port = free_udp_port()
     cfg = plant_config(2, system_address_base=f"udpin://127.0.0.1:{port}", connect_timeout_s=0.5)
     t0 = time.monotonic()
-    want = (rf"vehicle [12] \(udpin://127\.0\.0\.1:({port}|{port + 1}), PX4 SITL instance [01]\): "
+    want = (rf"vehicle [12] \(udpin://127\.0\.0\.1:({port}|{port + 1}), PX4 SITL instance \d+\): "
             r"no PX4 autopilot heard within 0\.5 s")
     with pytest.raises(Px4Error, match=want):
         Px4Plant(cfg)
