@@ -18,6 +18,7 @@ from network.config import ConfigError
 from plant.config import PlantConfig
 from plant.px4 import instance_of, validate
 
+MAX_INSTANCE = 9  # px4-rc.mavlink: instances above 9 share the offboard port 14549
 SIM_MODEL = "sihsim_quadx"  # airframe 10040: the quadrotor X of PX4's built-in SIH simulator
 
 
@@ -84,6 +85,10 @@ def autopilots(folder: Path, run_dir: Path, plant: PlantConfig) -> list[Autopilo
     out = []
     for spec, address in zip(plant.vehicles, validate(plant), strict=True):
         instance = instance_of(address)
+        if not 0 <= instance <= MAX_INSTANCE:
+            raise ConfigError("px4.system_address_base", f"vehicle {spec.id} would be PX4 SITL instance {instance}: "
+                              f"PX4's px4-rc.mavlink gives instances 0..{MAX_INSTANCE} their own offboard port "
+                              f"(14540..14549) and sends every higher one to 14549")
         cwd = run_dir / "px4" / str(spec.id)
         cwd.mkdir(parents=True, exist_ok=True)
         command = (str(bin_dir / "px4"), "-i", str(instance), "-d", str(folder / "etc"))

@@ -677,7 +677,8 @@ class Px4Plant:
                            f"(px4.telemetry_timeout_s = {self.cfg.px4.telemetry_timeout_s:.1f} s): the autopilot "
                            f"stopped answering")
         if self._streaming and mode is not None and getattr(mode, "name", str(mode)) != "OFFBOARD":
-            raise Px4Error(f"vehicle {v.id} ({v.address}) left offboard control: flight mode {mode}")
+            raise Px4Error(f"vehicle {v.id} ({v.address}) left offboard control: flight mode "
+                           f"{getattr(mode, 'name', mode)}")
         if age > 0.5 and v.id not in self._stale_warned:
             self._stale_warned.add(v.id)
             log.warning("px4: vehicle %d: telemetry %.1f s old", v.id, age)

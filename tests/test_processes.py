@@ -134,7 +134,8 @@ def _junk(keys: KeySpace) -> list[tuple[str, bytes]]:
     body = wire.encode(good_plan)
     spoofed = wire.encode(wire.PlanMessage(id=2, seq=5000, k=3, states=np.zeros((37, 12)),
                                            frames=np.repeat(np.eye(3)[None], 37, axis=0), genuine=26))
-    bad_version = body.replace(b"\xa1v\x01", b"\xa1v\x07", 1)
+    bad_version = body.replace(b"\xa1v" + bytes([wire.VERSION]), b"\xa1v\x07", 1)
+    assert bad_version != body
     huge = b"\x00" * (wire.MAX_MESSAGE_BYTES + 10)
     ctrl_spoof = wire.encode(wire.ControlMessage(id=3, seq=1, k=5, thrust=np.full(4, 15.0)))
     nan_state = wire.encode(wire.StateMessage(id=3, seq=1, k=5, state=np.zeros(12))).replace(
@@ -250,3 +251,26 @@ def test_compare_report_and_rerun_from_a_manifest(cli, tmp_path: Path) -> None:
     again = cli("up", "--from", str(out / "dmpc"), "--quiet", out=tmp_path / "again")
     assert again.wait(600) == 0, again.output()
     assert without_timing(_metrics(tmp_path / "again")) == without_timing(_metrics(out / "dmpc"))
+
+
+@pytest.mark.xfail(strict=False, reason="open (issue 8): the slow agent works through its backlog of states "
+                   "(22 s of wall for 8 s of steps here); skipping to the newest state instead stalls the "
+                   "recorder, which waits for every agent's telemetry of every step")
+def test_a_slow_agent_never_stalls_the_realtime_clock(cli, tmp_path: Path, monkeypatch) -> None:
+    """Agent 3 takes 0.5 s a step (the period is 0.2 s): its controls miss their deadlines, counted, and the
+    plant keeps its wall-clock steps; the others are on time."""
+    port = free_tcp_port()
+    run_dir = tmp_path / "slow"
+    up = cli("up", "--clock", "realtime", "--duration", "8", "--quiet", "--listen", f"tcp/127.0.0.1:{port}",
+             "--run-id", "slowagent", "--external", "agent:3", out=run_dir)
+    wait_for(lambda: (up.manifest() or {}).get("zenoh", {}).get("endpoint"), 60, "the router endpoint")
+    monkeypatch.setenv("PYTHONPATH", str(Path(__file__).resolve().parents[1]))  # tests.slow_agent from tmp_path
+    agent = cli("--id", "3", "--connect", f"tcp/127.0.0.1:{port}", "--run", "slowagent", module="tests.slow_agent")
+    assert up.wait(300) == 0, up.output()
+    assert agent.wait(30) == 0, agent.output()
+    m = _metrics(run_dir)
+    assert m["steps"] == 40
+    assert m["timing"]["wall_s"] < 8 * 1.25  # the clock kept its pace (8 s of steps), it did not wait
+    misses = {i: a["deadline_misses"] for i, a in m["per_agent"].items()}
+    assert misses["3"] >= 20, misses  # at most one control in two or three steps arrives in time
+    assert all(n <= 4 for i, n in misses.items() if i != "3"), misses
