@@ -42,33 +42,18 @@ Frames (SPEC section 2: ENU inside, NED only here)
     are Euler-angle rates (the model (1) integrates them into φ, θ, ψ); PX4 reports body rates (FRD), which
     are converted with the Z-Y-X kinematics (singular at θ = ±90°, clamped there).
 
-Command mapping: a SIL approximation
-    The agents' controller outputs four motor thrusts F; PX4 cannot take motor thrusts into its own
-    controllers, and the attitude the MPC predicts for the next step is not sent to the plant. So the plant
-    sends an offboard attitude-rate setpoint every step, computed from U = allocation_matrix(af) @ F (2):
-
-    * body rates: the vehicle's current Euler rates plus the model's angular acceleration over one step,
-      φ̇ + φ̈ Δt, θ̇ + θ̈ Δt, ψ̇ + ψ̈ Δt, with φ̈ = (U1 + θ̇ψ̇(Iyy − Izz)) / Ixx etc. of :func:`plant.model.dynamics`;
-      converted to FLU body rates, then FRD, in deg/s. That is the rate the model reaches at the end of the
-      step; held over the step by PX4's rate loop, the angle then leads the model's by ½ · angular
-      acceleration · Δt².
-    * thrust: U4 / (4 F_max) — the model's collective thrust as a fraction of its maximum — scaled so that
-      the model's hover thrust m g maps to PX4's hover throttle ``MPC_THR_HOVER`` when the vehicle reports
-      it (else unscaled). PX4's throttle-to-thrust curve is its own (``THR_MDL_FAC``), so away from hover
-      the vertical response differs from the model's.
-
-    Limits, honestly: PX4's rate controller, mixer, motor model and estimator close the inner loop, so the
-    vehicle is *not* the model the MPC plans with (other mass, inertia, time constants, saturation, delay
-    of the MAVLink path and of MAVSDK's 20 Hz setpoint resend); the disturbance model and gusts of the
-    scenario are not applied; offboard setpoints are sent at the plant's Δt, and a control that misses its
-    step (the plant holds the last one, SPEC section 4) holds the last *rate* setpoint, which MAVSDK keeps
-    resending, where the sim plant holds the last thrusts. The numbers a PX4 run gives
-    are a robustness check of the controller against a different plant, not a replication of the paper.
+Command path
+    The agents' control message carries the plan's prediction (the stored plan's states from step k on). A
+    streamer task per vehicle samples the newest one at the wall-clock time (:func:`sample_prediction`) and
+    sends it at ``px4.setpoint_rate_hz``: position + velocity + acceleration (``position``), position +
+    velocity, or attitude + collective thrust (``attitude``). PX4's own loops close the inner (and, for the
+    position setpoints, the position) loop, on SIH's vehicle: a robustness check of the controller against a
+    different plant, not a replication of the paper. The scenario's disturbance and gusts are not applied.
 
 Threads
     The plant node is synchronous: an asyncio loop runs in a background thread, telemetry streams keep the
-    latest samples there, :meth:`Px4Plant.states` reads them under a lock and :meth:`Px4Plant.apply` hands the
-    setpoints to the loop and waits for them to be accepted (bounded).
+    latest samples there, :meth:`Px4Plant.states` reads them under a lock and :meth:`Px4Plant.command` hands
+    the newest control to the streamer; neither waits on PX4.
 """
 
 from __future__ import annotations
