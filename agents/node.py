@@ -43,7 +43,10 @@ class AgentNode:
             return
         if msg.k >= self._k:
             self._states[msg.k] = msg
-            self._advance()
+            if self.lockstep:
+                self._advance()
+            # realtime: stepped from poll(), once the bus has handed over everything queued, so a slow step
+            # is followed by the newest state, not by the backlog behind it
 
     def _on_plan(self, key: str, payload: bytes) -> None:
         try:
@@ -65,22 +68,21 @@ class AgentNode:
         self._advance()
 
     def _advance(self) -> None:
+        if not self.lockstep:
+            # realtime: only the newest state matters; those that queued up behind a slow step are skipped
+            if self._states:
+                newest = self._states.pop(max(self._states))
+                self._states.clear()
+                self._k = newest.k + 1
+                self._step(newest)
+            return
         while self._k in self._states:
-            if self.lockstep:
-                named = self._named.get(self._k)
-                if named is None or not named <= self._received:
-                    return
-                self._named.pop(self._k)
-            state = self._states.pop(self._k)
-            self._step(state)
-            if not self.lockstep:
-                # realtime: only the newest state matters; skip any that queued up behind a slow solve
-                newer = [k for k in self._states if k > state.k]
-                self._k = max(newer) if newer else state.k + 1
-                for k in [k for k in self._states if k < self._k]:
-                    del self._states[k]
-            else:
-                self._k += 1
+            named = self._named.get(self._k)
+            if named is None or not named <= self._received:
+                return
+            self._named.pop(self._k)
+            self._step(self._states.pop(self._k))
+            self._k += 1
 
     def _step(self, state: wire.StateMessage) -> None:
         out = self.agent.step(state.k, state.state)
@@ -94,7 +96,9 @@ class AgentNode:
         self.bus.publish(self.keys.telemetry(self.id), wire.encode(out.telemetry))  # step waits on nothing else
 
     def poll(self) -> float | None:
-        """No timed work: an agent only reacts to its state and deliveries."""
+        """Realtime: step on the newest state received (those that queued up behind a slow step are skipped)."""
+        if not self.lockstep and self._states:
+            self._advance()
         return None
 
     def status(self, state: str = "done") -> wire.StatusMessage:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from network.config import ConfigError
 from plant.config import PlantConfig
-from plant.px4 import instance_of, validate
+from plant.px4 import autopilot_parameters, instance_of, validate
 
 MAX_INSTANCE = 9  # px4-rc.mavlink: instances above 9 share the offboard port 14549
 SIM_MODEL = "sihsim_quadx"  # airframe 10040: the quadrotor X of PX4's built-in SIH simulator
@@ -79,6 +79,8 @@ def autopilots(folder: Path, run_dir: Path, plant: PlantConfig) -> list[Autopilo
     folder = check_build(folder)
     bin_dir = link_binaries(folder, run_dir / "px4")
     env = {"PX4_SIM_MODEL": SIM_MODEL, "PX4_SIMULATOR": "sihsim"}
+    # the testbed's parameters from the start: some (the IMU rate) take effect only at boot
+    env.update({f"PX4_PARAM_{name}": f"{value}" for name, value in autopilot_parameters(plant).items()})
     if plant.realtime_factor != 1.0:
         # rcS scales PX4's own loss timeouts with it too (COM_OF_LOSS_T, COM_DL_LOSS_T)
         env["PX4_SIM_SPEED_FACTOR"] = f"{plant.realtime_factor:g}"

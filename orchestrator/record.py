@@ -68,6 +68,8 @@ class RunInfo:
         neighbour_timeout_s: a link whose age of information exceeds this is reported silent (s).
         thrust_max_n: upper motor thrust bound (N).
         thrust_min_n: lower motor thrust bound (N).
+        clock: ``lockstep`` or ``realtime``; in realtime a step counts as recorded once its states are in (an
+            agent behind the clock skips steps, and their telemetry never comes).
     """
 
     controller: str
@@ -86,6 +88,7 @@ class RunInfo:
     neighbour_timeout_s: float = 2.0
     thrust_max_n: float = 15.0
     thrust_min_n: float = 0.0
+    clock: str = "lockstep"
 
     def __post_init__(self) -> None:
         ids = set(self.vehicle_ids)
@@ -187,8 +190,11 @@ class Recording:
 
     @property
     def steps_recorded(self) -> int:
-        """The highest complete step n: all states of n and all telemetry of n − 1 arrived (0 if none)."""
-        tel = np.concatenate([[True], self.telemetry_seen.all(axis=1)])
+        """The highest complete step n: all states of n and (lockstep) all telemetry of n − 1 arrived (0 if none)."""
+        if self.info.clock == "realtime":
+            tel = np.ones(self.info.steps + 1, dtype=bool)
+        else:
+            tel = np.concatenate([[True], self.telemetry_seen.all(axis=1)])
         ok = np.flatnonzero(self.state_seen.all(axis=1) & tel)
         return int(ok[-1]) if ok.size else 0
 

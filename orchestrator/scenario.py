@@ -411,5 +411,6 @@ def resolve(sc: Scenario) -> Resolved:
         neighbour_timeout_s=sc.neighbour_timeout_s,
         thrust_max_n=airframe.thrust_max_n,
         thrust_min_n=airframe.thrust_min_n,
+        clock=sc.clock,
     )
     return Resolved(sc, tuple(agents), plant, network, info)

@@ -82,6 +82,8 @@ class Px4Config:
             (position, velocity and acceleration, PX4's position loop tracks the plan), ``position-velocity``
             (no acceleration feed-forward: PX4's velocity loop makes its own), or ``attitude``
             (attitude and collective thrust, PX4's attitude loop only; the MPC stays the position controller).
+        yaw: the heading of position setpoints: ``initial`` (the vehicle's initial ψ throughout, the paper's
+            ψ_r = 0) or ``plan`` (the plan's predicted ψ, which drifts with the yaw the MPC measures).
         setpoint_rate_hz: how often each vehicle's setpoint is sampled and sent (Hz, wall clock).
         setpoint_lead_s: the prediction is sampled this far ahead of the wall-clock time, against PX4's own
             tracking lag (s).
@@ -96,7 +98,8 @@ class Px4Config:
     takeoff_altitude_m: float = 5.0  # the leader's path starts at 5 m: the run does not open with a climb
     connect_timeout_s: float = 60.0
     setpoint: Setpoint = "position"
-    setpoint_rate_hz: float = 50.0
+    yaw: Literal["initial", "plan"] = "initial"
+    setpoint_rate_hz: float = 20.0
     setpoint_lead_s: float = 0.0
     telemetry_timeout_s: float = 2.0
     parameters: dict[str, int | float] = field(default_factory=dict)

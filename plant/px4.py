@@ -83,7 +83,8 @@ T = TypeVar("T")
 
 HEADING_TOLERANCE_DEG = 5.0  # start-up: heading error at which the vehicle counts as aligned
 TAKEOFF_FRACTION = 0.95  # start-up: share of takeoff_altitude_m at which the take-off counts as done
-TELEMETRY_RATE_HZ = 50.0  # requested rate of the position-velocity and attitude streams
+TELEMETRY_RATE_HZ = 25.0  # requested rate of the position-velocity and attitude streams: 5 samples a step
+# (50 Hz for five vehicles was more than the plant's callbacks kept up with on 2 cores next to five PX4s)
 PARAM_TIMEOUT_S = 5.0  # longest the hover-throttle parameter read may take (else: no thrust rescaling)
 PARAM_SET_TIMEOUT_S = 5.0  # longest one parameter write may take at start-up
 CLOSE_TIMEOUT_S = 5.0  # longest each close() step (stop offboard, land) may take per vehicle
@@ -290,12 +291,15 @@ class AttitudeSetpoint:
     thrust: float
 
 
-def position_setpoint(state: np.ndarray, accel_enu: np.ndarray, origin_enu: Sequence[float]) -> PositionSetpoint:
-    """PX4's position setpoint for our state ξ and acceleration (ENU, world) of a vehicle with this origin."""
+def position_setpoint(state: np.ndarray, accel_enu: np.ndarray, origin_enu: Sequence[float],
+                      yaw_rad: float | None = None) -> PositionSetpoint:
+    """PX4's position setpoint for our state ξ and acceleration (ENU, world) of a vehicle with this origin; its
+    heading is ``yaw_rad`` (ENU ψ) when given, else the state's ψ."""
     ned = enu_state_to_ned(state, origin_enu)
     ax, ay, az = (float(a) for a in accel_enu)
+    yaw_deg = float(ned.euler_ned_deg[2]) if yaw_rad is None else math.degrees(wrap_angle(math.pi / 2 - yaw_rad))
     return PositionSetpoint(tuple(float(v) for v in ned.pos_ned), tuple(float(v) for v in ned.vel_ned),  # type: ignore[arg-type]
-                            (ay, ax, -az), float(ned.euler_ned_deg[2]))
+                            (ay, ax, -az), yaw_deg)
 
 
 def attitude_setpoint(state: np.ndarray, thrusts: np.ndarray, af: Airframe,
@@ -576,8 +580,7 @@ class Px4Plant:
     async def _request_rates(v: _Vehicle) -> None:
         from mavsdk.asyncio import MavsdkError
 
-        for setter in (v.telemetry.set_rate_position_velocity_ned, v.telemetry.set_rate_attitude_euler,
-                       v.telemetry.set_rate_attitude_quaternion):
+        for setter in (v.telemetry.set_rate_position_velocity_ned, v.telemetry.set_rate_attitude_euler):
             try:
                 await setter(TELEMETRY_RATE_HZ)
             except MavsdkError as exc:  # PX4 keeps its default rate; the state is then older
@@ -617,6 +620,7 @@ class Px4Plant:
         px4 = self.cfg.px4
         period = 1.0 / px4.setpoint_rate_hz
         steps_per_s = self.cfg.realtime_factor / self.cfg.dt_s
+        yaw = v.initial_yaw_rad if px4.yaw == "initial" else None
         next_at = time.monotonic()
         while True:
             with self._lock:
@@ -631,11 +635,11 @@ class Px4Plant:
                         a = attitude_setpoint(state, cmd.thrust, self.cfg.airframe, v.hover_fraction)
                         await v.offboard.set_attitude(Attitude(a.roll_deg, a.pitch_deg, a.yaw_deg, a.thrust))
                     elif px4.setpoint == "position-velocity":
-                        p = position_setpoint(state, accel, v.origin)
+                        p = position_setpoint(state, accel, v.origin, yaw)
                         await v.offboard.set_position_velocity_ned(
                             PositionNedYaw(*p.pos_ned, p.yaw_deg), VelocityNedYaw(*p.vel_ned, p.yaw_deg))
                     else:
-                        p = position_setpoint(state, accel, v.origin)
+                        p = position_setpoint(state, accel, v.origin, yaw)
                         await v.offboard.set_position_velocity_acceleration_ned(
                             PositionNedYaw(*p.pos_ned, p.yaw_deg), VelocityNedYaw(*p.vel_ned, p.yaw_deg),
                             AccelerationNed(*p.acc_ned))

@@ -253,9 +253,6 @@ def test_compare_report_and_rerun_from_a_manifest(cli, tmp_path: Path) -> None:
     assert without_timing(_metrics(tmp_path / "again")) == without_timing(_metrics(out / "dmpc"))
 
 
-@pytest.mark.xfail(strict=False, reason="open (issue 8): the slow agent works through its backlog of states "
-                   "(22 s of wall for 8 s of steps here); skipping to the newest state instead stalls the "
-                   "recorder, which waits for every agent's telemetry of every step")
 def test_a_slow_agent_never_stalls_the_realtime_clock(cli, tmp_path: Path, monkeypatch) -> None:
     """Agent 3 takes 0.5 s a step (the period is 0.2 s): its controls miss their deadlines, counted, and the
     plant keeps its wall-clock steps; the others are on time."""
