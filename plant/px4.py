@@ -557,6 +557,10 @@ class Px4Plant:
             await _first(v.telemetry.subscribe_attitude_euler(),
                          lambda e: abs(wrap_angle(math.radians(e.yaw_deg - yaw_ned_deg))) <= tolerance,
                          timeout, timeout, f"{where}: heading {yaw_ned_deg:.0f}° (NED) not reached")
+            # the flight mode comes with PX4's 1 Hz heartbeat: wait until it says offboard, so that the run's
+            # check (a vehicle that leaves offboard fails the run) never reads the mode from before the start
+            await _first(v.telemetry.subscribe_flight_mode(), lambda m: getattr(m, "name", "") == "OFFBOARD",
+                         timeout, timeout, f"{where}: offboard mode not reported")
         except MavsdkError as exc:
             raise Px4Error(f"{where}: {exc}") from exc
         log.info("px4: %s in offboard hold, hover throttle %s", where,

@@ -89,7 +89,7 @@ def test_one_vehicle_takes_off_flies_a_setpoint_survives_a_freeze_and_lands(sitl
     try:
         x0 = plant.states()[1]
         assert x0[4] == pytest.approx(2.0, abs=0.3)  # hovering at the take-off altitude (ENU z up)
-        assert abs(x0[10]) < np.radians(6)  # the scenario's heading ψ = 0 (east)
+        assert abs(x0[10]) < np.radians(10)  # the scenario's heading ψ = 0 (east); SIH's yaw wanders a few degrees
         # a plan that holds a point 1 m east, 0.5 m higher: the streamer flies it
         target = x0.copy()
         target[[0, 4]] += [1.0, 0.5]
@@ -129,12 +129,22 @@ def test_one_vehicle_takes_off_flies_a_setpoint_survives_a_freeze_and_lands(sitl
     wait_for(lambda: "Landing detected" in log.read_text(errors="replace"), 60, "PX4 to detect the landing")
 
 
+def test_an_autopilot_that_never_becomes_healthy_is_named_within_the_timeout(sitl, tmp_path: Path) -> None:
+    first = free_instances(1)
+    # no GPS fix (SIM_GPS_USED = 0 from boot): PX4 runs and answers, but never has a valid local position
+    cfg = one_vehicle(first, connect_timeout_s=15.0, parameters={"SIM_GPS_USED": 0})
+    start_px4(cfg, tmp_path, sitl)
+    t0 = time.monotonic()
+    with pytest.raises(Px4Error, match=rf"vehicle 1 \(udpin://0\.0\.0\.0:{14540 + first}, PX4 SITL instance "
+                                       rf"{first}\): not armable with a valid local position within 15\.0 s"):
+        Px4Plant(cfg)
+    assert time.monotonic() - t0 < 15.0 + 10.0
+
+
 def _metrics(run_dir: Path) -> dict:
     return json.loads((run_dir / "metrics.json").read_text())
 
 
-@pytest.mark.xfail(strict=False, reason="open (issue 8): in the last run here PX4 switched vehicle 4 to HOLD "
-                   "mid-run, which the plant now reports as a failure (exit 3); cause not found yet")
 def test_paper_scenario_flies_on_five_px4_autopilots_started_by_up(cli, tmp_path: Path) -> None:
     first = free_instances(5)
     run_dir = tmp_path / "px4run"
@@ -152,9 +162,9 @@ def test_paper_scenario_flies_on_five_px4_autopilots_started_by_up(cli, tmp_path
     assert m["steps"] == 150
     assert m["totals"]["solver_failures"] == 0
     misses = m["totals"]["deadline_misses"]
-    assert misses <= 0.05 * 5 * m["steps"], misses  # the issue's target is 1 %; measured in the note
+    assert misses <= 0.01 * 5 * m["steps"], misses  # at most 1 % of the agents' steps
     f = m["formation"]
-    assert -1.2 <= f["distance_error_min_m"] and f["distance_error_max_m"] <= 1.2, f  # t in [20, 30] s
+    assert -1.0 <= f["distance_error_min_m"] and f["distance_error_max_m"] <= 1.0, f  # t in [20, 30] s
 
 
 def test_an_agent_killed_in_a_px4_run_stops_it_and_every_autopilot(cli, tmp_path: Path) -> None:
