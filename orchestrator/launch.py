@@ -26,14 +26,12 @@ import numpy as np
 from network import wire
 from network.bus import KeySpace, ZenohBus, ZenohOptions, free_tcp_port, open_session
 from network.config import to_mapping
+from orchestrator import px4_sitl
 from orchestrator.harness import attach_recorder, record_timing
-from orchestrator.px4_sitl import autopilots as start_plan
 from orchestrator.record import Recording
 from orchestrator.scenario import Resolved
 
 log = logging.getLogger(__name__)
-
-ROLES = ("router", "network", "plant", "agent", "px4")
 
 
 @dataclass(frozen=True)
@@ -256,7 +254,7 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
     external = set(opts.external)
     autopilots = []
     if opts.px4_sitl is not None:
-        autopilots = start_plan(opts.px4_sitl, opts.run_dir, resolved.plant)
+        autopilots = px4_sitl.autopilots(opts.px4_sitl, opts.run_dir, resolved.plant)
     expected = [("network", 0), ("plant", 0)] + [("agent", a.id) for a in resolved.agents]
     status, failure = "failed", ""
     first_step: float | None = None

@@ -91,9 +91,6 @@ CLOSE_TIMEOUT_S = 5.0  # longest each close() step (stop offboard, land) may tak
 _COS_MIN = 1e-3  # clamp of cos θ in the Euler-rate kinematics (θ = ±90° is singular)
 _ADDRESS = re.compile(r"^(?P<scheme>[a-z]+)://(?P<host>\[[^\]]*\]|[^:/]*):(?P<port>\d+)$")
 
-# The world and body swaps between ENU/FLU (ours) and NED/FRD (PX4's), see the module docstring.
-_T_WORLD = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
-_S_BODY = np.diag([1.0, -1.0, -1.0])
 
 
 class Px4Error(RuntimeError):
@@ -393,8 +390,7 @@ def origin_offsets(cfg: PlantConfig) -> dict[int, np.ndarray]:
 class _Command:
     """What a vehicle flies: the newest control received, on the wall clock of the step it belongs to."""
 
-    k: int
-    t0: float  # time.monotonic() when the states of step k were read
+    t0: float  # time.monotonic() when the states of the plan's first row were read
     thrust: np.ndarray
     prediction: np.ndarray
 
@@ -638,15 +634,14 @@ class Px4Plant:
                     if px4.setpoint == "attitude":
                         a = attitude_setpoint(state, cmd.thrust, self.cfg.airframe, v.hover_fraction)
                         await v.offboard.set_attitude(Attitude(a.roll_deg, a.pitch_deg, a.yaw_deg, a.thrust))
-                    elif px4.setpoint == "position-velocity":
-                        p = position_setpoint(state, accel, v.origin, yaw)
-                        await v.offboard.set_position_velocity_ned(
-                            PositionNedYaw(*p.pos_ned, p.yaw_deg), VelocityNedYaw(*p.vel_ned, p.yaw_deg))
                     else:
                         p = position_setpoint(state, accel, v.origin, yaw)
-                        await v.offboard.set_position_velocity_acceleration_ned(
-                            PositionNedYaw(*p.pos_ned, p.yaw_deg), VelocityNedYaw(*p.vel_ned, p.yaw_deg),
-                            AccelerationNed(*p.acc_ned))
+                        pos, vel = PositionNedYaw(*p.pos_ned, p.yaw_deg), VelocityNedYaw(*p.vel_ned, p.yaw_deg)
+                        if px4.setpoint == "position-velocity":
+                            await v.offboard.set_position_velocity_ned(pos, vel)
+                        else:
+                            await v.offboard.set_position_velocity_acceleration_ned(pos, vel,
+                                                                                    AccelerationNed(*p.acc_ned))
                 v.setpoints_sent += 1
             except asyncio.CancelledError:
                 raise
@@ -699,7 +694,7 @@ class Px4Plant:
 
     def command(self, vehicle: int, k: int, thrust: np.ndarray, prediction: np.ndarray, t0: float) -> None:
         """The vehicle's streamer flies this control from now on (returns at once)."""
-        cmd = _Command(k, t0, np.asarray(thrust, dtype=float), np.asarray(prediction, dtype=float))
+        cmd = _Command(t0, np.asarray(thrust, dtype=float), np.asarray(prediction, dtype=float))
         with self._lock:
             self._vehicles[vehicle].command = cmd
 
