@@ -7,12 +7,16 @@ import datetime as dt
 import json
 import logging
 import re
+import signal
 import subprocess
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from network.config import ConfigError
 from network.runtime import EXIT_CONFIG, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
 from orchestrator.launch import LaunchOptions, LaunchResult, ProcessInfo, run_processes
 from orchestrator.metrics import compute_metrics
@@ -165,11 +169,38 @@ def write_metrics(run_dir: Path, rec: Recording) -> dict[str, Any]:
     return metrics
 
 
+def make_run_dir(run_dir: Path) -> None:
+    """Create the run folder; raises ConfigError naming ``--out`` when it cannot be written (a read-only or
+    foreign-owned volume, say), before any process starts."""
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        probe = run_dir / ".write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ConfigError("--out", f"cannot write the run folder {run_dir}: {exc.strerror or exc}") from None
+
+
+@contextmanager
+def _sigterm_deferred() -> Iterator[None]:
+    """SIGTERM waits until the run folder is written (``docker compose up --exit-code-from`` stops every
+    container as soon as the first of the run's processes has ended, while the orchestrator still writes)."""
+    received: list[int] = []
+    previous = signal.signal(signal.SIGTERM, lambda signum, _frame: received.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        if received:
+            log.info("SIGTERM while the run folder was written: ending now")
+            signal.raise_signal(signal.SIGTERM)
+
+
 def execute(req: RunRequest) -> RunOutcome:
     """Make one run through the processes and write its folder."""
     sc = req.scenario
     run_dir = req.out or default_run_dir(sc)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    make_run_dir(run_dir)
     run_id = req.run_id or _run_id(run_dir)
     resolved = resolve(sc)
     manifest = Manifest(run_dir / "manifest.json", sc, run_id)
@@ -178,17 +209,18 @@ def execute(req: RunRequest) -> RunOutcome:
                          px4_sitl=Path(sc.px4.sitl_dir) if sc.px4.sitl_dir else None,
                          **req.timeouts)
     result: LaunchResult = run_processes(resolved, opts, started=manifest.processes)
-    manifest.processes(result.processes, result.endpoint)
-    metrics: dict[str, Any] = {}
-    recorded = result.recording.steps_recorded > 0
-    if recorded:
-        metrics = write_metrics(run_dir, result.recording)
-    status = result.status
-    if status == "completed" and metrics.get("diverged"):
-        status = "diverged"
-    manifest.finish(status, result.failure)
-    if recorded and req.plots:
-        write_report(run_dir, result.recording, metrics, manifest.data)  # draws the figures too
+    with _sigterm_deferred():
+        manifest.processes(result.processes, result.endpoint)
+        metrics: dict[str, Any] = {}
+        recorded = result.recording.steps_recorded > 0
+        if recorded:
+            metrics = write_metrics(run_dir, result.recording)
+        status = result.status
+        if status == "completed" and metrics.get("diverged"):
+            status = "diverged"
+        manifest.finish(status, result.failure)
+        if recorded and req.plots:
+            write_report(run_dir, result.recording, metrics, manifest.data)  # draws the figures too
     code = {"completed": EXIT_OK, "diverged": EXIT_DIVERGED, "interrupted": EXIT_INTERRUPTED}.get(status, EXIT_FAILED)
     return RunOutcome(code, run_dir, status, metrics, result.recording, result.failure)
 

@@ -230,6 +230,14 @@ def test_bad_input_exits_2_naming_the_field(args: list[str], field: str, tmp_pat
     assert not (tmp_path / "bad" / "manifest.json").exists()
 
 
+def test_a_run_folder_that_cannot_be_written_exits_2_before_anything_starts(tmp_path: Path) -> None:
+    (tmp_path / "a-file").write_text("")
+    out = subprocess.run([sys.executable, "-m", "orchestrator", "up", "--out", str(tmp_path / "a-file" / "run")],
+                         capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert out.returncode == 2, out.stderr
+    assert f"--out: cannot write the run folder {tmp_path / 'a-file' / 'run'}: Not a directory" in out.stderr
+
+
 def test_compare_report_and_rerun_from_a_manifest(cli, tmp_path: Path) -> None:
     out = tmp_path / "cmp"
     run = cli("compare", "--duration", "20", "--quiet", out=out)
