@@ -6,17 +6,43 @@ calls its modules through aliases ``px4-<module>`` next to the binary, which a b
 ``px4``, and nothing but ``px4`` is executable) cannot start. So every run gets its own ``px4/bin`` of links to the
 build's binary, and each instance its own working directory ``px4/<vehicle>`` (parameters, dataman and the ULog
 flight log land there), all under the run folder. The folder itself is only read.
+
+``python -m orchestrator.px4_sitl --id I --run RUN_ID --connect ENDPOINT --sitl DIR`` starts one vehicle's
+autopilot by hand (the PX4 containers of ``docker/compose.yaml``): it fetches the plant's slice of the run from
+the orchestrator, so the instance, its parameters and its speed factor are the ones ``up --px4-sitl`` would
+give it, and it stops PX4 once the run's plant (or the orchestrator) has gone.
 """
 
 from __future__ import annotations
 
+import argparse
+import logging
 import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from network.config import ConfigError
+from network import wire
+from network.bus import KeySpace, ZenohBus, open_session
+from network.config import ConfigError, build
+from network.runtime import (
+    EXIT_CONFIG,
+    EXIT_FAILED,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    POLL_S,
+    ProcessOptions,
+    options_from_args,
+    process_parser,
+)
 from plant.config import PlantConfig
 from plant.px4 import autopilot_parameters, instance_of, validate
+
+log = logging.getLogger(__name__)
 
 MAX_INSTANCE = 9  # px4-rc.mavlink: instances above 9 share the offboard port 14549
 SIM_MODEL = "sihsim_quadx"  # airframe 10040: the quadrotor X of PX4's built-in SIH simulator
@@ -41,14 +67,14 @@ class Autopilot:
     env: dict[str, str]
 
 
-def check_build(folder: Path) -> Path:
-    """The PX4 build folder, resolved; raises ConfigError naming ``--px4-sitl`` if it is not one."""
+def check_build(folder: Path, field: str = "--px4-sitl") -> Path:
+    """The PX4 build folder, resolved; raises ConfigError naming ``field`` if it is not one."""
     folder = folder.expanduser().resolve()
     binary = folder / "bin" / "px4"
     if not (binary.is_file() and os.access(binary, os.X_OK)):
-        raise ConfigError("--px4-sitl", f"{folder} has no executable bin/px4 (a PX4 SITL build folder is expected)")
+        raise ConfigError(field, f"{folder} has no executable bin/px4 (a PX4 SITL build folder is expected)")
     if not (folder / "etc" / "init.d-posix" / "rcS").is_file():
-        raise ConfigError("--px4-sitl", f"{folder} has no etc/init.d-posix/rcS (PX4's ROMFS)")
+        raise ConfigError(field, f"{folder} has no etc/init.d-posix/rcS (PX4's ROMFS)")
     return folder
 
 
@@ -105,4 +131,106 @@ def default_build(project_root: Path) -> Path | None:
     return candidate if (candidate / "bin" / "px4").is_file() else None
 
 
-__all__ = ["Autopilot", "autopilots", "check_build", "default_build", "link_binaries"]
+def _stop(proc: subprocess.Popen[bytes], grace_s: float = 5.0) -> None:
+    """SIGTERM (PX4 shuts down its modules), then SIGKILL after ``grace_s``."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def main(opts: ProcessOptions, sitl: Path, work: Path) -> int:
+    """Run vehicle ``opts.id``'s PX4 SITL instance for run ``opts.run_id`` until its plant has gone.
+
+    Returns 0 after the plant (or the orchestrator, past its grace) has gone, 2 on a bad build folder or
+    vehicle id, 3 when no config comes or PX4 ends by itself, 130 on SIGINT/SIGTERM.
+    """
+    logging.basicConfig(level=opts.log_level, stream=sys.stderr,
+                        format=f"%(asctime)s px4-{opts.id} %(levelname)s %(name)s: %(message)s")
+    stopped: list[str] = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, _frame: stopped.append(signal.Signals(signum).name))
+    keys = KeySpace(opts.run_id)
+    try:
+        session = open_session(opts.zenoh)
+    except ConfigError as exc:
+        log.error("bad configuration: %s", exc)
+        return EXIT_CONFIG
+    with ZenohBus(session, inbox=True, owns_session=True) as bus:
+        payload = bus.query(keys.config("plant", 0), opts.config_timeout_s)
+        if payload is None:
+            log.error("no plant config from run %s within %.0f s", opts.run_id, opts.config_timeout_s)
+            return EXIT_FAILED
+        try:
+            plant = build(PlantConfig, wire.decode_config(payload)["plant"], "plant")
+            if plant.backend != "px4":
+                raise ConfigError("plant.backend", f"run {opts.run_id} flies the {plant.backend} plant, not px4")
+            pilot = {a.vehicle: a for a in autopilots(sitl, work.resolve(), plant)}.get(opts.id)
+            if pilot is None:
+                raise ConfigError("--id", f"run {opts.run_id} has no vehicle {opts.id}")
+        except (ConfigError, wire.WireError) as exc:
+            log.error("bad configuration: %s", exc)
+            return EXIT_CONFIG
+        # when the plant has let go of its vehicles the autopilot is done; the orchestrator's token is the
+        # fallback (a plant that never came), with the same grace as every process of the run
+        gone_at: dict[str, float] = {}
+
+        def on_token(role: str) -> Callable[[str, bool], None]:
+            def on_change(_key: str, alive: bool) -> None:
+                if alive:
+                    gone_at.pop(role, None)
+                else:
+                    gone_at.setdefault(role, time.monotonic())
+            return on_change
+
+        bus.watch_liveliness(keys.alive("plant", 0), on_token("plant"))
+        bus.watch_liveliness(keys.alive("orchestrator", "*"), on_token("orchestrator"))
+        log.info("vehicle %d: PX4 SITL instance %d (%s)", opts.id, pilot.instance, " ".join(pilot.command))
+        try:
+            proc = subprocess.Popen(pilot.command, cwd=pilot.cwd, env={**os.environ, **pilot.env},
+                                    stdin=subprocess.DEVNULL)
+        except OSError as exc:
+            log.error("cannot start PX4: %s", exc)
+            return EXIT_FAILED
+        try:
+            while True:
+                bus.pump(POLL_S)
+                if stopped:
+                    log.info("stopping PX4 (%s)", stopped[0])
+                    return EXIT_INTERRUPTED
+                if proc.poll() is not None:
+                    log.error("PX4 instance %d ended by itself (exit %s)", pilot.instance, proc.returncode)
+                    return EXIT_FAILED
+                if "plant" in gone_at:
+                    log.info("the plant has gone; stopping PX4")
+                    return EXIT_OK
+                if time.monotonic() - gone_at.get("orchestrator", float("inf")) > opts.orphan_grace_s:
+                    log.error("the orchestrator is gone; stopping PX4")
+                    return EXIT_FAILED
+        finally:
+            _stop(proc)
+
+
+def parser() -> argparse.ArgumentParser:
+    """``python -m orchestrator.px4_sitl``: the process options plus the build folder and the working folder."""
+    p = process_parser("orchestrator.px4_sitl", "One vehicle's PX4 SITL autopilot, configured by a run.", True)
+    p.add_argument("--sitl", type=Path, required=True, metavar="DIR", help="PX4 SITL build folder (bin/px4, etc/)")
+    p.add_argument("--work", type=Path, default=Path("."), metavar="DIR",
+                   help="PX4's aliases go to DIR/px4/bin, the instance's working folder to DIR/px4/<id> (default: .)")
+    return p
+
+
+__all__ = ["Autopilot", "autopilots", "check_build", "default_build", "link_binaries", "main", "parser"]
+
+
+if __name__ == "__main__":
+    ns = parser().parse_args()
+    try:
+        folder = check_build(ns.sitl, "--sitl")
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(EXIT_CONFIG)
+    sys.exit(main(options_from_args("autopilot", ns), folder, ns.work))
