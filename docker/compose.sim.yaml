@@ -1,11 +1,11 @@
 # The SIL run without PX4: the sim plant in lockstep, every process in its own container, a Zenoh router.
-# Needs nothing but Docker:
+# Needs nothing but Docker; from the repository root:
 #
 #   docker compose -f docker/compose.sim.yaml up --build --exit-code-from orchestrator
+#   docker-compose -f docker/compose.sim.yaml up --build --exit-code-from orchestrator    # Compose 1.29
 #
-# The same command lines run outside Docker with the router at 127.0.0.1 (tests/test_docker.py does that).
-name: edmpc-sil
-
+# EDMPC_BASE_IMAGE replaces the image's base (python:3.11-slim), e.g. one made by docker/base-image.sh.
+# Scenario options go on the orchestrator's command (--scenario, --duration, --seed, --set ...).
 services:
   # The run's Zenoh router: eclipse-zenoh in router mode, the same build as every client; it ends by
   # itself a moment after the orchestrator has left.
@@ -13,6 +13,8 @@ services:
     build:
       context: ..
       dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
     image: edmpc-sil:latest
     command: ["orchestrator.router", "--listen", "tcp/0.0.0.0:7447", "--run", "sil"]
     healthcheck:
@@ -22,23 +24,30 @@ services:
       retries: 120
 
   # Serves every process its slice of the scenario, waits for all of them, records, stops, reports.
-  # Run folders: ./runs/<UTC time>-paper-edmpc/ on the host.
+  # Run folders: runs/<UTC time>-paper-edmpc/ in the repository (the ../runs volume).
   orchestrator:
     build:
       context: ..
       dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
     image: edmpc-sil:latest
     command: ["orchestrator", "up", "--plant", "sim", "--clock", "lockstep", "--connect", "tcp/router:7447", "--run-id", "sil", "--external", "agent:1,agent:2,agent:3,agent:4,agent:5,network:0,plant:0"]
     depends_on:
       router:
         condition: service_healthy
     volumes:
-      - ../runs:/app/runs
+      - ${EDMPC_RUNS:-../runs}:/app/runs
+    # --exit-code-from stops every container once one has ended: the orchestrator defers that SIGTERM
+    # until its run folder is written, and compose waits this long for it
+    stop_grace_period: 60s
 
   network:
     build:
       context: ..
       dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
     image: edmpc-sil:latest
     command: ["network", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120"]
     depends_on:
@@ -49,6 +58,8 @@ services:
     build:
       context: ..
       dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
     image: edmpc-sil:latest
     command: ["plant", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120"]
     depends_on:
@@ -59,48 +70,72 @@ services:
     build:
       context: ..
       dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
     image: edmpc-sil:latest
     command: ["agents", "--id", "1", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120"]
     depends_on:
       router:
         condition: service_healthy
+    volumes:
+      - jit-cache:/root/.cache/edmpc-sil
 
   agent-2:
     build:
       context: ..
       dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
     image: edmpc-sil:latest
     command: ["agents", "--id", "2", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120"]
     depends_on:
       router:
         condition: service_healthy
+    volumes:
+      - jit-cache:/root/.cache/edmpc-sil
 
   agent-3:
     build:
       context: ..
       dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
     image: edmpc-sil:latest
     command: ["agents", "--id", "3", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120"]
     depends_on:
       router:
         condition: service_healthy
+    volumes:
+      - jit-cache:/root/.cache/edmpc-sil
 
   agent-4:
     build:
       context: ..
       dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
     image: edmpc-sil:latest
     command: ["agents", "--id", "4", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120"]
     depends_on:
       router:
         condition: service_healthy
+    volumes:
+      - jit-cache:/root/.cache/edmpc-sil
 
   agent-5:
     build:
       context: ..
       dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
     image: edmpc-sil:latest
     command: ["agents", "--id", "5", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120"]
     depends_on:
       router:
         condition: service_healthy
+    volumes:
+      - jit-cache:/root/.cache/edmpc-sil
+
+# The agents share the compiled MPC Jacobians: the first compiles, the others wait on its lock.
+volumes:
+  jit-cache:

@@ -1,12 +1,11 @@
-# The SIL run with PX4: five PX4 SITL instances (PX4's own SIH physics, headless), the EDMPC processes from
-# our image, a Zenoh router. Everything but the PX4 containers is the image built from docker/Dockerfile.
+# The SIL run with PX4: five PX4 SITL instances (PX4's own SIH physics, headless), the EDMPC processes, a
+# Zenoh router, all from the one image of docker/Dockerfile; PX4 itself comes from a PX4 SITL build folder
+# (bin/px4, etc/), mounted read-only: EDMPC_PX4_SITL, default ../shared/px4-sitl beside the repository.
 #
-#   docker compose -f docker/compose.yaml up --build --exit-code-from orchestrator
+#   EDMPC_PX4_SITL=/path/to/px4-sitl docker compose -f docker/compose.yaml up --build --exit-code-from orchestrator
 #
 # Vehicle i <-> service px4-i <-> PX4 instance i-1 (MAV_SYS_ID i) <-> MAVLink UDP 14540+i-1 on the plant
 # (udpin://0.0.0.0:14540+i-1, the scenario's plant.px4.system_address_base plus i-1). See docker/README.md.
-name: edmpc-sil-px4
-
 services:
   # The run's Zenoh router: eclipse-zenoh in router mode, the same build as every client; it ends by
   # itself a moment after the orchestrator has left.
@@ -14,6 +13,8 @@ services:
     build:
       context: ..
       dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
     image: edmpc-sil:latest
     command: ["orchestrator.router", "--listen", "tcp/0.0.0.0:7447", "--run", "sil"]
     healthcheck:
@@ -23,34 +24,44 @@ services:
       retries: 120
 
   # Serves every process its slice of the scenario, waits for all of them, records, stops, reports.
-  # Run folders: ./runs/<UTC time>-paper-edmpc/ on the host.
+  # Run folders: runs/<UTC time>-paper-edmpc/ in the repository (the ../runs volume).
   orchestrator:
     build:
       context: ..
       dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
     image: edmpc-sil:latest
     command: ["orchestrator", "up", "--plant", "px4", "--clock", "realtime", "--connect", "tcp/router:7447", "--run-id", "sil", "--external", "agent:1,agent:2,agent:3,agent:4,agent:5,network:0,plant:0"]
     depends_on:
       router:
         condition: service_healthy
     volumes:
-      - ../runs:/app/runs
+      - ${EDMPC_RUNS:-../runs}:/app/runs
+    # --exit-code-from stops every container once one has ended: the orchestrator defers that SIGTERM
+    # until its run folder is written, and compose waits this long for it
+    stop_grace_period: 60s
 
   network:
     build:
       context: ..
       dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
     image: edmpc-sil:latest
     command: ["network", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120"]
     depends_on:
       router:
         condition: service_healthy
 
-  # Backend px4 (from the scenario the orchestrator serves): listens on UDP 14540..14544.
+  # Backend px4 (from the scenario the orchestrator serves): MAVSDK listens on UDP 14540..14544; the
+  # px4-i containers share this container's network, so PX4 reaches it on 127.0.0.1 as outside Docker.
   plant:
     build:
       context: ..
       dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
     image: edmpc-sil:latest
     command: ["plant", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120"]
     depends_on:
@@ -61,98 +72,149 @@ services:
     build:
       context: ..
       dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
     image: edmpc-sil:latest
     command: ["agents", "--id", "1", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120"]
     depends_on:
       router:
         condition: service_healthy
+    volumes:
+      - jit-cache:/root/.cache/edmpc-sil
 
   agent-2:
     build:
       context: ..
       dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
     image: edmpc-sil:latest
     command: ["agents", "--id", "2", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120"]
     depends_on:
       router:
         condition: service_healthy
+    volumes:
+      - jit-cache:/root/.cache/edmpc-sil
 
   agent-3:
     build:
       context: ..
       dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
     image: edmpc-sil:latest
     command: ["agents", "--id", "3", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120"]
     depends_on:
       router:
         condition: service_healthy
+    volumes:
+      - jit-cache:/root/.cache/edmpc-sil
 
   agent-4:
     build:
       context: ..
       dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
     image: edmpc-sil:latest
     command: ["agents", "--id", "4", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120"]
     depends_on:
       router:
         condition: service_healthy
+    volumes:
+      - jit-cache:/root/.cache/edmpc-sil
 
   agent-5:
     build:
       context: ..
       dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
     image: edmpc-sil:latest
     command: ["agents", "--id", "5", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120"]
     depends_on:
       router:
         condition: service_healthy
-
-  px4-1:
-    image: jonasvautherin/px4-gazebo-headless:1.15.4
-    entrypoint: ["/bin/bash", "/edmpc/px4-sitl.sh"]
-    command: ["0", "plant"]
     volumes:
-      - ./px4-sitl.sh:/edmpc/px4-sitl.sh:ro
+      - jit-cache:/root/.cache/edmpc-sil
+
+  # Vehicle i's PX4 SITL (SIH physics), instance i - 1, from the PX4 build folder mounted read-only;
+  # started by `python -m orchestrator.px4_sitl` with the parameters of the run's plant slice.
+  px4-1:
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
+    image: edmpc-sil:latest
+    command: ["orchestrator.px4_sitl", "--id", "1", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120", "--sitl", "/opt/px4-sitl"]
+    network_mode: service:plant
     depends_on:
       plant:
         condition: service_started
+    volumes:
+      - ${EDMPC_PX4_SITL:-../../shared/px4-sitl}:/opt/px4-sitl:ro
 
   px4-2:
-    image: jonasvautherin/px4-gazebo-headless:1.15.4
-    entrypoint: ["/bin/bash", "/edmpc/px4-sitl.sh"]
-    command: ["1", "plant"]
-    volumes:
-      - ./px4-sitl.sh:/edmpc/px4-sitl.sh:ro
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
+    image: edmpc-sil:latest
+    command: ["orchestrator.px4_sitl", "--id", "2", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120", "--sitl", "/opt/px4-sitl"]
+    network_mode: service:plant
     depends_on:
       plant:
         condition: service_started
+    volumes:
+      - ${EDMPC_PX4_SITL:-../../shared/px4-sitl}:/opt/px4-sitl:ro
 
   px4-3:
-    image: jonasvautherin/px4-gazebo-headless:1.15.4
-    entrypoint: ["/bin/bash", "/edmpc/px4-sitl.sh"]
-    command: ["2", "plant"]
-    volumes:
-      - ./px4-sitl.sh:/edmpc/px4-sitl.sh:ro
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
+    image: edmpc-sil:latest
+    command: ["orchestrator.px4_sitl", "--id", "3", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120", "--sitl", "/opt/px4-sitl"]
+    network_mode: service:plant
     depends_on:
       plant:
         condition: service_started
+    volumes:
+      - ${EDMPC_PX4_SITL:-../../shared/px4-sitl}:/opt/px4-sitl:ro
 
   px4-4:
-    image: jonasvautherin/px4-gazebo-headless:1.15.4
-    entrypoint: ["/bin/bash", "/edmpc/px4-sitl.sh"]
-    command: ["3", "plant"]
-    volumes:
-      - ./px4-sitl.sh:/edmpc/px4-sitl.sh:ro
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
+    image: edmpc-sil:latest
+    command: ["orchestrator.px4_sitl", "--id", "4", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120", "--sitl", "/opt/px4-sitl"]
+    network_mode: service:plant
     depends_on:
       plant:
         condition: service_started
+    volumes:
+      - ${EDMPC_PX4_SITL:-../../shared/px4-sitl}:/opt/px4-sitl:ro
 
   px4-5:
-    image: jonasvautherin/px4-gazebo-headless:1.15.4
-    entrypoint: ["/bin/bash", "/edmpc/px4-sitl.sh"]
-    command: ["4", "plant"]
-    volumes:
-      - ./px4-sitl.sh:/edmpc/px4-sitl.sh:ro
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
+    image: edmpc-sil:latest
+    command: ["orchestrator.px4_sitl", "--id", "5", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120", "--sitl", "/opt/px4-sitl"]
+    network_mode: service:plant
     depends_on:
       plant:
         condition: service_started
+    volumes:
+      - ${EDMPC_PX4_SITL:-../../shared/px4-sitl}:/opt/px4-sitl:ro
+
+# The agents share the compiled MPC Jacobians: the first compiles, the others wait on its lock.
+volumes:
+  jit-cache:

@@ -33,6 +33,9 @@ OUR_IMAGE = "edmpc-sil:latest"
 ENDPOINT = "tcp/router:7447"
 RUN_ID = "sil"
 AGENT_IDS = (1, 2, 3, 4, 5)
+PX4_MOUNT = "/opt/px4-sitl"
+BUILD = {"context": "..", "dockerfile": "docker/Dockerfile",
+         "args": {"BASE_IMAGE": "${EDMPC_BASE_IMAGE:-python:3.11-slim}"}}
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -160,7 +163,7 @@ services:
 
 def parse(module: str, args: list[str]) -> argparse.Namespace:
     """``args`` parsed by the parser of ``python -m module``; an argparse error fails the test."""
-    from orchestrator import router
+    from orchestrator import px4_sitl, router
     from orchestrator.__main__ import _parser
 
     parsers = {
@@ -169,6 +172,7 @@ def parse(module: str, args: list[str]) -> argparse.Namespace:
         "network": lambda: process_parser("network", "", False),
         "plant": lambda: process_parser("plant", "", False),
         "agents": lambda: process_parser("agents", "", with_id=True),
+        "orchestrator.px4_sitl": px4_sitl.parser,
     }
     assert module in parsers, f"{module} is not a module of ours"
     try:
@@ -194,6 +198,8 @@ def test_command_parses(file: str, service: str, command: list[str]) -> None:
         assert (ns.connect, ns.run_id) == (ENDPOINT, RUN_ID)
     elif command[0] == "orchestrator.router":
         assert (ns.listen, ns.run) == ("tcp/0.0.0.0:7447", RUN_ID)
+    elif command[0] == "orchestrator.px4_sitl":
+        assert (ns.run, ns.connect, ns.sitl) == (RUN_ID, [ENDPOINT], Path(PX4_MOUNT))
     else:
         assert (ns.run, ns.connect) == (RUN_ID, [ENDPOINT])
 
@@ -222,17 +228,22 @@ def test_services_are_wired(file: str) -> None:
     data = compose(file)
     services = data["services"]
     mine = ours(data)
-    expected = {"router", "orchestrator", "network", "plant", *(f"agent-{i}" for i in AGENT_IDS)}
-    assert set(mine) == expected
+    px4 = file == "compose.yaml"
+    expected = {"router", "orchestrator", "network", "plant", *(f"agent-{i}" for i in AGENT_IDS),
+                *(f"px4-{i}" for i in AGENT_IDS if px4)}
+    assert set(mine) == set(services) == expected  # one image for every process, the autopilots' too
+    assert "name" not in data, "Compose 1.29 refuses a top-level name"
     for name, svc in mine.items():
-        assert svc["build"] == {"context": "..", "dockerfile": "docker/Dockerfile"}, name
+        assert svc["build"] == BUILD, name
         for dep, spec in (svc.get("depends_on") or {}).items():
             assert dep in services and spec["condition"] in ("service_healthy", "service_started"), name
-        if name != "router":
+        if name != "router" and not name.startswith("px4-"):
             assert svc["depends_on"]["router"]["condition"] == "service_healthy", name
     for i in AGENT_IDS:
         ns = parse("agents", mine[f"agent-{i}"]["command"][1:])
         assert ns.id == i
+        assert mine[f"agent-{i}"]["volumes"] == ["jit-cache:/root/.cache/edmpc-sil"]
+    assert data["volumes"] == {"jit-cache": None}
     for name, svc in services.items():
         for dep in svc.get("depends_on") or {}:
             assert dep in services, (name, dep)
@@ -245,38 +256,32 @@ def test_services_are_wired(file: str) -> None:
     assert external == {("network", 0), ("plant", 0), *(("agent", i) for i in AGENT_IDS)}
     sc = load_scenario(orch.scenario, plant=orch.plant, clock=orch.clock)
     assert {v.id for v in sc.vehicles} == set(AGENT_IDS)
-    px4 = file == "compose.yaml"
     assert (orch.plant, orch.clock) == (("px4", "realtime") if px4 else ("sim", "lockstep"))
-    px4_services = {n for n in services if n.startswith("px4-")}
-    assert px4_services == ({f"px4-{i}" for i in AGENT_IDS} if px4 else set())
-    assert set(services) == expected | px4_services
-    assert mine["orchestrator"]["volumes"] == ["../runs:/app/runs"]
+    assert mine["orchestrator"]["volumes"] == ["${EDMPC_RUNS:-../runs}:/app/runs"]
+    assert mine["orchestrator"]["stop_grace_period"] == "60s"
 
 
 @pytest.mark.unit
-def test_px4_instances_match_the_plant_ports() -> None:
-    """px4-i is PX4 instance i − 1, which sends to 14540 + i − 1: the plant's port for vehicle i."""
+def test_every_vehicle_has_its_autopilot_beside_the_plant() -> None:
+    """px4-i starts vehicle i's PX4 (``autopilots`` picks its instance from the plant's address for i), in the
+    plant's network, so that PX4's MAVLink to 127.0.0.1:14540+i-1 reaches the plant as outside Docker."""
     from orchestrator.scenario import load_scenario, resolve
-    from plant.px4 import vehicle_addresses
 
     services = compose("compose.yaml")["services"]
     plant = resolve(load_scenario("paper", plant="px4", clock="realtime")).plant
-    addresses = vehicle_addresses(plant.px4.system_address_base, len(plant.vehicles))
-    ports = [int(a.rsplit(":", 1)[1]) for a in addresses]
-    for v, port in zip(plant.vehicles, ports, strict=True):
+    assert sorted(n for n in services if n.startswith("px4-")) == [f"px4-{v.id}" for v in plant.vehicles]
+    for v in plant.vehicles:
         svc = services[f"px4-{v.id}"]
-        instance, partner = svc["command"]
-        assert int(instance) == v.id - 1 and 14540 + int(instance) == port
-        assert partner == "plant" and svc["depends_on"]["plant"]["condition"] == "service_started"
-        assert svc["entrypoint"] == ["/bin/bash", "/edmpc/px4-sitl.sh"]
-        assert svc["volumes"] == ["./px4-sitl.sh:/edmpc/px4-sitl.sh:ro"]
-        assert re.fullmatch(r"[a-z0-9./-]+:[0-9][0-9.]*", svc["image"]), "pin the PX4 image to a version"
+        assert parse("orchestrator.px4_sitl", svc["command"][1:]).id == v.id
+        assert svc["network_mode"] == "service:plant"
+        assert svc["depends_on"] == {"plant": {"condition": "service_started"}}
+        assert svc["volumes"] == [f"${{EDMPC_PX4_SITL:-../../shared/px4-sitl}}:{PX4_MOUNT}:ro"]
 
 
 @pytest.mark.unit
 def test_the_two_runs_differ_only_in_plant_and_clock() -> None:
     px4, sim = ours(compose("compose.yaml")), ours(compose("compose.sim.yaml"))
-    for name in px4:
+    for name in sim:
         a, b = px4[name], sim[name]
         if name == "orchestrator":
             strip = {"px4", "sim", "realtime", "lockstep"}
@@ -286,20 +291,17 @@ def test_the_two_runs_differ_only_in_plant_and_clock() -> None:
 
 
 @pytest.mark.unit
-def test_px4_script() -> None:
-    script = DOCKER / "px4-sitl.sh"
-    assert subprocess.run(["bash", "-n", str(script)], capture_output=True, timeout=30).returncode == 0
-    for args in ([], ["x", "plant"], ["0"]):
-        proc = subprocess.run(["bash", str(script), *args], capture_output=True, text=True, timeout=30)
-        assert proc.returncode == 2 and "usage" in proc.stderr, args
+def test_the_scripts_parse() -> None:
+    for script in ("base-image.sh", "wheelhouse.sh"):
+        assert subprocess.run(["bash", "-n", str(DOCKER / script)], timeout=30).returncode == 0, script
 
 
 @pytest.mark.unit
 def test_dockerfile_builds_the_package() -> None:
     lines = [ln.strip() for ln in (DOCKER / "Dockerfile").read_text().splitlines()]
-    assert "FROM python:3.11-slim" in lines
+    assert "ARG BASE_IMAGE=python:3.11-slim" in lines and "FROM ${BASE_IMAGE} AS base" in lines
     assert 'ENTRYPOINT ["python", "-m"]' in lines
-    assert "RUN pip install . && rm -rf build ./*.egg-info" in lines
+    assert "COPY docker/wheelhouse /tmp/wheelhouse" in lines and "&& pip install $offline ." in lines
     copied = set()
     for ln in lines:
         if ln.startswith("COPY "):
@@ -311,7 +313,7 @@ def test_dockerfile_builds_the_package() -> None:
     packages = {p.rstrip("*") for p in pyproject["tool"]["setuptools"]["packages"]["find"]["include"]}
     assert packages <= copied, f"packages not copied into the image: {packages - copied}"
     assert {"pyproject.toml", pyproject["project"]["readme"]} <= copied
-    ignored = (DOCKER / "Dockerfile.dockerignore").read_text().split()
+    ignored = (ROOT / ".dockerignore").read_text().split()  # the legacy builder reads only the context's
     assert {"runs", ".git", ".venv"} <= set(ignored)
 
 
