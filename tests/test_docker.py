@@ -304,7 +304,7 @@ def test_dockerfile_builds_the_package() -> None:
     assert "COPY docker/wheelhouse /tmp/wheelhouse" in lines and "&& pip install $offline ." in lines
     copied = set()
     for ln in lines:
-        if ln.startswith("COPY "):
+        if ln.startswith("COPY ") and not ln.startswith("COPY --from="):  # a stage, not the context
             *sources, _dest = ln.split()[1:]
             for src in sources:
                 assert (ROOT / src).exists(), f"COPY {src}: not in the repository"
