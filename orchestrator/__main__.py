@@ -62,7 +62,7 @@ def _parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated controllers")
     cmp_.add_argument("--out", type=Path, help="folder of the comparison (default: runs/<UTC time>-compare-<scenario>)")
 
-    rep = sub.add_parser("report", help="rebuild the figures and report.md of a run folder")
+    rep = sub.add_parser("report", help="rebuild the figures, report.md and run.mcap of a run folder")
     rep.add_argument("run_dir", type=Path)
 
     # stress and bench live in their own modules: each adds its arguments and runs its command
@@ -137,15 +137,16 @@ def cmd_compare(ns: argparse.Namespace) -> int:
 
 
 def cmd_report(ns: argparse.Namespace) -> int:
-    """``report RUN_DIR``: rebuild figures and report from the run folder."""
+    """``report RUN_DIR``: rebuild figures, report and run.mcap from the run folder (older ones too)."""
     from orchestrator.metrics import compute_metrics
     from orchestrator.record import load_run
     from orchestrator.report import write_report
+    from orchestrator.scene import write_mcap
 
     rec = load_run(ns.run_dir)
     manifest = json.loads((ns.run_dir / "manifest.json").read_text())
-    path = write_report(ns.run_dir, rec, compute_metrics(rec), manifest)
-    print(path)
+    print(write_report(ns.run_dir, rec, compute_metrics(rec), manifest))
+    print(write_mcap(ns.run_dir, rec, manifest))
     return EXIT_OK
 
 

@@ -28,11 +28,12 @@ _RECORDED = {
     "telemetry": wire.TelemetryMessage,
     "links": wire.LinkRecordMessage,
     "status": wire.StatusMessage,
+    "tx": wire.PlanMessage,
 }
 
 
 def attach_recorder(bus: Bus, keys: KeySpace, recording: Recording) -> None:
-    """Record every state, telemetry, link record and status message of the run into ``recording``."""
+    """Record every state, telemetry, broadcast plan, link record and status message of the run."""
 
     def on_message(key: str, payload: bytes) -> None:
         kind = key.removeprefix(keys.prefix + "/").split("/", 1)[0]
@@ -41,7 +42,7 @@ def attach_recorder(bus: Bus, keys: KeySpace, recording: Recording) -> None:
         except wire.WireError as exc:
             log.debug("recorder rejected on %s: %s", key, exc)
 
-    for key_expr in (keys.state("*"), keys.telemetry("*"), keys.link_records(), keys.status("*", "*")):
+    for key_expr in (keys.state("*"), keys.telemetry("*"), keys.tx("*"), keys.link_records(), keys.status("*", "*")):
         bus.subscribe(key_expr, on_message)
 
 

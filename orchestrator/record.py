@@ -11,6 +11,9 @@ A run folder holds three files written by :func:`save_run` and read back by :fun
 - ``recording.json``: the :class:`RunInfo`, ``steps_recorded``, ``timing``, the final counters of every
   :class:`StatusMessage`, and per agent the telemetry fields that are not in the CSV (lists over
   k = 0..n−1, null where missing).
+- ``plans.npz``: every broadcast plan's predicted positions (:class:`PlanRecord`): arrays ``sender``, ``seq``,
+  ``k``, ``genuine`` (one entry per plan), ``start`` (where each plan's rows begin) and ``positions`` (rows of
+  x, y, z). Older run folders have none; they load with no plans.
 
 Floats are written in Python's shortest round-trip form, so a loaded recording yields the same metrics.
 """
@@ -29,7 +32,7 @@ import numpy as np
 
 from agents.config import LeaderPath
 from network.config import check
-from network.wire import LinkRecordMessage, Message, StateMessage, StatusMessage, TelemetryMessage
+from network.wire import LinkRecordMessage, Message, PlanMessage, StateMessage, StatusMessage, TelemetryMessage
 from plant.model import NU, NX
 
 logger = logging.getLogger(__name__)
@@ -121,6 +124,25 @@ class RunInfo:
         return cls(**fields)
 
 
+@dataclass(frozen=True)
+class PlanRecord:
+    """One broadcast plan ξ_i^b(·|t_k) of (5) as recorded: whose, which, when, where it predicts the vehicle.
+
+    Attributes:
+        sender: the broadcasting vehicle's id.
+        seq: the plan's seq.
+        k: the step it was broadcast at (its first sample is step k).
+        genuine: how many leading samples are the prediction (N + 1); the rest is padding.
+        positions: (n, 3) predicted positions x, y, z for steps k, k+1, ... (m, world ENU).
+    """
+
+    sender: int
+    seq: int
+    k: int
+    genuine: int
+    positions: np.ndarray
+
+
 class Recording:
     """Every recorded sample of a run as arrays; messages may arrive in any order, a duplicate replaces.
 
@@ -135,6 +157,7 @@ class Recording:
             (flags as 0/1; ``rejected``/``discarded`` are cumulative counts).
         state_seen: (K+1, V) which states arrived. telemetry_seen: (K, V) which telemetry arrived.
         links: link records keyed by (src, dst, plan seq).
+        plans: the broadcast plans keyed by (sender, seq).
         status: final status messages keyed by (role, id).
         timing: wall-clock figures filled by the runner (wall_s, startup_s, transport_ms_per_step).
     """
@@ -152,6 +175,7 @@ class Recording:
         self.state_seen = np.zeros((k + 1, v), dtype=bool)
         self.telemetry_seen = np.zeros((k, v), dtype=bool)
         self.links: dict[tuple[int, int, int], LinkRecordMessage] = {}
+        self.plans: dict[tuple[int, int], PlanRecord] = {}
         self.status: dict[tuple[str, int], StatusMessage] = {}
         self.timing: dict[str, Any] = {}
 
@@ -168,6 +192,10 @@ class Recording:
             self.status[(msg.role, msg.id)] = msg
             return True
         v = self._index.get(msg.id)
+        if v is not None and isinstance(msg, PlanMessage) and 0 <= msg.k <= self.info.steps:
+            self.plans[(msg.id, msg.seq)] = PlanRecord(msg.id, msg.seq, msg.k, msg.genuine,
+                                                       np.ascontiguousarray(msg.states[:, [0, 2, 4]]))
+            return True
         if v is not None and isinstance(msg, StateMessage) and 0 <= msg.k <= self.info.steps:
             self.states[msg.k, v] = msg.state
             self.state_seen[msg.k, v] = True
@@ -270,7 +298,32 @@ def save_run(rec: Recording, run_dir: Path) -> list[Path]:
         write_timeseries_csv(rec, run_dir / "timeseries.csv"),
         write_messages_csv(rec, run_dir / "messages.csv"),
         write_recording_json(rec, run_dir / "recording.json"),
+        write_plans_npz(rec, run_dir / "plans.npz"),
     ]
+
+
+def write_plans_npz(rec: Recording, path: Path) -> Path:
+    """``plans.npz``: the broadcast plans, ordered by step, sender, seq (see the module docstring)."""
+    plans = sorted(rec.plans.values(), key=lambda p: (p.k, p.sender, p.seq))
+    sizes = np.array([len(p.positions) for p in plans], dtype="<i8")
+    np.savez_compressed(
+        path,
+        sender=np.array([p.sender for p in plans], dtype="<i8"), seq=np.array([p.seq for p in plans], dtype="<i8"),
+        k=np.array([p.k for p in plans], dtype="<i8"), genuine=np.array([p.genuine for p in plans], dtype="<i8"),
+        start=np.concatenate([[0], np.cumsum(sizes)]).astype("<i8"),
+        positions=np.concatenate([p.positions for p in plans]) if plans else np.zeros((0, 3)),
+    )
+    return path
+
+
+def read_plans_npz(path: Path) -> list[PlanRecord]:
+    """The plans of a ``plans.npz`` (none if the file is absent: a run folder older than the file)."""
+    if not path.exists():
+        return []
+    with np.load(path) as z:
+        start, positions = z["start"], z["positions"]  # each z[...] reads (and inflates) the array again
+        return [PlanRecord(int(s), int(q), int(k), int(g), positions[start[i]:start[i + 1]])
+                for i, (s, q, k, g) in enumerate(zip(z["sender"], z["seq"], z["k"], z["genuine"], strict=True))]
 
 
 def _floats(row: dict[str, str], names: tuple[str, ...]) -> np.ndarray:
@@ -304,6 +357,7 @@ def load_run(run_dir: Path) -> Recording:
     with (run_dir / "messages.csv").open(newline="") as fh:
         for row in csv.DictReader(fh):
             rec.add(_link_from_row(row))
+    rec.plans = {(p.sender, p.seq): p for p in read_plans_npz(run_dir / "plans.npz")}
     return rec
 
 

@@ -1,5 +1,5 @@
 """One run end to end: the run folder, the manifest (written at start, completed at the end), the processes,
-the metrics, the time series, the message log, the figures and the report (SPEC section 3)."""
+the metrics, the time series, the message log, the plans, the figures, the report and run.mcap (SPEC section 3)."""
 
 from __future__ import annotations
 
@@ -23,6 +23,7 @@ from orchestrator.metrics import compute_metrics
 from orchestrator.record import Recording, save_run
 from orchestrator.report import write_report
 from orchestrator.scenario import Scenario, resolve, scenario_mapping
+from orchestrator.scene import write_mcap
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +42,7 @@ class RunRequest:
         connect: join an existing router instead.
         external: processes started by hand (role, id).
         quiet: no live progress.
-        plots: write the figures and the report.
+        plots: write the figures, the report and ``run.mcap``.
     """
 
     scenario: Scenario
@@ -221,6 +222,7 @@ def execute(req: RunRequest) -> RunOutcome:
         manifest.finish(status, result.failure)
         if recorded and req.plots:
             write_report(run_dir, result.recording, metrics, manifest.data)  # draws the figures too
+            write_mcap(run_dir, result.recording, manifest.data)
     code = {"completed": EXIT_OK, "diverged": EXIT_DIVERGED, "interrupted": EXIT_INTERRUPTED}.get(status, EXIT_FAILED)
     return RunOutcome(code, run_dir, status, metrics, result.recording, result.failure)
 

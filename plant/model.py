@@ -10,6 +10,7 @@ Input: the four motor thrusts F1..F4 (N), mapped to U = [U1 U2 U3 U4] by the all
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass
 from importlib import resources
@@ -158,6 +159,15 @@ def dynamics(xi: Any, thrust: Any, af: Airframe, mathlib: Any = _NumpyMath) -> A
             (u3 + p * q * (af.ixx_kgm2 - af.iyy_kgm2)) / af.izz_kgm2,
         ]
     )
+
+
+def attitude_quaternion(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of the body-to-world rotation Rz(ψ) Ry(θ) Rx(φ) that :func:`dynamics` thrusts along."""
+    cr, sr = math.cos(phi / 2), math.sin(phi / 2)
+    cp, sp = math.cos(theta / 2), math.sin(theta / 2)
+    cy, sy = math.cos(psi / 2), math.sin(psi / 2)
+    return (sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy,
+            cr * cp * cy + sr * sp * sy)
 
 
 def rk4_step(xi: Any, thrust: Any, af: Airframe, dt_s: float, substeps: int, mathlib: Any = _NumpyMath,

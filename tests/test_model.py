@@ -10,6 +10,7 @@ from plant.model import (
     NX,
     Airframe,
     allocation_matrix,
+    attitude_quaternion,
     casadi_dynamics,
     casadi_step,
     dynamics,
@@ -103,3 +104,17 @@ def test_disturbance_is_bounded_and_seeded_per_vehicle() -> None:
     assert norms.mean() == pytest.approx(0.0075, rel=0.1)  # magnitude uniform in [0, ω̄]
     np.testing.assert_array_equal(wa, wb)
     assert not np.allclose(wa, wc)
+
+
+def test_attitude_quaternion_rotates_the_thrust_axis_as_the_dynamics_do() -> None:
+    """The scene's vehicle orientation is the model's: R(q) e_z is the direction (1) accelerates along."""
+    af = AF
+    rng = np.random.default_rng(3)
+    for phi, theta, psi in rng.uniform(-1.0, 1.0, (20, 3)):
+        xi = np.zeros(12)
+        xi[6], xi[8], xi[10] = phi, theta, psi
+        acc = dynamics(xi, np.full(4, 2 * af.hover_thrust_n), af)[[1, 3, 5]] + [0, 0, af.gravity_mps2]
+        x, y, z, w = attitude_quaternion(phi, theta, psi)
+        axis = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])  # R(q)[:, 2]
+        assert np.allclose(axis * np.linalg.norm(acc), acc, atol=1e-9)
+        assert np.isclose(x * x + y * y + z * z + w * w, 1.0)

@@ -1,0 +1,276 @@
+"""A run as Foxglove sees it: the channels, and what one step of a recording logs on them.
+
+The same :class:`Scene` feeds ``run.mcap`` (:func:`write_mcap`, after the run or from an older run folder) and
+the live WebSocket view (``up --live``): a Foxglove context binds the channels to whichever sink it has.
+Message times are simulated time (step k at k Δt), so a lockstep run replays at its true speed.
+
+Channels (world frame ``world``, ENU, z up, as the model's; vehicle i's body frame ``vehicle_i``):
+
+- ``/tf`` (``FrameTransforms``): every vehicle's pose, each step.
+- ``/vehicle/<i>/pose`` (``PoseInFrame``): vehicle i's pose, each step.
+- ``/vehicle/<i>/state`` (JSON): velocity, attitude, rates, thrusts, the reference, whether it solved, the
+  trigger's deviation, each step (for plots).
+- ``/vehicles`` (``SceneUpdate``): a marker per vehicle, locked to its body frame (once).
+- ``/reference`` (``SceneUpdate``): the leader's reference ξ_r, as a point and its last 10 s as a line.
+- ``/plans`` (``SceneUpdate``): each vehicle's latest broadcast plan ξ_i^b of (5) from the current step on, the
+  genuine prediction solid and the padding faint, fading with the plan's age; so one sees the plans move and age.
+- ``/links`` (JSON): each link message at its delivery step (a dropped one at its send step): src, dst, seq,
+  sent and delivered step, delay.
+- ``/triggers`` (JSON): each solve with its trigger reason (7)-(8).
+- ``/formation`` (JSON): each follower's distance and shape error, and the largest |distance error|.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import defaultdict
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import foxglove
+import numpy as np
+from foxglove.channels import FrameTransformsChannel, PoseInFrameChannel, SceneUpdateChannel
+from foxglove.messages import (
+    Color,
+    CubePrimitive,
+    FrameTransform,
+    FrameTransforms,
+    KeyValuePair,
+    LinePrimitive,
+    LinePrimitiveLineType,
+    Point3,
+    Pose,
+    PoseInFrame,
+    Quaternion,
+    SceneEntity,
+    SceneUpdate,
+    SpherePrimitive,
+    Timestamp,
+    Vector3,
+)
+
+from network.wire import LinkRecordMessage
+from orchestrator.metrics import FormationErrors, formation_errors
+from orchestrator.record import PlanRecord, Recording, RunInfo
+from plant.model import POS, attitude_quaternion
+
+WORLD = "world"
+REFERENCE_TRAIL_S = 10.0  # how much of the leader's reference the /reference line shows
+PLAN_FADE_STEPS = 10  # a plan this many steps old is drawn at the faintest
+PALETTE = ((0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16), (0.58, 0.4, 0.74),
+           (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5), (0.74, 0.74, 0.13), (0.09, 0.75, 0.81))
+
+_NUMBER = {"type": ["number", "null"]}
+_XYZ = {"type": "object", "properties": {"x": _NUMBER, "y": _NUMBER, "z": _NUMBER}}
+STATE_SCHEMA = {"type": "object", "properties": {
+    "t_s": _NUMBER, "velocity_mps": _XYZ, "attitude_rad": {"type": "object", "properties": {
+        "roll": _NUMBER, "pitch": _NUMBER, "yaw": _NUMBER}}, "rates_radps": _XYZ,
+    "thrust_n": {"type": "array", "items": _NUMBER}, "reference_m": _XYZ, "solved": {"type": "boolean"},
+    "deviation": _NUMBER}}
+LINK_SCHEMA = {"type": "object", "properties": {
+    "src": {"type": "integer"}, "dst": {"type": "integer"}, "seq": {"type": "integer"},
+    "sent_step": {"type": "integer"}, "delivered_step": {"type": ["integer", "null"]}, "dropped": {"type": "boolean"},
+    "delay_steps": {"type": ["integer", "null"]}, "delay_ms": _NUMBER}}
+TRIGGER_SCHEMA = {"type": "object", "properties": {
+    "vehicle": {"type": "integer"}, "step": {"type": "integer"}, "reason": {"type": "string"}}}
+FORMATION_SCHEMA = {"type": "object", "properties": {
+    "t_s": _NUMBER, "max_abs_distance_error_m": _NUMBER, "followers": {"type": "array", "items": {
+        "type": "object", "properties": {"id": {"type": "integer"}, "distance_error_m": _NUMBER,
+                                         "shape_error_m": _NUMBER}}}}}
+
+
+def _json_channel(topic: str, name: str, schema: dict[str, Any], context: foxglove.Context) -> foxglove.Channel:
+    """A JSON channel with a named schema (an unnamed one gets a random name, which tools cannot recognise)."""
+    return foxglove.Channel(topic, schema=foxglove.Schema(name=name, encoding="jsonschema",
+                                                          data=json.dumps(schema).encode()),
+                            message_encoding="json", context=context)
+
+
+def _num(value: float) -> float | None:
+    """JSON has no NaN: a missing sample is null."""
+    return None if not math.isfinite(value) else float(value)
+
+
+def _stamp(t_s: float) -> Timestamp:
+    ns = round(t_s * 1e9)
+    return Timestamp(ns // 1_000_000_000, ns % 1_000_000_000)
+
+
+def _color(vehicle_index: int, alpha: float = 1.0) -> Color:
+    r, g, b = PALETTE[vehicle_index % len(PALETTE)]
+    return Color(r=r, g=g, b=b, a=alpha)
+
+
+def _points(xyz: np.ndarray) -> list[Point3]:
+    return [Point3(x=float(x), y=float(y), z=float(z)) for x, y, z in xyz]
+
+
+def vehicle_frame(vehicle_id: int) -> str:
+    """The body frame of a vehicle in /tf."""
+    return f"vehicle_{vehicle_id}"
+
+
+class Scene:
+    """The channels of one run in a Foxglove context, and the logging of its steps in order."""
+
+    def __init__(self, info: RunInfo, context: foxglove.Context) -> None:
+        self.info = info
+        self._tf = FrameTransformsChannel("/tf", context=context)
+        self._pose = {v: PoseInFrameChannel(f"/vehicle/{v}/pose", context=context) for v in info.vehicle_ids}
+        self._state = {v: _json_channel(f"/vehicle/{v}/state", "edmpc.VehicleState", STATE_SCHEMA, context)
+                       for v in info.vehicle_ids}
+        self._vehicles = SceneUpdateChannel("/vehicles", context=context)
+        self._reference = SceneUpdateChannel("/reference", context=context)
+        self._plans = SceneUpdateChannel("/plans", context=context)
+        self._links = _json_channel("/links", "edmpc.LinkMessage", LINK_SCHEMA, context)
+        self._triggers = _json_channel("/triggers", "edmpc.Trigger", TRIGGER_SCHEMA, context)
+        self._formation = _json_channel("/formation", "edmpc.FormationErrors", FORMATION_SCHEMA, context)
+        self._latest: dict[int, PlanRecord] = {}
+        self._markers_sent = False
+
+    def log_step(self, rec: Recording, k: int, errors: FormationErrors, row: int,
+                 plans: Iterable[PlanRecord] = (), links: Iterable[LinkRecordMessage] = ()) -> None:
+        """Log step k of ``rec``: ``errors`` holds its formation errors in row ``row``; ``plans`` are the plans
+        broadcast at k and ``links`` the link messages that ended at k (delivered or dropped)."""
+        info = self.info
+        t = k * info.dt_s
+        ns, stamp = round(t * 1e9), _stamp(t)
+        if not self._markers_sent:
+            self._log_markers(ns, stamp)
+        transforms = []
+        for v, vid in enumerate(info.vehicle_ids):
+            if not rec.state_seen[k, v]:
+                continue
+            xi = rec.states[k, v]
+            qx, qy, qz, qw = attitude_quaternion(xi[6], xi[8], xi[10])
+            position, rotation = (float(xi[0]), float(xi[2]), float(xi[4])), Quaternion(x=qx, y=qy, z=qz, w=qw)
+            transforms.append(FrameTransform(timestamp=stamp, parent_frame_id=WORLD, child_frame_id=vehicle_frame(vid),
+                                             translation=Vector3(x=position[0], y=position[1], z=position[2]),
+                                             rotation=rotation))
+            pose = Pose(position=Vector3(x=position[0], y=position[1], z=position[2]), orientation=rotation)
+            self._pose[vid].log(PoseInFrame(timestamp=stamp, frame_id=WORLD, pose=pose), log_time=ns)
+            self._state[vid].log(self._state_message(rec, k, v, t), log_time=ns)
+        if transforms:
+            self._tf.log(FrameTransforms(transforms=transforms), log_time=ns)
+        for plan in plans:
+            self._latest[plan.sender] = plan
+        self._log_plans(k, ns, stamp)
+        self._log_reference(rec, k, ns, stamp)
+        if k < info.steps:
+            for v, vid in enumerate(info.vehicle_ids):
+                if rec.triggered[k, v]:
+                    self._triggers.log({"vehicle": vid, "step": k, "reason": str(rec.reasons[k, v])}, log_time=ns)
+        for link in links:
+            dropped = link.delivered_step < 0
+            self._links.log({"src": link.src, "dst": link.dst, "seq": link.plan_seq, "sent_step": link.sent_step,
+                             "delivered_step": None if dropped else link.delivered_step, "dropped": dropped,
+                             "delay_steps": None if dropped else link.delivered_step - link.sent_step,
+                             "delay_ms": _num(link.delay_ms)}, log_time=ns)
+        followers = [{"id": f, "distance_error_m": _num(errors.distance_error_m[row, c]),
+                      "shape_error_m": _num(errors.shape_error_m[row, c])} for c, f in enumerate(errors.followers)]
+        worst = np.abs(errors.distance_error_m[row])
+        self._formation.log({"t_s": t, "followers": followers,
+                             "max_abs_distance_error_m": _num(float(np.max(worst))) if worst.size else None},
+                            log_time=ns)
+
+    def _state_message(self, rec: Recording, k: int, v: int, t: float) -> dict[str, Any]:
+        xi = rec.states[k, v]
+        acted = k < self.info.steps
+        ref = rec.reference[k, v] if acted else np.full(12, np.nan)
+        return {
+            "t_s": t,
+            "velocity_mps": {"x": _num(xi[1]), "y": _num(xi[3]), "z": _num(xi[5])},
+            "attitude_rad": {"roll": _num(xi[6]), "pitch": _num(xi[8]), "yaw": _num(xi[10])},
+            "rates_radps": {"x": _num(xi[7]), "y": _num(xi[9]), "z": _num(xi[11])},
+            "thrust_n": [_num(f) for f in rec.thrust[k, v]] if acted else [],
+            "reference_m": {"x": _num(ref[0]), "y": _num(ref[2]), "z": _num(ref[4])},
+            "solved": bool(acted and rec.triggered[k, v]),
+            "deviation": _num(rec.telemetry["deviation"][k, v]) if acted else None,
+        }
+
+    def _log_markers(self, ns: int, stamp: Timestamp) -> None:
+        entities = [SceneEntity(timestamp=stamp, frame_id=vehicle_frame(vid), id=f"vehicle/{vid}", frame_locked=True,
+                                cubes=[CubePrimitive(size=Vector3(x=0.4, y=0.4, z=0.1), color=_color(v))])
+                    for v, vid in enumerate(self.info.vehicle_ids)]
+        self._vehicles.log(SceneUpdate(entities=entities), log_time=ns)
+        self._markers_sent = True
+
+    def _log_plans(self, k: int, ns: int, stamp: Timestamp) -> None:
+        entities = []
+        for v, vid in enumerate(self.info.vehicle_ids):
+            plan = self._latest.get(vid)
+            if plan is None:
+                continue
+            age = k - plan.k
+            first = min(age, len(plan.positions) - 1)  # the samples still ahead of the plan's own clock
+            alpha = max(0.25, 1.0 - age / PLAN_FADE_STEPS)
+            lines = []
+            genuine = plan.positions[first:plan.genuine]
+            padding = plan.positions[max(first, plan.genuine - 1):]
+            if len(genuine) > 1:
+                lines.append(LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=0.06,
+                                           points=_points(genuine), color=_color(v, alpha)))
+            if len(padding) > 1:
+                lines.append(LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=0.03,
+                                           points=_points(padding), color=_color(v, 0.3 * alpha)))
+            metadata = [KeyValuePair(key="seq", value=str(plan.seq)), KeyValuePair(key="age_steps", value=str(age)),
+                        KeyValuePair(key="broadcast_step", value=str(plan.k))]
+            entities.append(SceneEntity(timestamp=stamp, frame_id=WORLD, id=f"plan/{vid}", lines=lines,
+                                        metadata=metadata))
+        if entities:
+            self._plans.log(SceneUpdate(entities=entities), log_time=ns)
+
+    def _log_reference(self, rec: Recording, k: int, ns: int, stamp: Timestamp) -> None:
+        info = self.info
+        leader = rec.index(info.leader_id)
+        first = max(0, k - round(REFERENCE_TRAIL_S / info.dt_s))
+        trail = rec.reference[first:min(k + 1, info.steps), leader][:, list(POS)]
+        trail = trail[np.isfinite(trail).all(axis=1)]
+        if not len(trail):
+            return
+        here = Pose(position=Vector3(x=float(trail[-1, 0]), y=float(trail[-1, 1]), z=float(trail[-1, 2])),
+                    orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
+        entity = SceneEntity(timestamp=stamp, frame_id=WORLD, id="reference/leader",
+                             spheres=[SpherePrimitive(pose=here, size=Vector3(x=0.25, y=0.25, z=0.25),
+                                                      color=Color(r=0.0, g=0.0, b=0.0, a=0.8))],
+                             lines=[LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=0.03,
+                                                  points=_points(trail), color=Color(r=0.0, g=0.0, b=0.0, a=0.5))]
+                             if len(trail) > 1 else [])
+        self._reference.log(SceneUpdate(entities=[entity]), log_time=ns)
+
+
+def link_end_step(link: LinkRecordMessage) -> int:
+    """The step a link message is logged at: its delivery, or its send step if it was dropped."""
+    return link.delivered_step if link.delivered_step >= 0 else link.sent_step
+
+
+def log_recording(scene: Scene, rec: Recording) -> int:
+    """Log every recorded step of ``rec`` in order; returns the number of steps."""
+    n = rec.steps_recorded
+    errors = formation_errors(rec)
+    plans: dict[int, list[PlanRecord]] = defaultdict(list)
+    for plan in sorted(rec.plans.values(), key=lambda p: (p.k, p.sender, p.seq)):
+        plans[plan.k].append(plan)
+    links: dict[int, list[LinkRecordMessage]] = defaultdict(list)
+    for link in rec.link_records():
+        links[min(link_end_step(link), n)].append(link)
+    for k in range(n + 1):
+        scene.log_step(rec, k, errors, k, plans.get(k, ()), links.get(k, ()))
+    return n + 1
+
+
+def write_mcap(run_dir: Path, rec: Recording, manifest: dict[str, Any]) -> Path:
+    """``run.mcap``: the whole recording on the scene's channels, the manifest as metadata."""
+    path = Path(run_dir) / "run.mcap"
+    context = foxglove.Context()
+    with foxglove.open_mcap(path, allow_overwrite=True, context=context) as writer:
+        writer.write_metadata("manifest", {"json": json.dumps(manifest, sort_keys=True)})
+        writer.write_metadata("run", {key: str(manifest.get(key)) for key in
+                                      ("run_id", "controller", "plant", "clock", "seed", "status")})
+        log_recording(Scene(rec.info, context), rec)
+    return path
+
+
+__all__ = ["Scene", "link_end_step", "log_recording", "vehicle_frame", "write_mcap"]
