@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import json
 import logging
@@ -55,6 +56,11 @@ def _parser() -> argparse.ArgumentParser:
     up.add_argument("--run-id", help="run id, the key prefix edmpc/<run id> (default: the run folder's name)")
     up.add_argument("--external", default="", metavar="ROLE:ID,...",
                     help="processes started by hand to wait for instead of spawning, e.g. agent:3,agent:4")
+    up.add_argument("--live", action="store_true",
+                    help="serve the run to Foxglove over WebSocket on localhost while it goes (see --live-port)")
+    up.add_argument("--live-port", type=int, default=8765, metavar="PORT", help="the live view's port (8765; 0: any)")
+    up.add_argument("--live-rtf", type=float, default=1.0, metavar="X",
+                    help="with --live in lockstep: at most X simulated seconds per wall second (1; 0: unpaced)")
 
     cmp_ = sub.add_parser("compare", help="run EDMPC, DMPC and the decoupled control on the same scenario and seed")
     _scenario_args(cmp_)
@@ -114,8 +120,13 @@ def cmd_up(ns: argparse.Namespace) -> int:
     else:
         sc = _load(ns, ns.controller)
     _check_plant(sc)
+    if ns.live and sc.clock == "lockstep":
+        if ns.live_rtf < 0:
+            raise ConfigError("--live-rtf", f"must be >= 0, got {ns.live_rtf}")
+        sc = dataclasses.replace(sc, realtime=dataclasses.replace(sc.realtime, lockstep_pace=ns.live_rtf))
     outcome = execute(RunRequest(scenario=sc, out=ns.out, run_id=ns.run_id, listen=ns.listen, connect=ns.connect,
                                  external=_external(ns.external), quiet=ns.quiet,
+                                 live_port=ns.live_port if ns.live else None,
                                  timeouts={"ready_timeout_s": ns.ready_timeout}))
     print(summary(outcome))
     return outcome.exit_code

@@ -233,13 +233,14 @@ class _Progress:
 
 
 def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[list[ProcessInfo], str], None]
-                  | None = None) -> LaunchResult:
+                  | None = None, on_step: Callable[[Recording], object] | None = None) -> LaunchResult:
     """Run ``resolved`` as real processes; returns how it ended (never raises for a failed child).
 
     Args:
         resolved: the scenario resolved for its controller.
         opts: launch options.
         started: called once every process is spawned (the manifest is written there).
+        on_step: called with the recording as the run goes, whenever the bus has been pumped (the live view).
     """
     logs = opts.run_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -317,6 +318,8 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
                 check()
                 bus.pump(0.05)
                 k = rec.steps_recorded
+                if on_step is not None:
+                    on_step(rec)
                 if first_step is None and bool(rec.state_seen.any()):
                     first_step = time.monotonic()
                 if k != last_k:

@@ -23,7 +23,7 @@ from orchestrator.metrics import compute_metrics
 from orchestrator.record import Recording, save_run
 from orchestrator.report import write_report
 from orchestrator.scenario import Scenario, resolve, scenario_mapping
-from orchestrator.scene import write_mcap
+from orchestrator.scene import LiveView, write_mcap
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +43,7 @@ class RunRequest:
         external: processes started by hand (role, id).
         quiet: no live progress.
         plots: write the figures, the report and ``run.mcap``.
+        live_port: serve the live view (Foxglove WebSocket) on this localhost port while the run goes.
     """
 
     scenario: Scenario
@@ -53,6 +54,7 @@ class RunRequest:
     external: tuple[tuple[str, int], ...] = ()
     quiet: bool = False
     plots: bool = True
+    live_port: int | None = None
     timeouts: dict[str, float] = field(default_factory=dict)
 
 
@@ -209,7 +211,17 @@ def execute(req: RunRequest) -> RunOutcome:
                          external=req.external, quiet=req.quiet,
                          px4_sitl=Path(sc.px4.sitl_dir) if sc.px4.sitl_dir else None,
                          **req.timeouts)
-    result: LaunchResult = run_processes(resolved, opts, started=manifest.processes)
+    live = None if req.live_port is None else LiveView(resolved.info, port=req.live_port, name=f"edmpc-sil {run_id}")
+    if live is not None:
+        manifest.data["live"] = {"url": live.url}
+        manifest.write()
+        print(f"live view: {live.url} (Foxglove: Open connection, Foxglove WebSocket)", flush=True)
+    try:
+        result: LaunchResult = run_processes(resolved, opts, started=manifest.processes,
+                                             on_step=live.update if live is not None else None)
+    finally:
+        if live is not None:
+            live.close()
     with _sigterm_deferred():
         manifest.processes(result.processes, result.endpoint)
         metrics: dict[str, Any] = {}

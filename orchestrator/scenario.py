@@ -124,9 +124,12 @@ class RealtimeSection:
 
     Attributes:
         factor: wall-clock speed-up (1 = real time).
+        lockstep_pace: lockstep only: at most this many simulated seconds per wall second, so that a person can
+            watch the live view (``up --live-rtf``); 0 = as fast as the agents solve. The result is the same.
     """
 
     factor: float = 1.0
+    lockstep_pace: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -390,6 +393,7 @@ def resolve(sc: Scenario) -> Resolved:
         disturbance=sc.disturbance,
         seed=sc.seed,
         realtime_factor=sc.realtime.factor,
+        lockstep_pace=sc.realtime.lockstep_pace,
         px4=sc.px4,
     )
     network = NetworkConfig(clock=sc.clock, dt_s=sc.dt_s, steps=sc.steps, seed=sc.seed, links=links,

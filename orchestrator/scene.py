@@ -51,6 +51,7 @@ from foxglove.messages import (
     Vector3,
 )
 
+from network.config import ConfigError
 from network.wire import LinkRecordMessage
 from orchestrator.metrics import FormationErrors, formation_errors
 from orchestrator.record import PlanRecord, Recording, RunInfo
@@ -273,4 +274,59 @@ def write_mcap(run_dir: Path, rec: Recording, manifest: dict[str, Any]) -> Path:
     return path
 
 
-__all__ = ["Scene", "link_end_step", "log_recording", "vehicle_frame", "write_mcap"]
+class LiveView:
+    """``up --live``: the scene served over Foxglove's WebSocket protocol while the run goes.
+
+    :meth:`update` logs every step the recording has completed since the last call, with the plans broadcast at
+    those steps and the link messages recorded since (a link record can arrive after its step was shown: it is
+    shown at the step being logged then).
+    """
+
+    def __init__(self, info: RunInfo, host: str = "127.0.0.1", port: int = 8765, name: str = "edmpc-sil") -> None:
+        self._context = foxglove.Context()
+        try:
+            self.server = foxglove.start_server(name=name, host=host, port=port, context=self._context,
+                                                capabilities=[foxglove.Capability.Time])
+        except Exception as exc:  # the SDK raises its own error type for a port in use
+            raise ConfigError("--live-port", f"cannot serve the live view on {host}:{port}: {exc}") from None
+        self.host = host
+        self.scene = Scene(info, self._context)
+        self._next = 0
+        self._plans_shown: set[tuple[int, int]] = set()
+        self._links_shown: set[tuple[int, int, int]] = set()
+
+    @property
+    def url(self) -> str:
+        """Where a Foxglove client connects."""
+        return f"ws://{self.host}:{self.server.port}"
+
+    def update(self, rec: Recording) -> int:
+        """Log the steps completed since the last call; returns how many."""
+        if not rec.state_seen[0].all():
+            return 0
+        n = rec.steps_recorded
+        if n < self._next:
+            return 0
+        errors = formation_errors(rec)
+        new_plans: dict[int, list[PlanRecord]] = defaultdict(list)
+        for key, plan in sorted(rec.plans.items(), key=lambda item: (item[1].k, item[0])):
+            if key not in self._plans_shown and plan.k <= n:
+                new_plans[max(plan.k, self._next)].append(plan)
+                self._plans_shown.add(key)
+        new_links: dict[int, list[LinkRecordMessage]] = defaultdict(list)
+        for key, link in list(rec.links.items()):
+            if key not in self._links_shown and link_end_step(link) <= n:
+                new_links[max(link_end_step(link), self._next)].append(link)
+                self._links_shown.add(key)
+        for k in range(self._next, n + 1):
+            self.scene.log_step(rec, k, errors, k, new_plans.get(k, ()), new_links.get(k, ()))
+            self.server.broadcast_time(round(k * rec.info.dt_s * 1e9))
+        shown, self._next = n + 1 - self._next, n + 1
+        return shown
+
+    def close(self) -> None:
+        """Stop the server."""
+        self.server.stop()
+
+
+__all__ = ["LiveView", "Scene", "link_end_step", "log_recording", "vehicle_frame", "write_mcap"]

@@ -132,6 +132,8 @@ class PlantConfig:
         realtime_factor: wall-clock speed-up in realtime mode (1 = real time); a control must arrive within
             its period Δt / realtime_factor or it is a deadline miss. PX4 SITL must run at the same speed
             (``PX4_SIM_SPEED_FACTOR``, which ``up --px4-sitl`` sets).
+        lockstep_pace: lockstep only: a step is integrated no earlier than k Δt / lockstep_pace wall seconds
+            after the start (0: as soon as every control is in). Slows a run down to be watched; same result.
         px4: PX4 backend settings.
     """
 
@@ -145,11 +147,13 @@ class PlantConfig:
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
     seed: int = 0
     realtime_factor: float = 1.0
+    lockstep_pace: float = 0.0
     px4: Px4Config = field(default_factory=Px4Config)
 
     def __post_init__(self) -> None:
         check(self.dt_s > 0, "dt_s", f"must be positive, got {self.dt_s}")
         check(self.steps >= 1, "steps", f"must be >= 1, got {self.steps}")
         check(self.realtime_factor > 0, "realtime_factor", f"must be positive, got {self.realtime_factor}")
+        check(self.lockstep_pace >= 0, "lockstep_pace", f"must be >= 0, got {self.lockstep_pace}")
         check(len(self.vehicles) >= 1, "vehicles", "needs at least one vehicle")
         check(not (self.backend == "px4" and self.clock == "lockstep"), "clock", "the px4 backend needs realtime")

@@ -94,8 +94,8 @@ class PlantNode:
             return  # a late control (realtime) or a repeat: the step has moved on
         self._controls[msg.id] = msg
         if self.cfg.clock == "lockstep":
-            if len(self._controls) == len(self.ids):
-                self._integrate()
+            if len(self._controls) == len(self.ids) and self._pace_wait() <= 0:
+                self._integrate()  # else poll() integrates once the pace allows
         else:
             self.backend.command(msg.id, msg.k, self._clip(msg.thrust), msg.prediction, self._step_read_at)
 
@@ -117,9 +117,24 @@ class PlantNode:
         self.k += 1
         self._publish_step()
 
+    def _pace_wait(self) -> float:
+        """Lockstep with a pace: seconds until step k may be integrated (<= 0: now)."""
+        if self.cfg.lockstep_pace <= 0 or self.started_at is None:
+            return 0.0
+        return self.started_at + (self.k + 1) * self.cfg.dt_s / self.cfg.lockstep_pace - time.monotonic()
+
     def poll(self) -> float | None:
-        """Realtime: at each wall-clock tick integrate with the controls in hand; return seconds to the next."""
-        if self.done or self.cfg.clock != "realtime" or self.started_at is None:
+        """Realtime: at each wall-clock tick integrate with the controls in hand; return seconds to the next.
+        Lockstep with a pace: integrate a step whose controls are in once its time has come."""
+        if self.done or self.started_at is None:
+            return None
+        if self.cfg.clock == "lockstep":
+            if len(self._controls) < len(self.ids):
+                return None
+            wait = self._pace_wait()
+            if wait > 0:
+                return wait
+            self._integrate()
             return None
         tick = self.started_at + (self.k + 1) * self.period_s
         now = time.monotonic()
