@@ -274,6 +274,32 @@ def write_mcap(run_dir: Path, rec: Recording, manifest: dict[str, Any]) -> Path:
     return path
 
 
+def foxglove_layout(info: RunInfo) -> str:
+    """A Foxglove layout for the scene (JSON): the 3D view with the vehicles, their plans and the leader's
+    reference; the followers' distance and shape errors (Fig. 6); the link messages with their delays."""
+    from foxglove import layouts as fl
+
+    scene_topics = {topic: fl.BaseRendererSceneUpdateTopicSettings(visible=True)
+                    for topic in ("/vehicles", "/plans", "/reference")}
+    three_d = fl.ThreeDeePanel(title="Formation", config=fl.ThreeDeeConfig(
+        follow_tf=WORLD, fixed_frame=WORLD, topics=scene_topics,  # type: ignore[arg-type]
+        camera_state=fl.ThreeDeeCameraState(distance=45.0, perspective=True, phi=55.0, target=(0.0, 0.0, 5.0))))
+
+    def errors(field: str, title: str) -> fl.PlotPanel:
+        series = [fl.PlotSeries(value=f"/formation.followers[:]{{id=={f}}}.{field}", label=f"vehicle {f}",
+                                enabled=True, timestamp_method="receiveTime") for f in info.followers]
+        return fl.PlotPanel(title=title, config=fl.PlotConfig(paths=series, show_legend=True, is_synced=True,
+                                                              y_axis_label="m"))
+
+    distance, shape = errors("distance_error_m", "Distance error"), errors("shape_error_m", "Shape error")
+    links = fl.TablePanel(title="Link messages (delays)", config=fl.TableConfig(topic_path="/links"))
+    plots = fl.SplitContainer(direction="column", items=[fl.SplitItem(content=distance), fl.SplitItem(content=shape),
+                                                         fl.SplitItem(content=links)])
+    content = fl.SplitContainer(direction="row", items=[fl.SplitItem(proportion=3, content=three_d),
+                                                        fl.SplitItem(proportion=2, content=plots)])
+    return fl.Layout(content=content).to_json()
+
+
 class LiveView:
     """``up --live``: the scene served over Foxglove's WebSocket protocol while the run goes.
 
@@ -329,4 +355,4 @@ class LiveView:
         self.server.stop()
 
 
-__all__ = ["LiveView", "Scene", "link_end_step", "log_recording", "vehicle_frame", "write_mcap"]
+__all__ = ["LiveView", "foxglove_layout", "Scene", "link_end_step", "log_recording", "vehicle_frame", "write_mcap"]

@@ -147,3 +147,25 @@ def test_report_writes_run_mcap_for_an_older_run_folder(run_folder, tmp_path: Pa
     _, messages, _ = read(old / "run.mcap")
     counts = Counter(topic for topic, *_ in messages)
     assert counts["/plans"] == 0 and counts["/tf"] == rec.steps_recorded + 1
+
+
+def test_the_layout_file_is_the_scene_s_and_names_only_its_channels(run_folder) -> None:
+    """orchestrator/foxglove-layout.json is what foxglove_layout makes for the paper scenario (regenerate it with
+    the snippet in the README when the scene changes), and every topic it shows is a channel of run.mcap."""
+    from orchestrator.scene import foxglove_layout
+
+    folder, _ = run_folder
+    committed = json.loads((Path(__file__).parents[1] / "orchestrator" / "foxglove-layout.json").read_text())
+    assert committed == json.loads(foxglove_layout(resolve(load_scenario("paper")).info))
+    channels, _, _ = read(folder / "run.mcap")
+
+    def topics(node: Any) -> set[str]:  # every "/topic..." string and "/topic" key, up to its message path
+        if isinstance(node, dict):
+            return set().union(*(topics(v) for v in node.values()), {k for k in node if k.startswith("/")})
+        if isinstance(node, list):
+            return set().union(*(topics(v) for v in node)) if node else set()
+        return {node.split(".", 1)[0]} if isinstance(node, str) and node.startswith("/") else set()
+
+    shown = topics(committed)
+    assert shown == {"/plans", "/vehicles", "/reference", "/formation", "/links"}
+    assert shown <= set(channels)
