@@ -10,7 +10,8 @@ Sections (each can be skipped with ``--skip``):
   reference median over the solver median;
 - ``accuracy`` (not with ``--quick``): formation metrics of in-memory runs (EDMPC and DMPC) with the
   configured solver against the same runs with IPOPT;
-- ``run``: a full lockstep run each of EDMPC and DMPC through the real processes (``orchestrator.run``);
+- ``run``: a full lockstep run each of EDMPC and DMPC through the real processes (``orchestrator.run``), and
+  ``recording``: what writing the EDMPC run's ``run.mcap`` costs against it, and its size;
   ``rtf`` is simulated seconds per wall second of the stepping phase;
 - ``scaling``: EDMPC runs of generated formations (``gen:SHAPE:N``) through the processes: wall time per
   simulated second, peak RSS of the agent processes (VmHWM from ``/proc``), and the exponent of a power law
@@ -382,6 +383,25 @@ def bench_transport(sc: Scenario, messages: int) -> dict[str, Any]:
 # ------------------------------------------------------------------------------------------------- report
 
 
+def bench_recording(run: dict[str, Any], folder: Path, repeats: int = 3) -> dict[str, Any]:
+    """What ``run.mcap`` costs: writing it from a lockstep run's folder (best of ``repeats``), against the
+    run's stepping wall time and the whole ``up``; and its size."""
+    from orchestrator.record import load_run
+    from orchestrator.scene import write_mcap
+
+    rec = load_run(folder)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        path = write_mcap(folder, rec, manifest)
+        times.append(time.perf_counter() - t0)
+    write_s = min(times)
+    return {"write_s": write_s, "bytes": path.stat().st_size, "steps": rec.steps_recorded,
+            "share_of_run_wall": write_s / run["wall_s"] if run.get("wall_s") else None,
+            "share_of_up": write_s / run["elapsed_s"] if run.get("elapsed_s") else None}
+
+
 def _target(name: str, value: float | None, op: str, bound: float, unit: str) -> dict[str, Any]:
     met = None if value is None else (value <= bound if op == "<=" else value >= bound)
     return {"name": name, "value": value, "target": f"{op} {bound:g}{unit}", "met": met}
@@ -413,6 +433,11 @@ def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
     t = result.get("transport")
     if t:
         out.append(_target("plan publish->receive median", t["zenoh"]["median_ms"], "<=", 1, " ms"))
+    rec = result.get("recording")
+    if rec:
+        share = rec["share_of_run_wall"]
+        out += [_target("run.mcap writing / lockstep run wall", None if share is None else 100 * share, "<=", 5, " %"),
+                _target(f"run.mcap size ({rec['steps']} steps)", rec["bytes"] / 1e6, "<=", 20, " MB")]
     return out
 
 
@@ -455,6 +480,12 @@ def format_table(result: dict[str, Any]) -> str:
                          f"start-up {_f(x['startup_s'])} s  "
                          f"transport {_f(x['transport_ms_per_step'])} ms/step  solves {_f(x['solves'], 'd')}")
         lines.append("")
+    rec = result.get("recording")
+    if rec:
+        lines += [f"run.mcap of the EDMPC run: written in {rec['write_s']:.3f} s "
+                  f"({_f(100 * rec['share_of_run_wall'] if rec['share_of_run_wall'] else None, '.1f')} % of its "
+                  f"stepping wall time, {_f(100 * rec['share_of_up'] if rec['share_of_up'] else None, '.1f')} % of "
+                  f"the whole up), {rec['bytes'] / 1e6:.2f} MB", ""]
     if result.get("scaling"):
         settings = result["scaling_settings"]
         lines.append(f"scaling: EDMPC, {settings['shape']} formations, {settings['duration_s']:g} s runs")
@@ -514,6 +545,8 @@ def bench(cfg: BenchConfig) -> dict[str, Any]:
         if "run" not in cfg.skip:
             result["run"] = bench_runs(sc, cfg.run_duration_s, root)
             result["startup_s"] = result["run"]["startup_s"]
+            if result["run"]["edmpc"]["status"] == "completed":
+                result["recording"] = bench_recording(result["run"]["edmpc"], root / "run-edmpc")
         if "scaling" not in cfg.skip:
             result.update(bench_scaling(sc, cfg, root))
     if "transport" not in cfg.skip:
