@@ -45,7 +45,7 @@ def render(mcap_path: Path, at_s: float, out: Path) -> Path:
     links: list[dict[str, Any]] = []
     with mcap_path.open("rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory(), _Json()])
-        for _schema, channel, message, decoded in reader.iter_decoded_messages(ending_at=at_ns):
+        for _schema, channel, _message, decoded in reader.iter_decoded_messages(ending_at=at_ns):
             topic = channel.topic
             if topic == "/plans":
                 for entity in decoded.entities:

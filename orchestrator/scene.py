@@ -356,3 +356,9 @@ class LiveView:
 
 
 __all__ = ["LiveView", "foxglove_layout", "Scene", "link_end_step", "log_recording", "vehicle_frame", "write_mcap"]
+
+
+if __name__ == "__main__":  # python -m orchestrator.scene > orchestrator/foxglove-layout.json (the paper's vehicles)
+    from orchestrator.scenario import load_scenario, resolve
+
+    print(json.dumps(json.loads(foxglove_layout(resolve(load_scenario("paper")).info)), indent=2))

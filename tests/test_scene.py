@@ -151,7 +151,7 @@ def test_report_writes_run_mcap_for_an_older_run_folder(run_folder, tmp_path: Pa
 
 def test_the_layout_file_is_the_scene_s_and_names_only_its_channels(run_folder) -> None:
     """orchestrator/foxglove-layout.json is what foxglove_layout makes for the paper scenario (regenerate it with
-    the snippet in the README when the scene changes), and every topic it shows is a channel of run.mcap."""
+    ``python -m orchestrator.scene``), and every topic it shows is a channel of run.mcap."""
     from orchestrator.scene import foxglove_layout
 
     folder, _ = run_folder
