@@ -18,7 +18,8 @@ def main(opts: ProcessOptions) -> int:
 
     def make(config: dict[str, Any], bus: ZenohBus, keys: KeySpace) -> AgentNode:
         cfg = build(AgentConfig, config["agent"], "agent")
-        return AgentNode(Agent(cfg), bus, keys, lockstep=config["clock"] == "lockstep")
+        lockstep = config["clock"] == "lockstep"
+        return AgentNode(Agent(cfg), bus, keys, lockstep=lockstep, period_s=None if lockstep else config["period_s"])
 
     return run_process(opts, make)
 

@@ -4,6 +4,7 @@ of the step (SPEC section 4), then steps the :class:`Agent` and publishes its pl
 from __future__ import annotations
 
 import logging
+import time
 
 from agents.agent import Agent, plan_from_message
 from network import wire
@@ -11,15 +12,24 @@ from network.bus import Bus, KeySpace
 
 log = logging.getLogger(__name__)
 
+STALE_STEPS = 2.0  # realtime: a state this many steps behind the plant's clock is a backlog, not the present
+
 
 class AgentNode:
     """Agent i's event handlers over a :class:`Bus`."""
 
-    def __init__(self, agent: Agent, bus: Bus, keys: KeySpace, lockstep: bool = True) -> None:
+    def __init__(self, agent: Agent, bus: Bus, keys: KeySpace, lockstep: bool = True,
+                 period_s: float | None = None) -> None:
+        """``period_s``: realtime, the plant's wall-clock step (Δt / realtime factor): a state older than the
+        plant's clock by more than ``STALE_STEPS`` steps is skipped (one that waited in the bus while this
+        process was frozen or starved), so that the agent acts on the present, not on a backlog."""
         self.agent = agent
         self.bus = bus
         self.keys = keys
         self.lockstep = lockstep
+        self.period_s = period_s
+        self.stale_states_skipped = 0
+        self._origin: tuple[int, float] | None = None  # (k, when it arrived) of the first state
         self.id = agent.cfg.id
         self._states: dict[int, wire.StateMessage] = {}
         self._named: dict[int, set[tuple[int, int]]] = {}
@@ -41,6 +51,8 @@ class AgentNode:
         except wire.WireError as exc:
             self._reject(key, exc)
             return
+        if self._origin is None:
+            self._origin = (msg.k, time.monotonic())
         if msg.k >= self._k:
             self._states[msg.k] = msg
             if self.lockstep:
@@ -56,7 +68,8 @@ class AgentNode:
             return
         self._received.add((msg.id, msg.seq))
         self.agent.receive(plan_from_message(msg))
-        self._advance()
+        if self.lockstep:  # realtime steps from poll() only: a backlog of plans must not step on stale states
+            self._advance()
 
     def _on_deliveries(self, key: str, payload: bytes) -> None:
         try:
@@ -74,7 +87,10 @@ class AgentNode:
                 newest = self._states.pop(max(self._states))
                 self._states.clear()
                 self._k = newest.k + 1
-                self._step(newest)
+                if self._stale(newest.k):
+                    self.stale_states_skipped += 1
+                else:
+                    self._step(newest)
             return
         while self._k in self._states:
             named = self._named.get(self._k)
@@ -83,6 +99,13 @@ class AgentNode:
             self._named.pop(self._k)
             self._step(self._states.pop(self._k))
             self._k += 1
+
+    def _stale(self, k: int) -> bool:
+        """Realtime: whether step k is already ``STALE_STEPS`` behind the plant's wall clock."""
+        if self.period_s is None or self._origin is None:
+            return False
+        k0, t0 = self._origin
+        return k < k0 + (time.monotonic() - t0) / self.period_s - STALE_STEPS
 
     def _step(self, state: wire.StateMessage) -> None:
         out = self.agent.step(state.k, state.state)
@@ -106,7 +129,8 @@ class AgentNode:
         return wire.StatusMessage(
             id=self.id, seq=0, k=self._k, role="agent", state=state,
             counters={"rejected": self.agent.rejected, "discarded": self.agent.store.discarded,
-                      "solver_failures": self.agent.solver_failures},
+                      "solver_failures": self.agent.solver_failures,
+                      "stale_states_skipped": self.stale_states_skipped},
         )
 
     def close(self) -> None:

@@ -109,8 +109,9 @@ def config_slices(resolved: Resolved) -> dict[tuple[str, int], dict[str, Any]]:
         ("network", 0): {"clock": clock, "network": to_mapping(resolved.network)},
         ("plant", 0): {"clock": clock, "plant": to_mapping(resolved.plant)},
     }
+    period_s = resolved.plant.dt_s / resolved.plant.realtime_factor  # the plant's wall-clock step (realtime)
     for cfg in resolved.agents:
-        slices[("agent", cfg.id)] = {"clock": clock, "agent": to_mapping(cfg)}
+        slices[("agent", cfg.id)] = {"clock": clock, "agent": to_mapping(cfg), "period_s": period_s}
     return slices
 
 
@@ -203,6 +204,9 @@ def wait_line(popen: subprocess.Popen[bytes], want: bytes, timeout_s: float) -> 
     return False
 
 
+ORCHESTRATOR_LEASE_MS = 3000  # Zenoh's default is 10 s; keep-alives go every quarter of it
+
+
 class _Progress:
     def __init__(self, rec: Recording, quiet: bool) -> None:
         self.rec, self.quiet = rec, quiet
@@ -267,7 +271,9 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
             if not wait_line(router.popen, b"ready", opts.ready_timeout_s):  # type: ignore[arg-type]
                 raise _RunFailed(f"the Zenoh router did not come up on {endpoint} (see logs/router-0.log)")
         connect = endpoint.replace("0.0.0.0", "127.0.0.1")
-        with ZenohBus(open_session(ZenohOptions(mode="client", connect=(connect,))), inbox=True,
+        # a short lease: a frozen orchestrator's token lapses within seconds, and the children end by themselves
+        lease = (f"transport/link/tx/lease:{ORCHESTRATOR_LEASE_MS}",)
+        with ZenohBus(open_session(ZenohOptions(mode="client", connect=(connect,), cfg=lease)), inbox=True,
                       owns_session=True) as bus:
             slices = config_slices(resolved)
             for (role, pid_), data in slices.items():

@@ -10,7 +10,8 @@ rounded. Conventions where SPEC leaves room:
 - ``rejected``/``discarded`` of an agent: the larger of its last telemetry count and its final status counter;
   the network's add the ``rejected``/``discarded`` counters of the network and plant processes;
 - ``deadline_misses``: the agent's status counter ``deadline_misses`` plus the plant's
-  ``deadline_misses/<id>``;
+  ``deadline_misses/<id>``; ``failsafe_steps``: the plant's ``failsafe_steps/<id>``, steps its vehicle flew
+  the failsafe (``plant.failsafe_after_steps`` misses in a row, realtime);
 - age of information of a link at control step k = k − sent step of the newest plan delivered by k, from the
   first delivery on; a link is silent when it exceeded ``neighbour_timeout_s`` (a link that never delivered is
   silent for the whole run);
@@ -34,7 +35,7 @@ from orchestrator.record import Recording
 from plant.model import POS
 
 REASONS = ("initial", "first_plan", "deviation", "max_interval", "periodic")
-COUNTS = ("solves", "broadcasts", "bytes_sent", "solver_failures", "deadline_misses",
+COUNTS = ("solves", "broadcasts", "bytes_sent", "solver_failures", "deadline_misses", "failsafe_steps",
           "consistency_slack_used", "terminal_violations", "rejected", "discarded", "stale_solves")
 _EPS = 1e-9
 
@@ -148,6 +149,7 @@ def agent_metrics(rec: Recording, vid: int) -> dict[str, Any]:
         "solver_failures": int(np.nansum(tel["solver_failed"])),
         "deadline_misses": rec.counter("agent", vid, "deadline_misses")
         + rec.counter("plant", 0, f"deadline_misses/{vid}"),
+        "failsafe_steps": rec.counter("plant", 0, f"failsafe_steps/{vid}"),
         "consistency_slack_used": int(np.nansum(tel["consistency_slack"])),
         "terminal_violations": int(np.nansum(tel["terminal_violation"])),
         "rejected": max(_last(tel["rejected"]), rec.counter("agent", vid, "rejected")),

@@ -126,10 +126,13 @@ class RealtimeSection:
         factor: wall-clock speed-up (1 = real time).
         lockstep_pace: lockstep only: at most this many simulated seconds per wall second, so that a person can
             watch the live view (``up --live-rtf``); 0 = as fast as the agents solve. The result is the same.
+        failsafe_after_steps: after this many steps in a row without its agent's control, the sim plant flies a
+            vehicle level with no climb or sink until a control comes again (0: hold the last control).
     """
 
     factor: float = 1.0
     lockstep_pace: float = 0.0
+    failsafe_after_steps: int = 5
 
 
 @dataclass(frozen=True)
@@ -394,6 +397,7 @@ def resolve(sc: Scenario) -> Resolved:
         seed=sc.seed,
         realtime_factor=sc.realtime.factor,
         lockstep_pace=sc.realtime.lockstep_pace,
+        failsafe_after_steps=sc.realtime.failsafe_after_steps,
         px4=sc.px4,
     )
     network = NetworkConfig(clock=sc.clock, dt_s=sc.dt_s, steps=sc.steps, seed=sc.seed, links=links,

@@ -134,6 +134,9 @@ class PlantConfig:
             (``PX4_SIM_SPEED_FACTOR``, which ``up --px4-sitl`` sets).
         lockstep_pace: lockstep only: a step is integrated no earlier than k Δt / lockstep_pace wall seconds
             after the start (0: as soon as every control is in). Slows a run down to be watched; same result.
+        failsafe_after_steps: realtime: after this many steps in a row without a control from its agent, a
+            vehicle flies :func:`plant.model.failsafe_thrust` (level, no climb or sink) instead of the last
+            control, until a control comes again (0: hold the last control however long). PX4 has its own.
         px4: PX4 backend settings.
     """
 
@@ -148,6 +151,7 @@ class PlantConfig:
     seed: int = 0
     realtime_factor: float = 1.0
     lockstep_pace: float = 0.0
+    failsafe_after_steps: int = 5
     px4: Px4Config = field(default_factory=Px4Config)
 
     def __post_init__(self) -> None:
@@ -155,5 +159,6 @@ class PlantConfig:
         check(self.steps >= 1, "steps", f"must be >= 1, got {self.steps}")
         check(self.realtime_factor > 0, "realtime_factor", f"must be positive, got {self.realtime_factor}")
         check(self.lockstep_pace >= 0, "lockstep_pace", f"must be >= 0, got {self.lockstep_pace}")
+        check(self.failsafe_after_steps >= 0, "failsafe_after_steps", f"must be >= 0, got {self.failsafe_after_steps}")
         check(len(self.vehicles) >= 1, "vehicles", "needs at least one vehicle")
         check(not (self.backend == "px4" and self.clock == "lockstep"), "clock", "the px4 backend needs realtime")

@@ -161,6 +161,19 @@ def dynamics(xi: Any, thrust: Any, af: Airframe, mathlib: Any = _NumpyMath) -> A
     )
 
 
+def failsafe_thrust(xi: np.ndarray, af: Airframe) -> np.ndarray:
+    """Motor thrusts that level the vehicle and stop its climb or sink, as a flight controller does when its
+    commands stop (SPEC: the plant's failsafe): attitude to level and rates damped (ω_n = 4 rad/s, ζ = 1 on
+    roll and pitch, yaw rate damped), vertical speed to zero with the collective tilted up by 1/(cos φ cos θ).
+    Horizontal drift is not stopped: that needs a position, which a failsafe does not have."""
+    phi, p, theta, q, r, zd = xi[6], xi[7], xi[8], xi[9], xi[11], xi[5]
+    kp, kd, kz = 16.0, 8.0, 1.0
+    tilt = max(math.cos(phi) * math.cos(theta), 0.5)  # past 60° of tilt, do not ask for more than twice m g
+    u = np.array([af.ixx_kgm2 * (-kp * phi - kd * p), af.iyy_kgm2 * (-kp * theta - kd * q), af.izz_kgm2 * (-kd * r),
+                  af.mass_kg * (af.gravity_mps2 - kz * zd) / tilt])
+    return np.clip(np.linalg.solve(allocation_matrix(af), u), af.thrust_min_n, af.thrust_max_n)
+
+
 def attitude_quaternion(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:
     """(x, y, z, w) of the body-to-world rotation Rz(ψ) Ry(θ) Rx(φ) that :func:`dynamics` thrusts along."""
     cr, sr = math.cos(phi / 2), math.sin(phi / 2)

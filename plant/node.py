@@ -18,6 +18,7 @@ import numpy as np
 from network import wire
 from network.bus import Bus, KeySpace
 from plant.config import PlantConfig
+from plant.model import failsafe_thrust
 from plant.sim import PlantBackend
 
 log = logging.getLogger(__name__)
@@ -37,6 +38,8 @@ class PlantNode:
         self.done = False
         self.rejected = 0
         self.deadline_misses = {i: 0 for i in self.ids}
+        self.failsafe_steps = {i: 0 for i in self.ids}
+        self._missed_in_a_row = {i: 0 for i in self.ids}
         self._controls: dict[int, wire.ControlMessage] = {}
         self._held = {i: np.full(4, cfg.airframe.hover_thrust_n) for i in self.ids}
         self._step_read_at = 0.0  # time.monotonic() when the states of step k were read
@@ -104,13 +107,22 @@ class PlantNode:
 
     def _integrate(self) -> None:
         thrusts = {}
+        failing = [i for i in self.ids if i not in self._controls and
+                   0 < self.cfg.failsafe_after_steps <= self._missed_in_a_row[i] + 1]
+        states = self.backend.states() if failing else {}
         for i in self.ids:
             msg = self._controls.get(i)
-            if msg is None:
-                self.deadline_misses[i] += 1  # realtime only: hold the last control received
+            if msg is None:  # realtime only: hold the last control received, then the failsafe
+                self.deadline_misses[i] += 1
+                self._missed_in_a_row[i] += 1
             else:
                 self._held[i] = self._clip(msg.thrust)
-            thrusts[i] = self._held[i]
+                self._missed_in_a_row[i] = 0
+            if i in failing:
+                self.failsafe_steps[i] += 1
+                thrusts[i] = failsafe_thrust(states[i], self.cfg.airframe)
+            else:
+                thrusts[i] = self._held[i]
         self._plans_prev = sorted((m.id, m.plan_seq) for m in self._controls.values() if m.plan_seq >= 0)
         self._controls.clear()
         self.backend.apply(self.k, thrusts)
@@ -155,6 +167,7 @@ class PlantNode:
             id=0, seq=self._seq, k=self.k, role="plant", state="done" if self.done else "running",
             counters={"rejected": self.rejected,
                       **{f"deadline_misses/{i}": n for i, n in self.deadline_misses.items()},
+                      **{f"failsafe_steps/{i}": n for i, n in self.failsafe_steps.items()},
                       **self.backend.counters()},
         )
 

@@ -14,6 +14,7 @@ from plant.model import (
     casadi_dynamics,
     casadi_step,
     dynamics,
+    failsafe_thrust,
     load_airframe,
     rk4_step,
 )
@@ -118,3 +119,18 @@ def test_attitude_quaternion_rotates_the_thrust_axis_as_the_dynamics_do() -> Non
         axis = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])  # R(q)[:, 2]
         assert np.allclose(axis * np.linalg.norm(acc), acc, atol=1e-9)
         assert np.isclose(x * x + y * y + z * z + w * w, 1.0)
+
+
+def test_the_failsafe_levels_a_tumbling_vehicle_and_stops_its_sink() -> None:
+    """From 0.4 rad of roll, −0.3 of pitch, spinning and sinking at 2 m/s, 3 s of failsafe thrust leave it level,
+    still, and hardly sinking; its thrusts stay within the airframe's bounds."""
+    xi = np.zeros(NX)
+    xi[5], xi[6], xi[7], xi[8], xi[9], xi[11] = -2.0, 0.4, 1.0, -0.3, -0.5, 0.8
+    for _ in range(15):
+        thrust = failsafe_thrust(xi, AF)
+        assert np.all((AF.thrust_min_n <= thrust) & (thrust <= AF.thrust_max_n))
+        xi = rk4_step(xi, thrust, AF, 0.2, 4)
+    assert np.abs(xi[[6, 7, 8, 9, 11]]).max() < 0.02, xi
+    assert abs(xi[5]) < 0.2, xi[5]
+    level = np.zeros(NX)
+    assert np.allclose(failsafe_thrust(level, AF), AF.hover_thrust_n)  # at rest it hovers
