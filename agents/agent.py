@@ -15,11 +15,13 @@ import numpy as np
 from agents.config import AgentConfig
 from agents.ocp import LocalOcp, OcpSolution
 from agents.reference import (
+    Mode,
     NeighbourStore,
     Plan,
     Reference,
     formation_reference,
     frames_along,
+    neighbour_mode,
     pad_plan,
     path_frames,
     path_reference,
@@ -104,6 +106,11 @@ class Agent:
     def uses_broadcasts(self) -> bool:
         """Whether the reference comes from in-neighbour plans (followers of EDMPC and DMPC)."""
         return not self.cfg.is_leader and self.cfg.reference.source == "broadcast"
+
+    def mode(self, k: int) -> Mode:
+        """What the reference rests on at step k (:func:`agents.reference.neighbour_mode`)."""
+        plans = [self.store.get(n.id) for n in self.cfg.in_neighbours] if self.uses_broadcasts else []
+        return neighbour_mode(k, plans, round(self.cfg.silent_after_s / self.cfg.dt_s))
 
     def receive(self, plan: Plan) -> None:
         """A delivered in-neighbour plan (newest per sender wins; older or duplicate ones are discarded)."""
@@ -232,6 +239,7 @@ class Agent:
             rejected=self.rejected,
             discarded=self.store.discarded,
             deviation=deviation if np.isfinite(deviation) else -1.0,
+            mode=self.mode(k),
         )
         self._telemetry_seq += 1
         prediction = plan.ahead(k) if plan is not None else np.zeros((0, len(state)))

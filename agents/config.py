@@ -232,6 +232,8 @@ class AgentConfig:
         consistency: whether the consistency constraint (10) is imposed.
         broadcast: broadcast settings.
         reference: reference settings.
+        silent_after_s: an in-neighbour whose newest plan is older than this is silent (the reported mode,
+            :func:`agents.reference.neighbour_mode`); the scenario's ``neighbour_timeout_s`` (s).
     """
 
     id: int
@@ -249,9 +251,11 @@ class AgentConfig:
     consistency: bool = True
     broadcast: BroadcastConfig = field(default_factory=BroadcastConfig)
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+    silent_after_s: float = 2.0
 
     def __post_init__(self) -> None:
         check(self.dt_s > 0, "dt_s", f"must be positive, got {self.dt_s}")
+        check(self.silent_after_s > 0, "silent_after_s", f"must be positive, got {self.silent_after_s}")
         check(self.rk4_substeps >= 1, "rk4_substeps", f"must be >= 1, got {self.rk4_substeps}")
         check(len(self.initial_state) == NX, "initial_state", f"needs {NX} entries, got {len(self.initial_state)}")
         check(

@@ -5,7 +5,9 @@ Pure functions and small classes over NumPy arrays; no transport. Times are inte
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -137,6 +139,31 @@ def pad_plan(
         pad[:, list(POS)] = term[list(POS)] + disp[:, list(POS)]
         pad[:, list(VEL)] = path_states[n:, list(VEL)]
     return np.vstack([states, pad])
+
+
+Mode = Literal["path", "waiting", "tracking", "silent", "holding"]
+MODES: tuple[Mode, ...] = ("path", "waiting", "tracking", "silent", "holding")
+
+
+def neighbour_mode(k: int, plans: Sequence[Plan | None], silent_after_steps: int) -> Mode:
+    """What a follower's reference rests on at step k: the degraded behaviour when in-neighbours go quiet.
+
+    ``path``: no in-neighbour plans are used (the leader, the decoupled control). ``waiting``: the start-up rule
+    holds until every in-neighbour's first plan has come. ``tracking``: every plan held is younger than
+    ``silent_after_steps``. ``silent``: an in-neighbour has been quiet longer; its last plan is followed on
+    into its padding (``broadcast.padding``: held, velocity or path). ``holding``: k is past the end of a held
+    plan, padding included; the reference holds that plan's last sample, so the follower hovers where the
+    formation was last predicted to be, until the neighbour is heard again.
+    """
+    if not plans:
+        return "path"
+    if any(p is None for p in plans):
+        return "waiting"
+    if any(k >= p.k + len(p.states) for p in plans):  # type: ignore[union-attr]
+        return "holding"
+    if any(k - p.k > silent_after_steps for p in plans):  # type: ignore[union-attr]
+        return "silent"
+    return "tracking"
 
 
 class NeighbourStore:

@@ -69,7 +69,7 @@ class NetworkNode:
         self.bus = bus
         self.keys = keys
         self.scheduler = DelayScheduler(
-            [(link.src, link.dst, parse_profile(link.profile)) for link in cfg.links], cfg.seed
+            [(link.src, link.dst, parse_profile(link.profile)) for link in cfg.links], cfg.seed, cfg.dt_s
         )
         self.senders = sorted({link.src for link in cfg.links})
         self.rejected = 0

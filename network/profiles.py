@@ -17,7 +17,10 @@ Delay laws (whole sampling periods ≥ 1: a plan computed at step k is usable fr
 Loss laws: ``loss:p`` (independent) and ``burst:p_gb,p_bg[,loss_bad=1.0][,loss_good=0.0]`` (Gilbert–Elliott,
 one good/bad chain per link that steps once per message on that link). A message is lost if any loss law says
 so; every loss law draws on every message. Jitter: ``jitter:ms`` adds a wall-clock delay uniform on [0, ms]
-milliseconds in realtime runs only; lockstep runs ignore it.
+milliseconds in realtime runs only; lockstep runs ignore it. Outages: ``partition:from,to[,links]`` takes the
+named links (``links=1->2;1->3``; every link the profile is on without it) down while from ≤ t < to (s, the
+send time): their messages are lost, and the other laws draw as if they were not, so a partition changes
+nothing outside its window and links. Any number of partitions compose.
 
 Adding a law is one class decorated with :func:`register`: a frozen dataclass whose fields (``int`` or
 ``float``) are its parameters, subclassing DelayLaw, LossLaw or JitterLaw and overriding ``validate``.
@@ -65,6 +68,7 @@ class Law:
     """A named law whose dataclass fields are its numeric parameters, checked at construction."""
 
     name: ClassVar[str] = ""
+    keys: ClassVar[dict[str, str]] = {}  # the profile's spelling of a parameter where it is not a Python name
 
     def __post_init__(self) -> None:
         """Check each parameter's type (ints stay ints, numbers become finite floats), then validate."""
@@ -72,7 +76,9 @@ class Law:
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
             is_number = isinstance(value, (int, float)) and not isinstance(value, bool)
-            if hints[f.name] is int:
+            if hints[f.name] is str:
+                check(isinstance(value, str), f.name, f"expected text, got {value!r}")
+            elif hints[f.name] is int:
                 check(is_number and isinstance(value, int), f.name, f"expected an integer, got {value!r}")
             else:
                 check(is_number and math.isfinite(value), f.name, f"expected a finite number, got {value!r}")
@@ -82,9 +88,15 @@ class Law:
     def validate(self) -> None:
         """Raise :class:`ConfigError` naming the parameter when the parameters do not make a law."""
 
+    @classmethod
+    def spelling(cls, field_name: str) -> str:
+        """How the profile text names a parameter."""
+        return next((key for key, name in cls.keys.items() if name == field_name), field_name)
+
     def __str__(self) -> str:
-        """Canonical text ``name:k=v,...`` with every parameter."""
-        params = ",".join(f"{f.name}={_fmt(getattr(self, f.name))}" for f in dataclasses.fields(self))
+        """Canonical text ``name:k=v,...`` with every parameter (an empty text parameter left out)."""
+        params = ",".join(f"{self.spelling(f.name)}={_fmt(v) if not isinstance(v, str) else v}"
+                          for f in dataclasses.fields(self) if (v := getattr(self, f.name)) != "")
         return f"{self.name}:{params}" if params else self.name
 
     @classmethod
@@ -93,11 +105,12 @@ class Law:
         hints = get_type_hints(cls)
         out = ""
         for f in dataclasses.fields(cls):
-            sep = "," if out else ":"
+            sep, key = ("," if out else ":"), cls.spelling(f.name)
+            kind = {int: "INT", str: "TEXT"}.get(hints[f.name], "NUM")
             if f.default is dataclasses.MISSING:
-                out += f"{sep}{f.name}={'INT' if hints[f.name] is int else 'NUM'}"
+                out += f"{sep}{key}={kind}"
             else:
-                out += f"[{sep}{f.name}={_fmt(f.default)}]"
+                out += f"[{sep}{key}={kind if f.default == '' else _fmt(f.default)}]"
         return cls.name + out
 
 
@@ -296,6 +309,53 @@ class Jitter(JitterLaw):
 
 
 @dataclass(frozen=True)
+class OutageLaw(Law):
+    """A law that takes links down over time: a message sent on a link while it is down is lost."""
+
+    def down(self, src: int, dst: int, t_s: float) -> bool:
+        """Whether link src→dst is down for a message sent at simulated time ``t_s``."""
+        raise NotImplementedError
+
+    def named_links(self) -> frozenset[tuple[int, int]]:
+        """The links the law names (empty: every link its profile is on)."""
+        return frozenset()
+
+
+def _links(text: str, name: str) -> frozenset[tuple[int, int]]:
+    out = set()
+    for item in filter(None, (t.strip() for t in text.split(";"))):
+        src, arrow, dst = (x.strip() for x in item.partition("->"))
+        check(bool(arrow) and src.isdigit() and dst.isdigit() and src != dst, name,
+              f"expected links as SRC->DST;SRC->DST, got {item!r}")
+        out.add((int(src), int(dst)))
+    return frozenset(out)
+
+
+@register
+@dataclass(frozen=True)
+class Partition(OutageLaw):
+    """``partition:from=S,to=S[,links=A->B;C->D]``: the links down while from ≤ t < to (s)."""
+
+    name: ClassVar[str] = "partition"
+    keys: ClassVar[dict[str, str]] = {"from": "start_s", "to": "end_s"}
+    start_s: float
+    end_s: float
+    links: str = ""
+
+    def validate(self) -> None:  # noqa: D102
+        check(self.start_s >= 0, "from", f"must be >= 0 s, got {_fmt(self.start_s)}")
+        check(self.end_s > self.start_s, "to", f"must be after from = {_fmt(self.start_s)} s, got {_fmt(self.end_s)}")
+        _links(self.links, "links")
+
+    def named_links(self) -> frozenset[tuple[int, int]]:  # noqa: D102
+        return _links(self.links, "links")
+
+    def down(self, src: int, dst: int, t_s: float) -> bool:  # noqa: D102
+        named = self.named_links()
+        return self.start_s <= t_s < self.end_s and (not named or (src, dst) in named)
+
+
+@dataclass(frozen=True)
 class ProfileSpec:
     """A parsed delay profile for one link (or for all); ``str(spec)`` is its canonical text.
 
@@ -303,11 +363,13 @@ class ProfileSpec:
         delay: the per-message delay law (steps ≥ 1).
         losses: loss laws, all drawn for every message; the message is lost if any of them says so.
         jitter: wall-clock jitter law (ms), applied in realtime runs only; None for no jitter.
+        outages: outage laws (partitions); a message sent while any of them has its link down is lost.
     """
 
     delay: DelayLaw = NoDelay()
     losses: tuple[LossLaw, ...] = ()
     jitter: JitterLaw | None = None
+    outages: tuple[OutageLaw, ...] = ()
 
     def __post_init__(self) -> None:
         """Check that no loss law appears twice."""
@@ -315,8 +377,8 @@ class ProfileSpec:
         check(len(set(names)) == len(names), FIELD, f"a loss law appears twice in {'+'.join(names)}")
 
     def __str__(self) -> str:
-        """Canonical text: delay law, jitter law, loss laws."""
-        return "+".join(str(law) for law in (self.delay, self.jitter, *self.losses) if law is not None)
+        """Canonical text: delay law, jitter law, loss laws, outage laws."""
+        return "+".join(str(law) for law in (self.delay, self.jitter, *self.losses, *self.outages) if law is not None)
 
     def bounds(self) -> tuple[int, int]:
         """Smallest and largest delay the profile can produce (steps), e.g. to size broadcast padding."""
@@ -353,6 +415,10 @@ class LinkSampler:
         """The next delay (steps ≥ 1), before any FIFO clamp."""
         return self.spec.delay.draw(self._rng)
 
+    def down(self, src: int, dst: int, t_s: float) -> bool:
+        """Whether an outage law has the link down at send time ``t_s`` (draws nothing)."""
+        return any(law.down(src, dst, t_s) for law in self.spec.outages)
+
     def draw_jitter_ms(self) -> float:
         """The next wall-clock jitter (ms); 0.0 without a jitter law (and then nothing is drawn)."""
         return 0.0 if self.spec.jitter is None else self.spec.jitter.draw(self._rng)
@@ -370,19 +436,21 @@ def _parse_part(part: str, field: str) -> Law:
     usage = f"usage: {cls.usage()}"
     params = {f.name: f for f in dataclasses.fields(cls)}
     hints = get_type_hints(cls)
-    values: dict[str, int | float] = {}
+    values: dict[str, int | float | str] = {}
     for item in args.split(",") if has_args else ():
-        key, eq, raw = (s.strip() for s in item.partition("="))
+        spelled, eq, raw = (s.strip() for s in item.partition("="))
+        key = cls.keys.get(spelled, spelled)
         check(bool(eq and key and raw), field, f"{part!r}: expected KEY=VALUE, got {item.strip()!r}; {usage}")
-        check(key in params, field, f"{part!r}: unknown parameter {key!r}; {usage}")
-        check(key not in values, field, f"{part!r}: parameter {key!r} given twice")
+        aliased_away = spelled not in cls.keys and spelled in cls.keys.values()  # start_s, spelled from
+        check(key in params and not aliased_away, field, f"{part!r}: unknown parameter {spelled!r}; {usage}")
+        check(key not in values, field, f"{part!r}: parameter {spelled!r} given twice")
         kind = hints[key]
         try:
             values[key] = kind(raw)
         except ValueError:
             message = f"{part!r}: {key}: expected {kind.__name__}, got {raw!r}; {usage}"
             raise ConfigError(field, message) from None
-    missing = [n for n, f in params.items() if n not in values and f.default is dataclasses.MISSING]
+    missing = [cls.spelling(n) for n, f in params.items() if n not in values and f.default is dataclasses.MISSING]
     check(not missing, field, f"{part!r}: missing parameter {', '.join(missing)}; {usage}")
     try:
         return cls(**values)
@@ -404,6 +472,7 @@ def parse_profile(text: str, field: str = FIELD) -> ProfileSpec:
     delay: DelayLaw | None = None
     jitter: JitterLaw | None = None
     losses: list[LossLaw] = []
+    outages: list[OutageLaw] = []
     for part in (p.strip() for p in text.split("+")):
         check(bool(part), field, f"empty part in {text!r}; {allowed()}")
         law = _parse_part(part, field)
@@ -413,9 +482,11 @@ def parse_profile(text: str, field: str = FIELD) -> ProfileSpec:
         elif isinstance(law, JitterLaw):
             check(jitter is None, field, f"{part!r}: a second jitter law after {jitter}; one per profile")
             jitter = law
+        elif isinstance(law, OutageLaw):
+            outages.append(law)
         else:
             losses.append(law)  # type: ignore[arg-type]
     try:
-        return ProfileSpec(delay or NoDelay(), tuple(losses), jitter)
+        return ProfileSpec(delay or NoDelay(), tuple(losses), jitter, tuple(outages))
     except ConfigError as exc:
         raise ConfigError(field, f"{text!r}: {str(exc).split(': ', 1)[-1]}") from None

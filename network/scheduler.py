@@ -86,18 +86,22 @@ def delay_s(record: LinkRecord, dt_s: float) -> float:
 class DelayScheduler:
     """Delays, drops and orders the link messages of every broadcast, one step at a time."""
 
-    def __init__(self, links: Iterable[tuple[int, int, ProfileSpec | str]], seed: int) -> None:
+    def __init__(self, links: Iterable[tuple[int, int, ProfileSpec | str]], seed: int,
+                 dt_s: float | None = None) -> None:
         """Build one sampler per directed link.
 
         Args:
             links: ``(src, dst, profile)`` per directed edge; profiles may differ per link and per direction
                 (text is parsed with :func:`~network.profiles.parse_profile`).
             seed: the run's seed (≥ 0).
+            dt_s: the sampling period (s): a partition's window is in seconds of the send step k Δt.
 
         Raises:
-            ConfigError: on a duplicate link, a self-loop, a negative id or seed, or a bad profile.
+            ConfigError: on a duplicate link, a self-loop, a negative id or seed, a bad profile, a partition
+                without ``dt_s`` or naming a link that is not in ``links``.
         """
         check(isinstance(seed, int) and seed >= 0, "seed", f"expected an integer ≥ 0, got {seed!r}")
+        self._dt_s = dt_s
         self._samplers: dict[tuple[int, int], LinkSampler] = {}
         self._out: dict[int, list[int]] = {}
         for i, (src, dst, profile) in enumerate(links):
@@ -110,6 +114,11 @@ class DelayScheduler:
             self._out.setdefault(src, []).append(dst)
         for dsts in self._out.values():
             dsts.sort()
+        for sampler in self._samplers.values():
+            for law in sampler.spec.outages:
+                check(dt_s is not None and dt_s > 0, "network.profile", f"{law}: a partition needs the step length")
+                unknown = sorted(law.named_links() - set(self._samplers))
+                check(not unknown, "network.profile", f"{law}: no such link {unknown} ({sorted(self._samplers)})")
         self._last: dict[tuple[int, int], tuple[int, float]] = {}  # last (delivered step, jitter ms) per link
         self._due: dict[int, list[Delivery]] = {}
         self._pending = 0
@@ -117,10 +126,10 @@ class DelayScheduler:
 
     @classmethod
     def from_edges(
-        cls, edges: Sequence[tuple[int, int]], profile: ProfileSpec | str, seed: int
+        cls, edges: Sequence[tuple[int, int]], profile: ProfileSpec | str, seed: int, dt_s: float | None = None
     ) -> DelayScheduler:
         """A scheduler with the same profile on every edge."""
-        return cls([(src, dst, profile) for src, dst in edges], seed)
+        return cls([(src, dst, profile) for src, dst in edges], seed, dt_s)
 
     @property
     def links(self) -> dict[tuple[int, int], ProfileSpec]:
@@ -155,10 +164,12 @@ class DelayScheduler:
         out = []
         for dst in self._out.get(src, ()):
             sampler = self._samplers[(src, dst)]
-            if sampler.draw_lost():
+            lost = sampler.draw_lost()
+            # a partitioned message draws its delay all the same: the link's later draws do not see the outage
+            step, jitter = (0, 0.0) if lost else (sent_step + sampler.draw_delay(), sampler.draw_jitter_ms())
+            if lost or (sampler.spec.outages and sampler.down(src, dst, sent_step * self._dt_s)):
                 out.append(LinkRecord(src, dst, seq, sent_step, None, None))
                 continue
-            step, jitter = sent_step + sampler.draw_delay(), sampler.draw_jitter_ms()
             if sampler.spec.fifo and (src, dst) in self._last:
                 last_step, last_jitter = self._last[(src, dst)]
                 jitter = max(jitter, last_jitter) if step <= last_step else jitter

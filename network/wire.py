@@ -16,7 +16,7 @@ from typing import Any, ClassVar, get_type_hints
 import msgpack
 import numpy as np
 
-VERSION = 2  # 2: the control message carries the plan's prediction
+VERSION = 3  # 2: the control message carries the plan's prediction; 3: telemetry carries the agent's mode
 MAX_MESSAGE_BYTES = 1 << 20  # 1 MiB: a plan of 5 vehicles is about 7 kB
 MAX_ARRAY_ELEMENTS = 1 << 16
 MAX_STRING = 4096
@@ -166,6 +166,8 @@ class TelemetryMessage(Message):
         broadcast_bytes: encoded size of the plan broadcast at this step (0 if none).
         rejected: messages rejected so far. discarded: valid but not newer plans discarded so far.
         deviation: ‖ξ̄ − ξ*‖ of (7) at this step (0 when no stored plan).
+        mode: what the reference rests on (``path``, ``waiting``, ``tracking``, ``silent``, ``holding``:
+            :func:`agents.reference.neighbour_mode`), "" if not told.
     """
 
     TYPE: ClassVar[str] = "telemetry"
@@ -185,6 +187,7 @@ class TelemetryMessage(Message):
     rejected: int = 0
     discarded: int = 0
     deviation: float = 0.0
+    mode: str = ""
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -15,6 +15,7 @@ rounded. Conventions where SPEC leaves room:
 - age of information of a link at control step k = k − sent step of the newest plan delivered by k, from the
   first delivery on; a link is silent when it exceeded ``neighbour_timeout_s`` (a link that never delivered is
   silent for the whole run);
+- ``mode_steps``: steps the agent spent in each mode of :func:`agents.reference.neighbour_mode`;
 - ``near_misses`` counts episodes: a pair closer than ``collision_distance_m`` over consecutive steps counts
   once, within the window t ≥ ``separation_from_s`` of ``min_separation_m``;
 - ``nan_count``: state (0..n), thrust and reference (0..n−1) values that are not finite, missing ones
@@ -30,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.reference import path_frames
+from agents.reference import MODES, path_frames
 from orchestrator.record import Recording
 from plant.model import POS
 
@@ -155,6 +156,7 @@ def agent_metrics(rec: Recording, vid: int) -> dict[str, Any]:
         "rejected": max(_last(tel["rejected"]), rec.counter("agent", vid, "rejected")),
         "discarded": max(_last(tel["discarded"]), rec.counter("agent", vid, "discarded")),
         "trigger_reasons": {**dict.fromkeys(REASONS, 0), **dict(sorted(reasons.items()))},
+        "mode_steps": {m: int(np.sum(rec.modes[:n, v] == m)) for m in MODES},
         "inter_event_steps": _int_stats(np.diff(solves), "median", np.median),
         "plan_age_steps": {"mean": _stat(tel["plan_age_mean"][solves][used], np.mean),
                            "max": _stat(ages[used], np.max, int)},

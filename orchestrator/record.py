@@ -4,8 +4,9 @@ A run folder holds three files written by :func:`save_run` and read back by :fun
 
 - ``timeseries.csv``: one row per step k = 0..n and vehicle: ``step, t_s, vehicle``, the 12 states
   (``x, vx, y, vy, z, vz, phi, dphi, theta, dtheta, psi, dpsi``), ``F1..F4``, ``ref_*`` (12),
-  ``triggered`` (0/1), ``reason``. The last row of each vehicle (step n) carries the final state only; every
-  cell of a sample that never arrived is empty.
+  ``triggered`` (0/1), ``reason``, ``mode`` (what the agent's reference rests on: ``tracking``, ``silent``,
+  ``holding``, ...; empty in folders older than the column). The last row of each vehicle (step n) carries
+  the final state only; every cell of a sample that never arrived is empty.
 - ``messages.csv``: one row per link message: ``src, dst, seq, sent_step, delivered_step`` (empty if dropped),
   ``dropped`` (0/1), ``delay_steps`` (empty if dropped), ``delay_ms``.
 - ``recording.json``: the :class:`RunInfo`, ``steps_recorded``, ``timing``, the final counters of every
@@ -41,7 +42,7 @@ STATE_NAMES = ("x", "vx", "y", "vy", "z", "vz", "phi", "dphi", "theta", "dtheta"
 THRUST_NAMES = ("F1", "F2", "F3", "F4")
 REFERENCE_NAMES = tuple(f"ref_{name}" for name in STATE_NAMES)
 TIMESERIES_COLUMNS = ("step", "t_s", "vehicle", *STATE_NAMES, *THRUST_NAMES, *REFERENCE_NAMES,
-                      "triggered", "reason")
+                      "triggered", "reason", "mode")
 MESSAGE_COLUMNS = ("src", "dst", "seq", "sent_step", "delivered_step", "dropped", "delay_steps", "delay_ms")
 FLAG_FIELDS = ("solver_failed", "consistency_slack", "terminal_violation")
 INT_FIELDS = ("iterations", "plan_age_max", "broadcast_bytes", "rejected", "discarded")
@@ -153,6 +154,7 @@ class Recording:
         reference: (K, V, 12) references ξ_i,r(k), NaN where missing.
         triggered: (K, V) whether the agent solved at step k.
         reasons: (K, V) trigger reasons ("" when none).
+        modes: (K, V) the agents' modes (:func:`agents.reference.neighbour_mode`; "" when not told).
         telemetry: the other telemetry fields (:data:`EXTRA_FIELDS`), each (K, V) float, NaN where missing
             (flags as 0/1; ``rejected``/``discarded`` are cumulative counts).
         state_seen: (K+1, V) which states arrived. telemetry_seen: (K, V) which telemetry arrived.
@@ -171,6 +173,7 @@ class Recording:
         self.reference = np.full((k, v, NX), np.nan)
         self.triggered = np.zeros((k, v), dtype=bool)
         self.reasons = np.full((k, v), "", dtype=object)
+        self.modes = np.full((k, v), "", dtype=object)
         self.telemetry = {name: np.full((k, v), np.nan) for name in EXTRA_FIELDS}
         self.state_seen = np.zeros((k + 1, v), dtype=bool)
         self.telemetry_seen = np.zeros((k, v), dtype=bool)
@@ -212,6 +215,7 @@ class Recording:
         self.reference[k, v] = msg.reference
         self.triggered[k, v] = msg.triggered
         self.reasons[k, v] = msg.reason
+        self.modes[k, v] = msg.mode
         for name in EXTRA_FIELDS:
             self.telemetry[name][k, v] = float(getattr(msg, name))
         self.telemetry_seen[k, v] = True
@@ -245,8 +249,8 @@ def _timeseries_row(rec: Recording, k: int, v: int, n: int) -> list[Any]:
     row += [_cell(x) for x in rec.states[k, v]] if rec.state_seen[k, v] else [""] * NX
     if k < n and rec.telemetry_seen[k, v]:
         row += [_cell(x) for x in rec.thrust[k, v]] + [_cell(x) for x in rec.reference[k, v]]
-        return row + [int(rec.triggered[k, v]), rec.reasons[k, v]]
-    return row + [""] * (NU + NX + 2)
+        return row + [int(rec.triggered[k, v]), rec.reasons[k, v], rec.modes[k, v]]
+    return row + [""] * (NU + NX + 3)
 
 
 def write_timeseries_csv(rec: Recording, path: Path) -> Path:
@@ -334,7 +338,7 @@ def _telemetry_from_row(row: dict[str, str], k: int, vid: int, extras: dict[str,
     kinds = {**dict.fromkeys(FLAG_FIELDS, bool), **dict.fromkeys(INT_FIELDS, int)}
     values = {n: kinds.get(n, float)(extras[n][k]) for n in EXTRA_FIELDS if extras[n][k] is not None}
     return TelemetryMessage(
-        id=vid, seq=0, k=k, triggered=row["triggered"] == "1", reason=row["reason"],
+        id=vid, seq=0, k=k, triggered=row["triggered"] == "1", reason=row["reason"], mode=row.get("mode") or "",
         reference=_floats(row, REFERENCE_NAMES), thrust=_floats(row, THRUST_NAMES), **values,
     )
 

@@ -203,8 +203,13 @@ class Scenario:
         for n, link in enumerate(self.network.links):
             check((link.src, link.dst) in self.topology.edges, f"network.links.{n}",
                   f"{link.src}->{link.dst} is not an edge of the topology")
-            parse_profile(link.profile, f"network.links.{n}.profile")
-        parse_profile(self.network.profile)
+        profiles = [(self.network.profile, "network.profile"),
+                    *((link.profile, f"network.links.{n}.profile") for n, link in enumerate(self.network.links))]
+        edges = {tuple(e) for e in self.topology.edges}
+        for text, name in profiles:
+            for law in parse_profile(text, name).outages:
+                unknown = sorted(law.named_links() - edges)
+                check(not unknown, name, f"{law}: {unknown} is not an edge of the topology")
         check(self.keeping_from_s >= 0, "keeping_from_s", f"must be >= 0, got {self.keeping_from_s}")
 
     @property
@@ -384,6 +389,7 @@ def resolve(sc: Scenario) -> Resolved:
                 consistency=preset.consistency,
                 broadcast=broadcast,
                 reference=reference,
+                silent_after_s=sc.neighbour_timeout_s,
             ))
     plant = PlantConfig(
         backend=sc.plant,

@@ -9,7 +9,7 @@ Channels (world frame ``world``, ENU, z up, as the model's; vehicle i's body fra
 - ``/tf`` (``FrameTransforms``): every vehicle's pose, each step.
 - ``/vehicle/<i>/pose`` (``PoseInFrame``): vehicle i's pose, each step.
 - ``/vehicle/<i>/state`` (JSON): velocity, attitude, rates, thrusts, the reference, whether it solved, the
-  trigger's deviation, each step (for plots).
+  trigger's deviation, the agent's mode (tracking, silent, holding, ...), each step (for plots).
 - ``/vehicles`` (``SceneUpdate``): a marker per vehicle, locked to its body frame (once).
 - ``/reference`` (``SceneUpdate``): the leader's reference ξ_r, as a point and its last 10 s as a line.
 - ``/plans`` (``SceneUpdate``): each vehicle's latest broadcast plan ξ_i^b of (5) from the current step on, the
@@ -69,7 +69,7 @@ STATE_SCHEMA = {"type": "object", "properties": {
     "t_s": _NUMBER, "velocity_mps": _XYZ, "attitude_rad": {"type": "object", "properties": {
         "roll": _NUMBER, "pitch": _NUMBER, "yaw": _NUMBER}}, "rates_radps": _XYZ,
     "thrust_n": {"type": "array", "items": _NUMBER}, "reference_m": _XYZ, "solved": {"type": "boolean"},
-    "deviation": _NUMBER}}
+    "deviation": _NUMBER, "mode": {"type": "string"}}}
 LINK_SCHEMA = {"type": "object", "properties": {
     "src": {"type": "integer"}, "dst": {"type": "integer"}, "seq": {"type": "integer"},
     "sent_step": {"type": "integer"}, "delivered_step": {"type": ["integer", "null"]}, "dropped": {"type": "boolean"},
@@ -189,6 +189,7 @@ class Scene:
             "reference_m": {"x": _num(ref[0]), "y": _num(ref[2]), "z": _num(ref[4])},
             "solved": bool(acted and rec.triggered[k, v]),
             "deviation": _num(rec.telemetry["deviation"][k, v]) if acted else None,
+            "mode": str(rec.modes[k, v]) if acted else "",
         }
 
     def _log_markers(self, ns: int, stamp: Timestamp) -> None:

@@ -286,3 +286,16 @@ def test_no_jitter_law_draws_nothing() -> None:
     a, b = sampler("uniform:min=1,max=4"), sampler("uniform:min=1,max=4")
     assert a.draw_jitter_ms() == 0.0
     assert [a.draw_delay() for _ in range(50)] == [b.draw_delay() for _ in range(50)]
+
+
+def test_partition_parses_composes_and_round_trips() -> None:
+    spec = parse_profile("partition:from=20,to=30,links=1->2;1->3+uniform:min=1,max=4+partition:from=40,to=41")
+    assert str(spec) == "uniform:min=1,max=4+partition:from=20.0,to=30.0,links=1->2;1->3+partition:from=40.0,to=41.0"
+    assert parse_profile(str(spec)) == spec
+    first, second = spec.outages
+    assert first.down(1, 3, 20.0) and first.down(1, 2, 29.9) and not first.down(1, 2, 30.0)
+    assert not first.down(2, 4, 25.0) and second.down(2, 4, 40.5)  # no links: every link of the profile
+    for bad, says in (("partition:from=5", "missing parameter to"), ("partition:from=5,to=5", "to: must be after"),
+                      ("partition:from=1,to=2,links=1>2", "SRC->DST"), ("partition:start_s=1,to=2", "unknown")):
+        with pytest.raises(ConfigError, match=says):
+            parse_profile(bad)

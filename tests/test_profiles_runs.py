@@ -24,7 +24,7 @@ import pytest
 
 from network.wire import LinkRecordMessage
 from orchestrator.harness import run_in_memory
-from orchestrator.metrics import compute_metrics
+from orchestrator.metrics import compute_metrics, formation_errors
 from orchestrator.record import Recording
 from orchestrator.scenario import load_scenario, resolve
 from tests.conftest import pid_alive
@@ -313,3 +313,29 @@ def test_jitter_adds_wall_clock_delay_in_a_realtime_run(tmp_path: Path) -> None:
     assert np.mean(excess <= jitter_ms + 50.0) >= 0.9  # late releases on a busy machine are rare
     below_half = float(np.mean(excess < jitter_ms / 2))
     assert 0.2 <= below_half <= 0.8, below_half  # spread over [0, ms], not a constant
+
+
+def test_a_partition_silences_one_link_and_the_follower_holds_then_rejoins() -> None:
+    """Link 1→2 down for t ∈ [20, 30) s: every message on it sent then is lost and no other; follower 2 goes
+    silent, then holds (hovers where the formation was last predicted), its subtree (4) follows it off the band,
+    and both rejoin once the leader is heard again; follower 3, on another link, never notices."""
+    metrics, rec = run("uniform:min=1,max=4+partition:from=20,to=30,links=1->2", controller="edmpc", duration_s=60.0)
+    dt = rec.info.dt_s
+    for m in rec.links.values():
+        inside = (m.src, m.dst) == (1, 2) and 20.0 <= m.sent_step * dt < 30.0
+        assert (m.delivered_step < 0) == inside, m
+    assert any((m.src, m.dst) == (1, 2) and m.delivered_step < 0 for m in rec.links.values())
+    modes = rec.modes[:, rec.index(2)]
+    t = np.arange(len(modes)) * dt
+    assert set(modes[(t >= 5) & (t < 20)]) == {"tracking"}
+    assert {"silent", "holding"} <= set(modes[(t >= 20) & (t < 32)])
+    assert set(modes[t >= 35]) == {"tracking"}
+    assert set(rec.modes[t >= 5, rec.index(3)]) == {"tracking"}
+    fe = formation_errors(rec)
+    err = {f: np.abs(fe.distance_error_m[:, fe.followers.index(f)]) for f in (2, 3, 4)}
+    tt = fe.t_s
+    assert err[2][(tt >= 25) & (tt < 35)].max() > 1.0  # it did lose the formation while silent
+    assert err[2][tt >= 40].max() < 0.1 and err[4][tt >= 42].max() < 0.15  # and came back
+    assert err[3][tt >= 20].max() < 0.1
+    m = metrics["per_agent"]["2"]["mode_steps"]
+    assert m["silent"] > 0 and m["holding"] > 0 and sum(m.values()) == rec.info.steps

@@ -172,3 +172,25 @@ def test_bad_links_raise_config_error(links: list, seed: int, field: str) -> Non
 def test_bad_sent_step() -> None:
     with pytest.raises(ValueError, match="sent_step"):
         DelayScheduler.from_edges(PAPER, "none", 0).submit(1, 0, -1)
+
+
+def test_a_partition_drops_its_links_in_its_window_and_leaves_every_other_draw_alone() -> None:
+    profile = "uniform:min=1,max=4+partition:from=2,to=4,links=1->2"
+    cut = DelayScheduler.from_edges(PAPER, profile, seed=7, dt_s=0.2)
+    whole = DelayScheduler.from_edges(PAPER, "uniform:min=1,max=4", seed=7, dt_s=0.2)
+    for k in range(40):
+        for src in (1, 2, 3):
+            cut.submit(src, k, k)
+            whole.submit(src, k, k)
+    for a, b in zip(cut.records, whole.records, strict=True):
+        inside = (a.src, a.dst) == (1, 2) and 10 <= a.sent_step < 20  # [2, 4) s at 0.2 s a step
+        assert a.dropped == inside
+        if (a.src, a.dst) != (1, 2):
+            assert a == b  # another link's draws do not see the partition
+
+
+def test_a_partition_needs_the_step_length_and_its_links() -> None:
+    with pytest.raises(ConfigError, match="step length"):
+        DelayScheduler.from_edges(PAPER, "partition:from=1,to=2", seed=0)
+    with pytest.raises(ConfigError, match="no such link"):
+        DelayScheduler.from_edges(PAPER, "partition:from=1,to=2,links=4->1", seed=0, dt_s=0.2)
