@@ -15,13 +15,14 @@ import pytest
 
 from orchestrator import stress
 from orchestrator.__main__ import main
+from orchestrator.stress import grid, pool, tables
 from tests.conftest import Cli, pid_alive, wait_for
 
 
-def parse(*argv: str) -> stress.StressConfig:
+def parse(*argv: str) -> grid.StressConfig:
     parser = argparse.ArgumentParser()
     stress.add_arguments(parser)
-    return stress.config_from_args(parser.parse_args(list(argv)))
+    return grid.config_from_args(parser.parse_args(list(argv)))
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:
@@ -36,7 +37,7 @@ def test_defaults_are_the_full_sweep() -> None:
     assert cfg.max_delays == (1, 2, 4, 6, 8, 12) and cfg.losses == (0.0, 0.1, 0.3)
     assert cfg.controllers == ("edmpc", "dmpc") and cfg.seeds == 3 and cfg.scenario == "paper"
     assert [t.text for t in cfg.profiles] == ["uniform"]
-    points = stress.expand(cfg)
+    points = grid.expand(cfg)
     assert len(points) == 6 * 3 * 2 * 3 == len({p.run_key for p in points})
     texts = {p.delay_profile for p in points}
     assert {"none", "none+loss:p=0.1", "uniform:min=1,max=4", "uniform:min=1,max=12+loss:p=0.3"} <= texts
@@ -47,7 +48,7 @@ def test_defaults_are_the_full_sweep() -> None:
 def test_each_law_is_instantiated_with_tau_bar_and_composed_with_loss() -> None:
     cfg = parse("--profiles", "uniform,spikes:p=0.1,reorder,constant", "--max-delay", "1,4",
                 "--loss", "0,0.2", "--controllers", "edmpc", "--seeds", "2")
-    points = stress.expand(cfg)
+    points = grid.expand(cfg)
     assert len(points) == 4 * 2 * 2 * 2
     by = {(p.profile, p.max_delay_steps, p.loss): p.delay_profile for p in points}
     assert by[("uniform", 4, 0.0)] == "uniform:min=1,max=4"
@@ -56,7 +57,7 @@ def test_each_law_is_instantiated_with_tau_bar_and_composed_with_loss() -> None:
     assert by[("constant", 4, 0.0)] == "constant:tau=4"
     assert {by[(t.text, 1, 0.2)] for t in cfg.profiles} == {"none+loss:p=0.2"}  # τ̄ = 1 is the ideal network
     # τ̄ = 1 is one run whatever the law: the grid points share it
-    tasks, run_of = stress.plan_tasks(cfg, points, Path("/tmp/x"))
+    tasks, run_of = pool.plan_tasks(cfg, points, Path("/tmp/x"))
     assert len(tasks) == 2 * 2 + 4 * 2 * 2
     assert len({run_of[i] for i, p in enumerate(points) if p.max_delay_steps == 1}) == 2 * 2
     assert all(t.scenario.controller == "edmpc" for t in tasks)
@@ -65,14 +66,14 @@ def test_each_law_is_instantiated_with_tau_bar_and_composed_with_loss() -> None:
 
 @pytest.mark.unit
 def test_profile_items_keep_their_parameters_and_extra_parts() -> None:
-    assert stress._items("spikes:p=0.1,base=2,uniform") == ["spikes:p=0.1,base=2", "uniform"]
-    assert stress._items("uniform+burst:p_gb=0.05,p_bg=0.3,reorder") == ["uniform+burst:p_gb=0.05,p_bg=0.3",
+    assert grid._items("spikes:p=0.1,base=2,uniform") == ["spikes:p=0.1,base=2", "uniform"]
+    assert grid._items("uniform+burst:p_gb=0.05,p_bg=0.3,reorder") == ["uniform+burst:p_gb=0.05,p_bg=0.3",
                                                                          "reorder"]
-    assert stress._items("uniform;spikes:p=0.3") == ["uniform", "spikes:p=0.3"]
-    t = stress.parse_template("uniform:min=2+burst:p_gb=0.05,p_bg=0.3")
+    assert grid._items("uniform;spikes:p=0.3") == ["uniform", "spikes:p=0.3"]
+    t = grid.parse_template("uniform:min=2+burst:p_gb=0.05,p_bg=0.3")
     assert t.instantiate(6) == "uniform:min=2,max=6+burst:p_gb=0.05,p_bg=0.3"
     assert t.instantiate(1) == "none+burst:p_gb=0.05,p_bg=0.3"
-    assert stress.parse_template("none").instantiate(8) == "none"
+    assert grid.parse_template("none").instantiate(8) == "none"
 
 
 @pytest.mark.unit
@@ -80,13 +81,13 @@ def test_sweep_values_are_applied_with_set_semantics() -> None:
     cfg = parse("--max-delay", "4", "--loss", "0", "--controllers", "edmpc", "--seeds", "1",
                 "--sweep", "trigger.max_interval_steps=3;7", "--sweep", "broadcast.padding=hold;velocity",
                 "--set", "disturbance.bound=0.01", "--duration", "5")
-    points = stress.expand(cfg)
+    points = grid.expand(cfg)
     assert len(points) == 4
-    tasks, _ = stress.plan_tasks(cfg, points, Path("/tmp/x"))
+    tasks, _ = pool.plan_tasks(cfg, points, Path("/tmp/x"))
     got = {(t.scenario.trigger.max_interval_steps, t.scenario.broadcast.padding) for t in tasks}
     assert got == {(3, "hold"), (3, "velocity"), (7, "hold"), (7, "velocity")}
     assert all(t.scenario.disturbance.bound == 0.01 and t.scenario.duration_s == 5.0 for t in tasks)
-    assert stress.csv_columns(cfg.sweep_keys)[4:6] == ["trigger.max_interval_steps", "broadcast.padding"]
+    assert tables.csv_columns(cfg.sweep_keys)[4:6] == ["trigger.max_interval_steps", "broadcast.padding"]
 
 
 @pytest.mark.unit
@@ -121,7 +122,7 @@ def test_bad_options_exit_2_naming_the_option(args: list[str], option: str, tmp_
 
 # ------------------------------------------------------------------------------- outputs and exit codes
 def fake_fields(error: float, solves: int = 100) -> dict[str, float | int | None]:
-    return {**dict.fromkeys(stress.METRIC_COLUMNS, 0), "distance_error_min_m": -error / 2,
+    return {**dict.fromkeys(tables.METRIC_COLUMNS, 0), "distance_error_min_m": -error / 2,
             "distance_error_max_m": error, "distance_error_abs_max_m": error,
             "distance_error_rms_m": error / 3, "solves": solves, "broadcasts": solves // 2,
             "aoi_max_steps": 9}
@@ -130,22 +131,22 @@ def fake_fields(error: float, solves: int = 100) -> dict[str, float | int | None
 @pytest.mark.unit
 def test_outputs_and_exit_3_naming_the_failed_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                   capsys: pytest.CaptureFixture[str]) -> None:
-    def fake_runs(tasks: Sequence[stress.RunTask], jobs: int,
-                  on_result: Callable[[stress.RunResult], None]) -> list[stress.RunResult]:
+    def fake_runs(tasks: Sequence[pool.RunTask], jobs: int,
+                  on_result: Callable[[pool.RunResult], None]) -> list[pool.RunResult]:
         out = []
         for t in tasks:
             tau = t.scenario.network.profile
             if "max=4" in tau and "loss" in tau:
-                result = stress.RunResult(t.index, "failed", "agent 3 (pid 1) exited with code 1", {}, 1.0)
+                result = pool.RunResult(t.index, "failed", "agent 3 (pid 1) exited with code 1", {}, 1.0)
             elif "max=4" in tau:
-                result = stress.RunResult(t.index, "diverged", "", fake_fields(7.5), 1.0)
+                result = pool.RunResult(t.index, "diverged", "", fake_fields(7.5), 1.0)
             else:
-                result = stress.RunResult(t.index, "completed", "", fake_fields(0.05), 1.0)
+                result = pool.RunResult(t.index, "completed", "", fake_fields(0.05), 1.0)
             on_result(result)
             out.append(result)
         return out
 
-    monkeypatch.setattr(stress, "run_tasks", fake_runs)
+    monkeypatch.setattr(pool, "run_tasks", fake_runs)
     out = tmp_path / "s"
     code = main(["stress", "--out", str(out), "--max-delay", "1,4", "--loss", "0,0.1", "--seeds", "1",
                  "--controllers", "edmpc,dmpc"])
@@ -155,7 +156,7 @@ def test_outputs_and_exit_3_naming_the_failed_run(tmp_path: Path, monkeypatch: p
     assert len(failed) == 2 and all("agent 3" in line and "-t4-l0.1-" in line for line in failed)
     assert "[8/8]" in captured.out
     rows = read_csv(out / "stress.csv")
-    assert len(rows) == 8 and list(rows[0]) == stress.csv_columns(())
+    assert len(rows) == 8 and list(rows[0]) == tables.csv_columns(())
     assert {(r["max_delay_steps"], r["loss"], r["status"]) for r in rows} == {
         ("1", "0.0", "completed"), ("1", "0.1", "completed"), ("4", "0.0", "diverged"),
         ("4", "0.1", "failed")}

@@ -1,0 +1,162 @@
+"""Stress sweeps: a grid of real multi-process runs over delay laws, loss and any scenario field.
+
+The grid is the cartesian product of ``--profiles`` (delay laws, each instantiated with the largest delay τ̄
+of every ``--max-delay`` value: ``uniform`` → ``uniform:min=1,max=τ̄``), ``--max-delay``, ``--loss`` (a
+``loss:p`` part composed with the delay law; 0 adds none), every ``--sweep KEY=V1;V2;...`` (TOML literals
+applied like ``--set``), ``--controllers`` and ``--seeds N`` (seeds 0 … N−1). τ̄ = 1 is the ideal network
+``none`` whatever the law. Each run goes through the processes with its own router, port and key prefix
+(``execute``), ``--jobs`` at a time in a pool of worker processes; grid points that resolve to the same run
+(``none`` reached from two laws) share it.
+
+Writes into ``--out``: one folder per run, ``stress.csv`` (one row per grid point), ``stress.md`` (pivot
+tables τ̄ × loss per controller, profile and sweep value) and ``stress.png`` (formation-error band and
+communication load against τ̄ and loss). Diverged runs are results, marked in the tables; the exit code is 3
+when a run failed (a process died or the run did not complete), 0 otherwise, 2 on a bad option.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import sys
+import time
+from pathlib import Path
+
+from network.runtime import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
+from orchestrator.stress import pool
+from orchestrator.stress.grid import (
+    DEFAULT_CONTROLLERS,
+    DEFAULT_LOSSES,
+    DEFAULT_MAX_DELAYS,
+    DEFAULT_PROFILES,
+    DEFAULT_SEEDS,
+    DEFAULT_TOLERANCE_M,
+    StressConfig,
+    config_from_args,
+    expand,
+    point_label,
+)
+from orchestrator.stress.plots import write_plot
+from orchestrator.stress.tables import Row, write_csv, write_markdown
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the ``stress`` options (their defaults are the full sweep of the README)."""
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.add_argument("--scenario", default="paper", help="scenario name or TOML path (default: paper)")
+    parser.add_argument("--profiles", default=DEFAULT_PROFILES, metavar="LAW[:k=v][+PART],...",
+                        help="delay laws instantiated with each τ̄, e.g. uniform,spikes:p=0.1,reorder "
+                             f"(default: {DEFAULT_PROFILES}; ';' also separates items)")
+    parser.add_argument("--max-delay", default=DEFAULT_MAX_DELAYS, metavar="LIST",
+                        help=f"τ̄ values in steps; 1 is the ideal network none "
+                             f"(default: {DEFAULT_MAX_DELAYS})")
+    parser.add_argument("--loss", default=DEFAULT_LOSSES, metavar="LIST",
+                        help=f"loss probabilities composed as +loss:p=P; 0 adds none "
+                             f"(default: {DEFAULT_LOSSES})")
+    parser.add_argument("--sweep", action="append", default=[], metavar="dotted.key=V1;V2;...",
+                        help="also sweep a scenario field over TOML literals separated by ';' (repeatable)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="dotted.key=VALUE",
+                        help="override a scenario field in every run (repeatable)")
+    parser.add_argument("--controllers", default=DEFAULT_CONTROLLERS,
+                        help=f"comma-separated controllers (default: {DEFAULT_CONTROLLERS})")
+    parser.add_argument("--seeds", type=int, default=DEFAULT_SEEDS, metavar="N",
+                        help=f"seeds 0 … N−1 (default: {DEFAULT_SEEDS})")
+    parser.add_argument("--jobs", type=int, default=2, metavar="J", help="runs at a time (default: 2)")
+    parser.add_argument("--duration", type=float, metavar="S",
+                        help="simulated seconds per run (default: the scenario's, 60 for paper)")
+    parser.add_argument("--out", type=Path, metavar="DIR",
+                        help="sweep folder (default: runs/<UTC time>-stress-<scenario>)")
+    parser.add_argument("--tolerance", type=float, default=DEFAULT_TOLERANCE_M, metavar="M",
+                        help="max |distance error| above which stress.md says the formation broke "
+                             f"(default: {DEFAULT_TOLERANCE_M} m)")
+    parser.add_argument("--run-plots", action="store_true", help="write every run's figures and report.md")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def default_out(scenario: str) -> Path:
+    """``runs/<UTC time>-stress-<scenario>``."""
+    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
+    return Path("runs") / f"{stamp}-stress-{Path(scenario).stem}"
+
+
+class Progress:
+    """One plain line per finished run: count, run, status, worst error, wall time and the time left."""
+
+    def __init__(self, total: int, quiet: bool) -> None:
+        """Start the clock for ``total`` runs."""
+        self.total, self.quiet = total, quiet
+        self.done = 0
+        self.t0 = time.monotonic()
+
+    def start(self, cfg: StressConfig, runs: int, points: int) -> None:
+        """The line announcing the sweep."""
+        if not self.quiet:
+            print(f"stress: {runs} runs ({points} grid points), {cfg.jobs} at a time", flush=True)
+
+    def update(self, label: str, result: pool.RunResult) -> None:
+        """Count a finished run and print its line."""
+        self.done += 1
+        if self.quiet:
+            return
+        elapsed = time.monotonic() - self.t0
+        left = elapsed / self.done * (self.total - self.done)
+        err = result.fields.get("distance_error_abs_max_m")
+        err_text = f"max |e| {err:.3f} m" if err is not None else "no metrics"
+        why = f" ({result.failure})" if result.failure else ""
+        count = f"[{self.done:{len(str(self.total))}d}/{self.total}]"
+        print(f"{count} {label}: {result.status}{why}, {err_text}, {result.elapsed_s:.0f} s; "
+              f"{elapsed / 60:.1f} min elapsed, ~{left / 60:.1f} min left", flush=True)
+
+
+def sweep(cfg: StressConfig) -> tuple[list[Row], int]:
+    """Run the grid of ``cfg``, write stress.csv, stress.md and stress.png; return the rows and exit code.
+
+    ``stress.csv`` is rewritten as each run ends, so an interrupted or killed sweep leaves what it made.
+    """
+    points = expand(cfg)
+    out = cfg.out or default_out(cfg.scenario)
+    out.mkdir(parents=True, exist_ok=True)
+    tasks, run_of = pool.plan_tasks(cfg, points, out)
+    labels = [""] * len(tasks)
+    for point, index in zip(points, run_of, strict=True):
+        labels[index] = labels[index] or point_label(point)
+    progress = Progress(len(tasks), cfg.quiet)
+    progress.start(cfg, len(tasks), len(points))
+    by_index: dict[int, pool.RunResult] = {}
+
+    def rows() -> list[Row]:
+        return [Row(p, by_index[i].status, tasks[i].run_dir, by_index[i].failure, by_index[i].fields)
+                for p, i in zip(points, run_of, strict=True) if i in by_index]
+
+    def on_result(result: pool.RunResult) -> None:
+        by_index[result.index] = result
+        progress.update(labels[result.index], result)
+        write_csv(out / "stress.csv", rows(), cfg.sweep_keys)
+
+    interrupted = False
+    try:
+        results = pool.run_tasks(tasks, cfg.jobs, on_result)
+    except KeyboardInterrupt as exc:
+        results, interrupted = getattr(exc, "results", []), True
+    by_index.update({r.index: r for r in results})
+    final = rows()
+    divergence = tasks[0].scenario.divergence_m if tasks else None
+    paths = [write_csv(out / "stress.csv", final, cfg.sweep_keys),
+             write_markdown(out / "stress.md", cfg, final, time.monotonic() - progress.t0)]
+    if final:
+        paths.append(write_plot(out / "stress.png", final, divergence))
+    if not cfg.quiet:
+        print("\n".join(str(p) for p in paths), flush=True)
+    if interrupted:
+        finished = sum(r.status != "interrupted" for r in results)
+        print(f"interrupted: {finished} of {len(tasks)} runs finished", file=sys.stderr)
+        return final, EXIT_INTERRUPTED
+    failed = sorted({(str(r.run_dir), r.failure) for r in final if r.status in ("failed", "interrupted")})
+    for run_dir, failure in failed:
+        print(f"failed: {run_dir}: {failure}", file=sys.stderr)
+    return final, EXIT_FAILED if failed else EXIT_OK
+
+
+def run(ns: argparse.Namespace) -> int:
+    """``stress``: parse and check the options, run the sweep; 0, 3 if a run failed (2: bad option)."""
+    return sweep(config_from_args(ns))[1]
