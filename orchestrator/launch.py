@@ -28,8 +28,10 @@ from network.bus import KeySpace, ZenohBus, ZenohOptions, free_tcp_port, open_se
 from network.config import to_mapping
 from orchestrator import px4_sitl
 from orchestrator.harness import attach_recorder, record_timing
+from orchestrator.progress import Display, RunStatus, format_run
 from orchestrator.record import Recording
 from orchestrator.scenario import Resolved
+from plant.model import POS
 
 log = logging.getLogger(__name__)
 
@@ -203,33 +205,48 @@ def wait_line(popen: subprocess.Popen[bytes], want: bytes, timeout_s: float) -> 
     return False
 
 
+def run_status(rec: Recording, wall_s: float) -> RunStatus:
+    """Where the run is, from its recording: steps, solves and broadcasts so far, the formation |distance error|
+    at the last recorded step (worst follower) and the link messages sent but not yet recorded as delivered or
+    dropped."""
+    k = rec.steps_recorded
+    info = rec.info
+    solves = int(rec.triggered[:k].sum()) if k else 0
+    err = float("nan")
+    if k:
+        p = rec.states[k][:, list(POS)]
+        lead = p[rec.index(info.leader_id)]
+        errs = [abs(float(np.linalg.norm(p[rec.index(i)] - lead) - np.linalg.norm(info.offsets_m[i])))
+                for i in info.followers]
+        err = max(errs, default=0.0)
+    sent_bytes = rec.telemetry["broadcast_bytes"][:k] > 0
+    sent = int(sent_bytes.sum())
+    out_degree = {src: sum(1 for s, _ in info.links if s == src) for src, _ in info.links}
+    sent_links = sum(int(sent_bytes[:, rec.index(src)].sum()) * n for src, n in out_degree.items())
+    return RunStatus(steps=k, total_steps=info.steps, sim_s=k * info.dt_s, wall_s=wall_s, solves=solves,
+                     broadcasts=sent, error_m=err, in_flight=max(sent_links - len(rec.links), 0))
+
+
 class _Progress:
+    """The run's live status from the start message on (nothing with ``quiet``)."""
+
     def __init__(self, rec: Recording, quiet: bool) -> None:
         self.rec, self.quiet = rec, quiet
-        self.last = 0.0
+        self.display = Display()
+        self.t0 = time.monotonic()
 
     def show(self, final: bool = False) -> None:
-        now = time.monotonic()
-        if self.quiet or (not final and now - self.last < 1.0):
+        """Show the status (the display keeps the rate); ``final`` shows it anyway and ends the bar's line."""
+        if self.quiet:
             return
-        self.last = now
-        rec = self.rec
-        k = rec.steps_recorded
-        info = rec.info
-        solves = int(rec.triggered[:k].sum()) if k else 0
-        err = float("nan")
-        if k:
-            p = rec.states[k][:, [0, 2, 4]]
-            lead = p[rec.index(info.leader_id)]
-            errs = [abs(float(np.linalg.norm(p[rec.index(i)] - lead) - np.linalg.norm(info.offsets_m[i])))
-                    for i in info.followers]
-            err = max(errs, default=0.0)
-        sent_bytes = rec.telemetry["broadcast_bytes"][:k] > 0
-        sent = int(sent_bytes.sum())
-        out_degree = {src: sum(1 for s, _ in info.links if s == src) for src, _ in info.links}
-        sent_links = sum(int(sent_bytes[:, rec.index(src)].sum()) * n for src, n in out_degree.items())
-        print(f"t = {k * info.dt_s:6.1f} s  step {k:4d}/{info.steps}  solves {solves:5d}  broadcasts {sent:4d}  "
-              f"formation |error| {err:6.3f} m  in flight {max(sent_links - len(rec.links), 0):3d}", flush=True)
+        status = run_status(self.rec, time.monotonic() - self.t0)
+        self.display.status(format_run(status), status.fraction, final)
+        if final:
+            self.display.close()
+
+    def close(self) -> None:
+        """End the bar's line of a run that stopped before its end."""
+        self.display.close()
 
 
 def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[list[ProcessInfo], str], None]
@@ -259,6 +276,7 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
     status, failure = "failed", ""
     first_step: float | None = None
     t_end: float | None = None
+    progress: _Progress | None = None
     try:
         if opts.connect is None:
             router = group.spawn("router", 0, _command("router", 0, opts.run_id, endpoint), stdout=subprocess.PIPE,
@@ -336,6 +354,8 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
     except _RunFailed as exc:
         status, failure = "failed", str(exc)
     finally:
+        if progress is not None:
+            progress.close()
         t_end = t_end or time.monotonic()
         record_timing(rec, t_end - (first_step or t_end), (first_step or t_end) - t_up)
         if status != "completed":
@@ -370,4 +390,4 @@ def _broadcast_stop(opts: LaunchOptions, keys: KeySpace, endpoint: str, reason: 
         log.debug("stop broadcast failed: %s", exc)
 
 
-__all__ = ["LaunchOptions", "LaunchResult", "ProcessInfo", "config_slices", "run_processes"]
+__all__ = ["LaunchOptions", "LaunchResult", "ProcessInfo", "config_slices", "run_processes", "run_status"]

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -20,11 +21,14 @@ import pytest
 
 from network import wire
 from network.bus import KeySpace, ZenohBus, ZenohOptions, free_tcp_port, open_session
+from orchestrator.progress import PLAIN_EVERY_S
 from tests.conftest import harness_run, pid_alive, wait_for, without_timing
 
 pytestmark = pytest.mark.integration
 
 ROLES = ["router", "network", "plant", "agent", "agent", "agent", "agent", "agent"]
+STATUS_LINE = re.compile(r"t = +[\d.]+ s  step +(?P<k>\d+)/(?P<steps>\d+)  formation \|error\| +(?:[\d.]+|nan) m  "
+                         r"solves +\d+  broadcasts +\d+  wall +(?P<wall>[\d.]+) s  in flight +\d+")
 
 
 def _metrics(run_dir: Path) -> dict:
@@ -68,11 +72,29 @@ def test_up_runs_the_60s_paper_scenario_like_the_in_memory_harness(cli, tmp_path
         assert len(ts) == 5 * 301 and set(ts["vehicle"]) == {1, 2, 3, 4, 5}
 
 
+def _check_plain_progress(output: str, steps: int) -> None:
+    """Piped, the live status is plain lines (no bar), one every PLAIN_EVERY_S at most and the final one, then
+    the summary."""
+    assert "\r" not in output
+    lines = output.splitlines()
+    status = [(i, m) for i, line in enumerate(lines) if (m := STATUS_LINE.fullmatch(line))]
+    assert status, output
+    walls = [float(m["wall"]) for _, m in status]
+    assert all(b - a >= PLAIN_EVERY_S - 0.1 for a, b in zip(walls[:-2], walls[1:-1], strict=True)), walls  # 0.1 s
+    k = [int(m["k"]) for _, m in status]
+    assert k == sorted(k) and k[-1] == steps and all(int(m["steps"]) == steps for _, m in status)
+    assert any("formation distance error" in line for line in lines[status[-1][0] + 1:]), output
+
+
 def test_two_zenoh_runs_agree(cli, tmp_path: Path) -> None:
+    """Two runs of the same scenario compute the same; the one that shows its progress (plain lines: the output
+    is a pipe) too."""
     a, b = tmp_path / "a", tmp_path / "b"
-    ra, rb = cli("up", "--duration", "20", "--quiet", out=a), cli("up", "--duration", "20", "--quiet", out=b)
+    ra, rb = cli("up", "--duration", "20", "--quiet", out=a), cli("up", "--duration", "20", out=b)
     assert ra.wait(300) == 0 and rb.wait(300) == 0
     assert without_timing(_metrics(a)) == without_timing(_metrics(b))
+    assert "formation |error|" not in ra.output()
+    _check_plain_progress(rb.output(), steps=100)
 
 
 def test_realtime_run_completes_on_the_wall_clock(cli, tmp_path: Path) -> None:

@@ -1,4 +1,5 @@
-"""Live progress: the status texts, the bar, both output modes (a pipe and a terminal) and the ETA of a sweep."""
+"""Live progress: the status texts, the bar, both output modes (a pipe and a terminal), the ETA of a sweep, and
+the status of a run computed from its recording."""
 
 from __future__ import annotations
 
@@ -6,8 +7,12 @@ import io
 import math
 from collections.abc import Iterator
 
+import numpy as np
 import pytest
 
+from agents.config import LeaderPath
+from network.wire import LinkRecordMessage
+from orchestrator.launch import run_status
 from orchestrator.progress import (
     BAR_EVERY_S,
     PLAIN_EVERY_S,
@@ -19,6 +24,7 @@ from orchestrator.progress import (
     format_sweep,
     render_bar,
 )
+from orchestrator.record import Recording, RunInfo
 
 pytestmark = pytest.mark.unit
 
@@ -137,3 +143,31 @@ def test_the_mode_can_be_forced(columns: int) -> None:
     display(pipe, 0.0, interactive=True).status("s", 0.5)
     display(terminal, 0.0, interactive=False).status("s", 0.5)
     assert pipe.getvalue().startswith("\r[#") and terminal.getvalue() == "s\n"
+
+
+# ------------------------------------------------------------------------------------ a run's status
+def test_run_status_from_a_recording() -> None:
+    offsets = {1: (0.0, 0.0, 0.0), 2: (0.5, 0.0, 0.0), 3: (-0.5, 0.0, 0.0)}
+    info = RunInfo(controller="edmpc", dt_s=0.2, steps=4, vehicle_ids=(1, 2, 3), leader_id=1, offsets_m=offsets,
+                   leader_path=LeaderPath(), frame_min_speed_mps=0.1, links=((1, 2), (1, 3), (2, 3)))
+    rec = Recording(info)
+    empty = run_status(rec, 0.5)
+    assert (empty.steps, empty.solves, empty.broadcasts, empty.in_flight) == (0, 0, 0, 0)
+    assert math.isnan(empty.error_m)  # no step recorded: no error to show yet
+    for k in range(3):  # steps 0..2 complete, step 3 only in part
+        rec.states[k, :, [0, 2, 4]] = np.array([[0.0, 0.0, 1.0], [0.5, 0.0, 1.0], [-0.5, 0.0, 1.0]]).T
+        rec.state_seen[k] = True
+    rec.states[2, 1, [0, 2, 4]] = (0.7, 0.0, 1.0)  # follower 2 is 0.2 m too far at step 2
+    rec.states[3, 1, [0, 2, 4]] = (3.0, 0.0, 1.0)  # step 3 is not complete: not the status yet
+    rec.state_seen[3, 1] = True
+    rec.telemetry_seen[:2] = True
+    rec.triggered[:2] = [[True, True, False], [True, False, True]]
+    rec.triggered[2] = True  # telemetry of step 2 is past what is recorded
+    rec.telemetry["broadcast_bytes"][:3] = [[100, 100, 0], [100, 0, 0], [100, 100, 100]]
+    rec.add(LinkRecordMessage(id=0, seq=0, k=1, src=1, dst=2, plan_seq=0, sent_step=0, delivered_step=1))
+    s = run_status(rec, 1.5)
+    assert (s.steps, s.total_steps, s.sim_s, s.wall_s) == (2, 4, pytest.approx(0.4), 1.5)
+    assert (s.solves, s.broadcasts) == (4, 3)
+    assert s.error_m == pytest.approx(0.2)
+    # leader's two plans to two followers each, follower 2's one to follower 3, one link recorded
+    assert s.in_flight == 2 * 2 + 1 - 1
