@@ -25,6 +25,8 @@ from orchestrator.progress import (
     render_bar,
 )
 from orchestrator.record import Recording, RunInfo
+from orchestrator.stress import Progress
+from orchestrator.stress.pool import RunResult
 
 pytestmark = pytest.mark.unit
 
@@ -143,6 +145,47 @@ def test_the_mode_can_be_forced(columns: int) -> None:
     display(pipe, 0.0, interactive=True).status("s", 0.5)
     display(terminal, 0.0, interactive=False).status("s", 0.5)
     assert pipe.getvalue().startswith("\r[#") and terminal.getvalue() == "s\n"
+
+
+# ----------------------------------------------------------------------------------------------- the sweep
+def test_sweep_lines_carry_the_counts_and_the_time_left_in_plain_mode() -> None:
+    out = io.StringIO()
+    progress = Progress(3, 2, quiet=False, display=Display(out))
+    progress.start(4)
+    progress.update("edmpc uniform tau=4", RunResult(0, "completed", "", {"distance_error_abs_max_m": 0.05}, 10.0))
+    progress.update("dmpc none", RunResult(1, "failed", "agent 3 died", {}, 30.0))
+    progress.close()
+    lines = out.getvalue().splitlines()
+    assert lines[0] == "stress: 3 runs (4 grid points), 2 at a time"
+    assert lines[1].startswith("[1/3] edmpc uniform tau=4: completed, max |e| 0.050 m, 10 s; 2 running, 0 left; ")
+    assert lines[1].endswith(", ~5 s to go")  # two runs half done on two workers: 10 s × 1 / 2
+    assert lines[2].startswith("[2/3] dmpc none: failed (agent 3 died), no metrics, 30 s; 1 running, 0 left; ")
+    assert lines[2].endswith(", ~10 s to go")  # the last run, half done: mean 20 s / 2
+    assert len(lines) == 3 and "\r" not in out.getvalue()
+
+
+def test_sweep_bar_on_a_terminal(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("COLUMNS", "100")
+    out = FakeTerminal()
+    progress = Progress(3, 2, quiet=False, display=Display(out))
+    progress.start(3)
+    progress.update("edmpc none", RunResult(0, "completed", "", {"distance_error_abs_max_m": 0.05}, 10.0))
+    progress.close()
+    text = out.getvalue()
+    assert text.endswith("\n") and text.count("\n") == 3  # the announcement, the run's line, the closed bar
+    bars = [draw.rstrip() for draw in text.replace("\n", "\r").split("\r") if draw.startswith("[")]
+    assert bars[0].endswith("] 0/3 runs done, 2 running, 1 left; 0 s elapsed")
+    assert "[1/3] edmpc none: completed, max |e| 0.050 m, 10 s" in bars
+    assert bars[-1].endswith("1/3 runs done, 2 running, 0 left; 0 s elapsed, ~5 s to go")
+
+
+def test_quiet_sweep_prints_nothing() -> None:
+    out = FakeTerminal()
+    progress = Progress(2, 1, quiet=True, display=Display(out))
+    progress.start(2)
+    progress.update("a", RunResult(0, "completed", "", {}, 1.0))
+    progress.close()
+    assert out.getvalue() == "" and progress.status().done == 1
 
 
 # ------------------------------------------------------------------------------------ a run's status

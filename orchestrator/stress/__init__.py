@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 from network.runtime import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
+from orchestrator.progress import Display, SweepStatus, eta_s, format_sweep
 from orchestrator.stress import pool
 from orchestrator.stress.grid import (
     DEFAULT_CONTROLLERS,
@@ -80,32 +81,55 @@ def default_out(scenario: str) -> Path:
 
 
 class Progress:
-    """One plain line per finished run: count, run, status, worst error, wall time and the time left."""
+    """The sweep's progress: a line per finished run (status, worst error, wall time) and the runs done, running
+    and left with the time left, as a bar under those lines on a terminal, at the end of each line elsewhere."""
 
-    def __init__(self, total: int, quiet: bool) -> None:
-        """Start the clock for ``total`` runs."""
-        self.total, self.quiet = total, quiet
-        self.done = 0
+    def __init__(self, total: int, jobs: int, quiet: bool, display: Display | None = None) -> None:
+        """Start the clock for ``total`` runs, ``jobs`` at a time."""
+        self.total, self.jobs, self.quiet = total, jobs, quiet
+        self.display = display or Display()
+        self.durations: list[float] = []  # of the finished runs (s)
         self.t0 = time.monotonic()
 
-    def start(self, cfg: StressConfig, runs: int, points: int) -> None:
-        """The line announcing the sweep."""
-        if not self.quiet:
-            print(f"stress: {runs} runs ({points} grid points), {cfg.jobs} at a time", flush=True)
+    def status(self) -> SweepStatus:
+        """Runs done, running and left, and the estimate of the time left."""
+        done = len(self.durations)
+        running = min(self.jobs, self.total - done)  # run_tasks keeps ``jobs`` runs going while any is left
+        waiting = self.total - done - running
+        return SweepStatus(done, running, self.total, time.monotonic() - self.t0,
+                           eta_s(self.durations, running, waiting, self.jobs))
+
+    def start(self, points: int) -> None:
+        """The line announcing the sweep of ``points`` grid points (and, on a terminal, the bar)."""
+        if self.quiet:
+            return
+        self.display.line(f"stress: {self.total} runs ({points} grid points), {self.jobs} at a time")
+        if self.display.interactive:
+            self._bar()
 
     def update(self, label: str, result: pool.RunResult) -> None:
         """Count a finished run and print its line."""
-        self.done += 1
+        self.durations.append(result.elapsed_s)
         if self.quiet:
             return
-        elapsed = time.monotonic() - self.t0
-        left = elapsed / self.done * (self.total - self.done)
         err = result.fields.get("distance_error_abs_max_m")
         err_text = f"max |e| {err:.3f} m" if err is not None else "no metrics"
         why = f" ({result.failure})" if result.failure else ""
-        count = f"[{self.done:{len(str(self.total))}d}/{self.total}]"
-        print(f"{count} {label}: {result.status}{why}, {err_text}, {result.elapsed_s:.0f} s; "
-              f"{elapsed / 60:.1f} min elapsed, ~{left / 60:.1f} min left", flush=True)
+        count = f"[{len(self.durations):{len(str(self.total))}d}/{self.total}]"
+        line = f"{count} {label}: {result.status}{why}, {err_text}, {result.elapsed_s:.0f} s"
+        if self.display.interactive:
+            self.display.line(line)
+            self._bar()
+        else:
+            self.display.line(f"{line}; {format_sweep(self.status())}")
+
+    def close(self) -> None:
+        """End the bar's line."""
+        self.display.close()
+
+    def _bar(self) -> None:
+        s = self.status()
+        self.display.status(f"{s.done}/{s.total} runs done, {format_sweep(s)}", s.fraction, final=True)
 
 
 def sweep(cfg: StressConfig) -> tuple[list[Row], int]:
@@ -120,8 +144,8 @@ def sweep(cfg: StressConfig) -> tuple[list[Row], int]:
     labels = [""] * len(tasks)
     for point, index in zip(points, run_of, strict=True):
         labels[index] = labels[index] or point_label(point)
-    progress = Progress(len(tasks), cfg.quiet)
-    progress.start(cfg, len(tasks), len(points))
+    progress = Progress(len(tasks), cfg.jobs, cfg.quiet)
+    progress.start(len(points))
     by_index: dict[int, pool.RunResult] = {}
 
     def rows() -> list[Row]:
@@ -138,6 +162,8 @@ def sweep(cfg: StressConfig) -> tuple[list[Row], int]:
         results = pool.run_tasks(tasks, cfg.jobs, on_result)
     except KeyboardInterrupt as exc:
         results, interrupted = getattr(exc, "results", []), True
+    finally:
+        progress.close()
     by_index.update({r.index: r for r in results})
     final = rows()
     divergence = tasks[0].scenario.divergence_m if tasks else None
