@@ -19,7 +19,10 @@ def main(opts: ProcessOptions) -> int:
     def make(config: dict[str, Any], bus: ZenohBus, keys: KeySpace) -> AgentNode:
         cfg = build(AgentConfig, config["agent"], "agent")
         lockstep = config["clock"] == "lockstep"
-        return AgentNode(Agent(cfg), bus, keys, lockstep=lockstep, period_s=None if lockstep else config["period_s"])
+        rejoin = config.get("rejoin")  # a restart (orchestrator.supervision): where its plans' seq goes on from
+        agent = Agent(cfg, first_seq=int(rejoin["first_seq"])) if rejoin else Agent(cfg)
+        return AgentNode(agent, bus, keys, lockstep=lockstep, period_s=None if lockstep else config["period_s"],
+                         rejoin=bool(rejoin))
 
     return run_process(opts, make)
 

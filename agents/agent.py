@@ -86,7 +86,9 @@ class AgentOutput:
 class Agent:
     """Agent i of the formation: trigger, solve K_i(t_k), broadcast, apply."""
 
-    def __init__(self, cfg: AgentConfig, ocp: LocalOcp | None = None) -> None:
+    def __init__(self, cfg: AgentConfig, ocp: LocalOcp | None = None, first_seq: int = 1) -> None:
+        """``first_seq``: the seq of the first broadcast; a restarted agent goes on from its last one, so that its
+        neighbours take its plans as newer than those of its previous life."""
         self.cfg = cfg
         self.ocp = ocp or LocalOcp(cfg.ocp, cfg.airframe, cfg.dt_s, cfg.rk4_substeps)
         self.trigger = EventTrigger(cfg.trigger, cfg.horizon_s)
@@ -97,7 +99,7 @@ class Agent:
         self._plan: _StoredPlan | None = None
         self._last_broadcast: Plan | None = None
         self._frame = np.eye(3)
-        self._seq = 0
+        self._seq = first_seq - 1
         self._telemetry_seq = 0
         self.rejected = 0
         self.solver_failures = 0

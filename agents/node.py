@@ -19,10 +19,12 @@ class AgentNode:
     """Agent i's event handlers over a :class:`Bus`."""
 
     def __init__(self, agent: Agent, bus: Bus, keys: KeySpace, lockstep: bool = True,
-                 period_s: float | None = None) -> None:
+                 period_s: float | None = None, rejoin: bool = False) -> None:
         """``period_s``: realtime, the plant's wall-clock step (Δt / realtime factor): a state older than the
         plant's clock by more than ``STALE_STEPS`` steps is skipped (one that waited in the bus while this
-        process was frozen or starved), so that the agent acts on the present, not on a backlog."""
+        process was frozen or starved), so that the agent acts on the present, not on a backlog.
+        ``rejoin``: a restarted agent joins a run under way: lockstep, it steps on the first state it gets
+        without the network's account of that step, which it came too late for."""
         self.agent = agent
         self.bus = bus
         self.keys = keys
@@ -30,6 +32,7 @@ class AgentNode:
         self.period_s = period_s
         self.stale_states_skipped = 0
         self._origin: tuple[int, float] | None = None  # (k, when it arrived) of the first state
+        self._rejoining = rejoin
         self.id = agent.cfg.id
         self._states: dict[int, wire.StateMessage] = {}
         self._named: dict[int, set[tuple[int, int]]] = {}
@@ -53,6 +56,10 @@ class AgentNode:
             return
         if self._origin is None:
             self._origin = (msg.k, time.monotonic())
+        if self._rejoining and self.lockstep:
+            self._rejoining = False
+            self._k = msg.k
+            self._named[msg.k] = set()
         if msg.k >= self._k:
             self._states[msg.k] = msg
             if self.lockstep:

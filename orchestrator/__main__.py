@@ -56,6 +56,13 @@ def _parser() -> argparse.ArgumentParser:
     up.add_argument("--run-id", help="run id, the key prefix edmpc/<run id> (default: the run folder's name)")
     up.add_argument("--external", default="", metavar="ROLE:ID,...",
                     help="processes started by hand to wait for instead of spawning, e.g. agent:3,agent:4")
+    up.add_argument("--on-exit", default="stop", metavar="POLICY",
+                    help="a process that dies before the end: stop the run (default), or restart (agents), or "
+                         "ROLE=stop|restart,...")
+    up.add_argument("--max-restarts", type=int, default=3, metavar="N",
+                    help="with --on-exit restart: a process that dies more than N times within the window stops the "
+                         "run (3)")
+    up.add_argument("--restart-window", type=float, default=60.0, metavar="S", help="that window (60 s)")
     up.add_argument("--live", action="store_true",
                     help="serve the run to Foxglove over WebSocket on localhost while it goes (see --live-port)")
     up.add_argument("--live-port", type=int, default=8765, metavar="PORT", help="the live view's port (8765; 0: any)")
@@ -113,6 +120,7 @@ def _check_plant(sc: Scenario) -> None:
 def cmd_up(ns: argparse.Namespace) -> int:
     """``up``: one run."""
     from orchestrator.run import RunRequest, execute, summary
+    from orchestrator.supervision import parse_on_exit
 
     if ns.from_run is not None:
         manifest = json.loads((ns.from_run / "manifest.json").read_text())
@@ -127,6 +135,7 @@ def cmd_up(ns: argparse.Namespace) -> int:
     outcome = execute(RunRequest(scenario=sc, out=ns.out, run_id=ns.run_id, listen=ns.listen, connect=ns.connect,
                                  external=_external(ns.external), quiet=ns.quiet,
                                  live_port=ns.live_port if ns.live else None,
+                                 restart=parse_on_exit(ns.on_exit, ns.max_restarts, ns.restart_window),
                                  timeouts={"ready_timeout_s": ns.ready_timeout}))
     print(summary(outcome))
     return outcome.exit_code

@@ -31,6 +31,7 @@ from orchestrator.harness import attach_recorder, record_timing
 from orchestrator.progress import Display, RunStatus, format_run
 from orchestrator.record import Recording
 from orchestrator.scenario import Resolved
+from orchestrator.supervision import RestartPolicy, Supervisor
 from plant.model import POS
 
 log = logging.getLogger(__name__)
@@ -52,6 +53,7 @@ class LaunchOptions:
         stall_timeout_s: lockstep: how long the run may make no progress before it is declared failed (s).
         quiet: no live progress.
         px4_sitl: a PX4 SITL build folder: start one autopilot per vehicle from it (None: they run already).
+        restart: what to do when a process dies before the end (``--on-exit``; default: stop the run).
     """
 
     run_dir: Path
@@ -64,6 +66,7 @@ class LaunchOptions:
     stall_timeout_s: float = 60.0
     quiet: bool = False
     px4_sitl: Path | None = None
+    restart: RestartPolicy = field(default_factory=RestartPolicy)
 
 
 @dataclass
@@ -76,13 +79,14 @@ class ProcessInfo:
     command: list[str]
     exit_code: int | None = None
     external: bool = False
+    restarts: int = 0
     signalled: bool = False  # ended by SIGTERM once the others are done (router, autopilots), not by the stop message
     popen: subprocess.Popen[bytes] | None = field(default=None, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
         """The manifest entry."""
         return {"role": self.role, "id": self.id, "pid": self.pid, "command": self.command,
-                "exit_code": self.exit_code, "external": self.external}
+                "exit_code": self.exit_code, "external": self.external, "restarts": self.restarts}
 
 
 @dataclass
@@ -135,10 +139,9 @@ class _Group:
         self.pgid: int | None = None
         self.children: list[ProcessInfo] = []
 
-    def spawn(self, role: str, pid_: int, command: list[str], stdout: int | None = None, cwd: Path | None = None,
-              env: dict[str, str] | None = None, signalled: bool = False) -> ProcessInfo:
-        log_path = self.logs / f"{role}-{pid_}.log"
-        with open(log_path, "ab") as log_file:
+    def _popen(self, role: str, pid_: int, command: list[str], stdout: int | None, cwd: Path | None,
+               env: dict[str, str] | None) -> subprocess.Popen[bytes]:
+        with open(self.logs / f"{role}-{pid_}.log", "ab") as log_file:  # a restart appends to the same log
             popen = subprocess.Popen(
                 command, stdin=subprocess.DEVNULL, stdout=stdout if stdout is not None else log_file,
                 stderr=log_file, process_group=self.pgid or 0, cwd=cwd,
@@ -146,9 +149,20 @@ class _Group:
             )
         if self.pgid is None:
             self.pgid = popen.pid
+        return popen
+
+    def spawn(self, role: str, pid_: int, command: list[str], stdout: int | None = None, cwd: Path | None = None,
+              env: dict[str, str] | None = None, signalled: bool = False) -> ProcessInfo:
+        popen = self._popen(role, pid_, command, stdout, cwd, env)
         info = ProcessInfo(role, pid_, popen.pid, command, popen=popen, signalled=signalled)
         self.children.append(info)
         return info
+
+    def respawn(self, child: ProcessInfo) -> None:
+        """Start a dead child again with its command (``orchestrator.supervision``)."""
+        child.popen = self._popen(child.role, child.id, child.command, None, None, None)
+        child.pid, child.exit_code = child.popen.pid, None
+        child.restarts += 1
 
     def dead(self) -> ProcessInfo | None:
         """The first child that has exited, if any."""
@@ -279,6 +293,7 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
         autopilots = px4_sitl.autopilots(opts.px4_sitl, opts.run_dir, resolved.plant)
     expected = [("network", 0), ("plant", 0)] + [("agent", a.id) for a in resolved.agents]
     status, failure = "failed", ""
+    supervisor: Supervisor | None = None
     first_step: float | None = None
     t_end: float | None = None
     progress: _Progress | None = None
@@ -294,9 +309,9 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
         with ZenohBus(open_session(ZenohOptions(mode="client", connect=(connect,), cfg=lease)), inbox=True,
                       owns_session=True) as bus:
             slices = config_slices(resolved)
-            for (role, pid_), data in slices.items():
-                payload = wire.encode_config(data)
-                bus.serve(keys.config(role, pid_), lambda payload=payload: payload)
+            payloads = {key: wire.encode_config(data) for key, data in slices.items()}  # a restart updates its own
+            for role, pid_ in slices:
+                bus.serve(keys.config(role, pid_), lambda key=(role, pid_): payloads[key])
             bus.declare_token(keys.alive("orchestrator", 0))
             attach_recorder(bus, keys, rec)
 
@@ -317,14 +332,35 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
                 print(f"waiting for {', '.join(f'{r}:{i}' for r, i in sorted(external))} on {endpoint} "
                       f"(run id {opts.run_id})", flush=True)
 
+            supervisor = Supervisor(opts.restart)
+            before_restart: dict[tuple[str, int], object] = {}  # the status a restarted process said last
+
             def check() -> None:
                 if stop_reason:
                     raise _Interrupted(stop_reason[0])
                 if (child := group.dead()) is not None:
                     said = rec.status.get((child.role, child.id))
                     why = f": {said.detail}" if said is not None and said.state == "error" and said.detail else ""
-                    raise _RunFailed(f"{child.role} {child.id} (pid {child.pid}) exited with code "
-                                     f"{child.exit_code}{why}")
+                    refused = supervisor.on_death(child.role, child.id, child.exit_code, rec.steps_recorded,
+                                                  time.monotonic() - t_up)
+                    if refused is not None:
+                        raise _RunFailed(f"{refused} (pid {child.pid}){why}")
+                    restart(child)
+                for key in supervisor.waiting():
+                    said = rec.status.get(key)
+                    if said is not None and said is not before_restart.get(key) and said.state == "ready":
+                        supervisor.on_ready(*key, time.monotonic() - t_up)
+
+            def restart(child: ProcessInfo) -> None:
+                key = (child.role, child.id)
+                seqs = [seq for sender, seq in rec.plans if sender == child.id]
+                payloads[key] = wire.encode_config({**slices[key], "rejoin": {"first_seq": max(seqs, default=0) + 1}})
+                before_restart[key] = rec.status.get(key)
+                log.warning("%s %d exited with code %s at step %d: starting it again", *key, child.exit_code,
+                            rec.steps_recorded)
+                group.respawn(child)
+                if started is not None:
+                    started(group.children, endpoint)  # the manifest shows the new pid
 
             deadline = time.monotonic() + opts.ready_timeout_s
             while not set(expected) <= reported("ready", "done"):
@@ -367,6 +403,7 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
             progress.close()
         t_end = t_end or time.monotonic()
         record_timing(rec, t_end - (first_step or t_end), (first_step or t_end) - t_up)
+        rec.restarts = [r.to_dict() for r in supervisor.restarts] if supervisor is not None else []
         if status != "completed":
             _broadcast_stop(opts, keys, endpoint, status)
         group.stop(opts.stop_timeout_s)

@@ -16,6 +16,8 @@ rounded. Conventions where SPEC leaves room:
   first delivery on; a link is silent when it exceeded ``neighbour_timeout_s`` (a link that never delivered is
   silent for the whole run);
 - ``mode_steps``: steps the agent spent in each mode of :func:`agents.reference.neighbour_mode`;
+- ``faults.restarts``: every process the orchestrator started again (``--on-exit restart``): when it died, its
+  downtime, and ``recovered_after_steps`` from its death until the formation is back in ``recovery_band_m``;
 - ``near_misses`` counts episodes: a pair closer than ``collision_distance_m`` over consecutive steps counts
   once, within the window t ≥ ``separation_from_s`` of ``min_separation_m``;
 - ``nan_count``: state (0..n), thrust and reference (0..n−1) values that are not finite, missing ones
@@ -276,5 +278,21 @@ def compute_metrics(rec: Recording) -> dict[str, Any]:
         ),
         "nan_count": nan_count(rec),
         "diverged": bool(keeping.size and keeping.max() > info.divergence_m),
+        "faults": {"restarts": [{**r, "recovered_after_steps": recovery_steps(fe, r["died_step"], info)}
+                                for r in rec.restarts]},
         "timing": timing_metrics(rec),
     }
+
+
+RECOVERY_HOLD_S = 2.0  # how long the formation must stay in the band to count as recovered
+
+
+def recovery_steps(fe: FormationErrors, from_step: int, info: Any) -> int | None:
+    """Steps from ``from_step`` until every follower's |distance error| is within ``info.recovery_band_m`` and
+    stays there for ``RECOVERY_HOLD_S`` (None: not within the recording)."""
+    hold = max(1, round(RECOVERY_HOLD_S / info.dt_s))
+    inside = np.all(np.abs(fe.distance_error_m) <= info.recovery_band_m, axis=1)
+    for k in range(from_step, len(inside) - hold + 1):
+        if inside[k:k + hold].all():
+            return k - from_step
+    return None

@@ -70,6 +70,8 @@ class RunInfo:
         collision_distance_m: a closer pair of vehicles is a near miss (m).
         divergence_m: keeping-phase |distance error| beyond this marks the run diverged (m).
         neighbour_timeout_s: a link whose age of information exceeds this is reported silent (s).
+        recovery_band_m: after a restart the formation has recovered once every follower's |distance error|
+            stays within this for ``RECOVERY_HOLD_S`` (m).
         thrust_max_n: upper motor thrust bound (N).
         thrust_min_n: lower motor thrust bound (N).
         clock: ``lockstep`` or ``realtime``; in realtime a step counts as recorded once its states are in (an
@@ -90,6 +92,7 @@ class RunInfo:
     collision_distance_m: float = 0.4
     divergence_m: float = 5.0
     neighbour_timeout_s: float = 2.0
+    recovery_band_m: float = 0.3
     thrust_max_n: float = 15.0
     thrust_min_n: float = 0.0
     clock: str = "lockstep"
@@ -162,6 +165,7 @@ class Recording:
         plans: the broadcast plans keyed by (sender, seq).
         status: final status messages keyed by (role, id).
         timing: wall-clock figures filled by the runner (wall_s, startup_s, transport_ms_per_step).
+        restarts: the processes the orchestrator started again (``orchestrator.supervision.Restart`` dicts).
     """
 
     def __init__(self, info: RunInfo) -> None:
@@ -181,6 +185,7 @@ class Recording:
         self.plans: dict[tuple[int, int], PlanRecord] = {}
         self.status: dict[tuple[str, int], StatusMessage] = {}
         self.timing: dict[str, Any] = {}
+        self.restarts: list[dict[str, Any]] = []
 
     def index(self, vehicle_id: int) -> int:
         """The column of ``vehicle_id`` in the arrays."""
@@ -289,7 +294,7 @@ def write_recording_json(rec: Recording, path: Path) -> Path:
         for v, vid in enumerate(rec.info.vehicle_ids)
     }
     body = {"format": FORMAT, "info": rec.info.to_dict(), "steps_recorded": n, "timing": rec.timing,
-            "status": status, "telemetry": telemetry}
+            "status": status, "telemetry": telemetry, "restarts": rec.restarts}
     Path(path).write_text(json.dumps(body, indent=1, default=float))
     return Path(path)
 
@@ -349,6 +354,7 @@ def load_run(run_dir: Path) -> Recording:
     body = json.loads((run_dir / "recording.json").read_text())
     rec = Recording(RunInfo.from_dict(body["info"]))
     rec.timing = dict(body.get("timing", {}))
+    rec.restarts = list(body.get("restarts", []))
     for s in body.get("status", []):
         rec.add(StatusMessage(**s))
     with (run_dir / "timeseries.csv").open(newline="") as fh:

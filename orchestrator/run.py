@@ -24,6 +24,7 @@ from orchestrator.record import Recording, save_run
 from orchestrator.report import write_report
 from orchestrator.scenario import Scenario, resolve, scenario_mapping
 from orchestrator.scene import LiveView, write_mcap
+from orchestrator.supervision import RestartPolicy
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +45,7 @@ class RunRequest:
         quiet: no live progress.
         plots: write the figures, the report and ``run.mcap``.
         live_port: serve the live view (Foxglove WebSocket) on this localhost port while the run goes.
+        restart: what to do when a process dies before the end (``--on-exit``).
     """
 
     scenario: Scenario
@@ -55,6 +57,7 @@ class RunRequest:
     quiet: bool = False
     plots: bool = True
     live_port: int | None = None
+    restart: RestartPolicy = field(default_factory=RestartPolicy)
     timeouts: dict[str, float] = field(default_factory=dict)
 
 
@@ -210,7 +213,7 @@ def execute(req: RunRequest) -> RunOutcome:
     opts = LaunchOptions(run_dir=run_dir, run_id=run_id, listen=req.listen, connect=req.connect,
                          external=req.external, quiet=req.quiet,
                          px4_sitl=Path(sc.px4.sitl_dir) if sc.px4.sitl_dir else None,
-                         **req.timeouts)
+                         restart=req.restart, **req.timeouts)
     live = None if req.live_port is None else LiveView(resolved.info, port=req.live_port, name=f"edmpc-sil {run_id}")
     if live is not None:
         manifest.data["live"] = {"url": live.url}

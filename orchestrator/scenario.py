@@ -172,6 +172,7 @@ class Scenario:
     collision_distance_m: float = 0.4
     divergence_m: float = 5.0
     neighbour_timeout_s: float = 2.0
+    recovery_band_m: float = 0.3
     rho: float = 2.449489742783178
     leader_path: LeaderPath = field(default_factory=LeaderPath)
     ocp: OcpConfig = field(default_factory=OcpConfig)
@@ -423,6 +424,7 @@ def resolve(sc: Scenario) -> Resolved:
         collision_distance_m=sc.collision_distance_m,
         divergence_m=sc.divergence_m,
         neighbour_timeout_s=sc.neighbour_timeout_s,
+        recovery_band_m=sc.recovery_band_m,
         thrust_max_n=airframe.thrust_max_n,
         thrust_min_n=airframe.thrust_min_n,
         clock=sc.clock,

@@ -52,6 +52,8 @@ class PlantNode:
         if wait_for_start:
             # The orchestrator says "start" once every process of the run is ready (SPEC section 4).
             bus.subscribe(keys.status("orchestrator", 0), self._on_orchestrator)
+            # A restarted agent (orchestrator.supervision) comes back after its step's state was sent
+            bus.watch_liveliness(keys.alive("agent", "*"), self._on_agent_token)  # type: ignore[attr-defined]
 
     def _on_orchestrator(self, key: str, payload: bytes) -> None:
         try:
@@ -62,6 +64,20 @@ class PlantNode:
             return
         if msg.state == "start" and self.started_at is None:
             self.start()
+
+    def _on_agent_token(self, key: str, alive: bool) -> None:
+        """Lockstep: an agent back during the run is handed the state of the step the plant waits on."""
+        if not alive or self.started_at is None or self.done or self.cfg.clock != "lockstep":
+            return
+        try:
+            i = self.keys.id_from_key(key, -1)
+        except wire.WireError:
+            return
+        if i in self.ids and i not in self._controls:
+            state = self.backend.states()[i]
+            self.bus.publish(self.keys.state(i), wire.encode(wire.StateMessage(id=i, seq=self.k, k=self.k,
+                                                                               state=state)))
+            log.info("agent %d is back: the state of step %d sent again", i, self.k)
 
     @property
     def period_s(self) -> float:

@@ -111,3 +111,79 @@ def test_a_frozen_orchestrator_is_noticed_and_every_child_ends_by_itself(cli, tm
     finally:
         os.kill(up.proc.pid, signal.SIGKILL)
     print(f"\nchildren of the frozen orchestrator ended {ended_after:.1f} s after the SIGSTOP")
+
+
+def _agent_pid(up, vid: int) -> int | None:
+    m = up.manifest() or {}
+    return next((p["pid"] for p in m.get("processes", []) if (p["role"], p["id"]) == ("agent", vid)), None)
+
+
+def test_a_killed_agent_is_restarted_and_the_formation_recovers(cli, tmp_path: Path) -> None:
+    """--on-exit restart, lockstep: agent 3 SIGKILLed at step 120 is started again, fetches its slice, gets the
+    state of the step the plant waits on, rejoins through the start-up rule with plans its neighbours take as
+    newer; the run completes and metrics.json says when it died, its downtime and when the band was back."""
+    port, run_id, run_dir = free_tcp_port(), "restart", tmp_path / "restart"
+    up = cli("up", "--on-exit", "restart", "--duration", "40", "--quiet", "--listen", f"tcp/127.0.0.1:{port}",
+             "--run-id", run_id, out=run_dir)
+    wait_for(lambda: _agent_pid(up, 3), 60, "agent 3's pid")
+    watch = StepWatch(f"tcp/127.0.0.1:{port}", run_id)
+    try:
+        wait_for(lambda: watch.at_least(120), 120, "step 120")
+    finally:
+        watch.close()
+    first = _agent_pid(up, 3)
+    os.kill(first, signal.SIGKILL)
+    wait_for(lambda: _agent_pid(up, 3) not in (None, first), 30, "agent 3 started again")
+    assert up.wait(300) == 0, up.output()[-3000:]
+    m = json.loads((run_dir / "metrics.json").read_text())
+    (restart,) = m["faults"]["restarts"]
+    assert (restart["role"], restart["id"], restart["exit_code"]) == ("agent", 3, -signal.SIGKILL)
+    assert 115 <= restart["died_step"] <= 130 and 0 < restart["downtime_s"] < 20, restart
+    assert restart["recovered_after_steps"] is not None and restart["recovered_after_steps"] < 60, restart
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    entry = next(p for p in manifest["processes"] if (p["role"], p["id"]) == ("agent", 3))
+    assert entry["restarts"] == 1 and entry["exit_code"] == 0
+    # its plans after the restart went on with higher seqs, and follower 5 took them (delivered, not discarded)
+    rec = load_run(run_dir)
+    after = sorted((p.seq, p.k) for p in rec.plans.values() if p.sender == 3 and p.k > restart["died_step"])
+    before = max(p.seq for p in rec.plans.values() if p.sender == 3 and p.k <= restart["died_step"])
+    assert after and after[0][0] > before
+    assert m["per_agent"]["5"]["discarded"] == 0
+
+
+def test_an_agent_that_keeps_dying_stops_the_run_naming_it(cli, tmp_path: Path) -> None:
+    up = cli("up", "--on-exit", "restart", "--max-restarts", "2", "--duration", "600", "--quiet",
+             out=tmp_path / "dying")
+    wait_for(lambda: _agent_pid(up, 3), 60, "agent 3's pid")
+    for _ in range(3):
+        pid = wait_for(lambda: _agent_pid(up, 3), 60, "agent 3's pid")
+        os.kill(pid, signal.SIGKILL)
+        if _ in (0, 1):
+            wait_for(lambda pid=pid: _agent_pid(up, 3) not in (None, pid), 30, "agent 3 started again")
+    assert up.wait(120) == 3
+    out = up.output()
+    assert "agent 3 keeps dying" in out and "--max-restarts 2" in out, out[-2000:]
+
+
+def test_a_restarted_agent_in_a_realtime_run_leaves_its_vehicle_on_held_controls_meanwhile(cli, tmp_path) -> None:
+    """Realtime: the clock does not wait; the vehicle of the dead agent runs on its held control (then the
+    failsafe), every missed step counted, and the formation is back in the band after the restart."""
+    port, run_id, run_dir = free_tcp_port(), "restartrt", tmp_path / "restart-rt"
+    up = cli("up", "--on-exit", "restart", "--clock", "realtime", "--duration", "24", "--quiet",
+             "--listen", f"tcp/127.0.0.1:{port}", "--run-id", run_id, out=run_dir)
+    wait_for(lambda: _agent_pid(up, 3), 60, "agent 3's pid")
+    watch = StepWatch(f"tcp/127.0.0.1:{port}", run_id)
+    try:
+        wait_for(lambda: watch.at_least(40), 120, "step 40")
+    finally:
+        watch.close()
+    os.kill(_agent_pid(up, 3), signal.SIGKILL)
+    assert up.wait(300) == 0, up.output()[-3000:]
+    m = json.loads((run_dir / "metrics.json").read_text())
+    (restart,) = m["faults"]["restarts"]
+    misses = m["per_agent"]["3"]["deadline_misses"]
+    assert misses >= 1 and misses >= restart["downtime_s"] / 0.2 - 2, (misses, restart)
+    assert all(a["deadline_misses"] <= 6 for i, a in m["per_agent"].items() if i != "3")
+    assert restart["recovered_after_steps"] is not None, restart
+    print(f"\nrealtime restart: downtime {restart['downtime_s']:.2f} s, {misses} steps missed, band back after "
+          f"{restart['recovered_after_steps']} steps")
