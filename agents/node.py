@@ -137,7 +137,8 @@ class AgentNode:
             id=self.id, seq=0, k=self._k, role="agent", state=state,
             counters={"rejected": self.agent.rejected, "discarded": self.agent.store.discarded,
                       "solver_failures": self.agent.solver_failures,
-                      "stale_states_skipped": self.stale_states_skipped},
+                      "stale_states_skipped": self.stale_states_skipped,
+                      "states_queued": len(self._states), "deliveries_held": len(self._named)},
         )
 
     def close(self) -> None:

@@ -9,6 +9,7 @@ for longer than the grace period (so no process outlives a killed orchestrator).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import signal
 import sys
@@ -25,6 +26,7 @@ log = logging.getLogger(__name__)
 
 EXIT_OK, EXIT_CONFIG, EXIT_FAILED, EXIT_INTERRUPTED = 0, 2, 3, 130
 POLL_S = 0.05  # the longest a loop waits before it looks at its stop conditions again
+HEARTBEAT_S = 5.0  # a running process restates its counters and queue lengths this often (a soak watches them)
 
 
 class Node(Protocol):
@@ -141,6 +143,13 @@ def run_process(opts: ProcessOptions, make_node: Callable[[dict[str, Any], Zenoh
             node.close()
 
 
+def _heartbeat(node: Node, bus: ZenohBus) -> wire.StatusMessage:
+    """``running``: the node's counters so far, and how many callbacks wait in its inbox."""
+    st = node.status()
+    inbox = bus.inbox.qsize() if bus.inbox is not None else 0
+    return dataclasses.replace(st, state="running", counters={**st.counters, "inbox": inbox})
+
+
 def _serve(opts: ProcessOptions, node: Node, bus: ZenohBus, keys: KeySpace, stop: _StopFlag) -> int:
     """Pump the bus for the node until a stop message, a signal, or the orchestrator is gone."""
 
@@ -162,7 +171,11 @@ def _serve(opts: ProcessOptions, node: Node, bus: ZenohBus, keys: KeySpace, stop
     ready = wire.StatusMessage(id=opts.id, seq=0, k=0, role=opts.role, state="ready")
     bus.publish(keys.status(opts.role, opts.id), wire.encode(ready))
     log.info("%s %d ready in run %s", opts.role, opts.id, opts.run_id)
+    next_beat = time.monotonic() + HEARTBEAT_S
     while not stop.reason:
+        if time.monotonic() >= next_beat:
+            next_beat += HEARTBEAT_S
+            bus.publish(keys.status(opts.role, opts.id), wire.encode(_heartbeat(node, bus)))
         try:
             wait = node.poll()
             bus.pump(POLL_S if wait is None else min(max(wait, 0.0), POLL_S))

@@ -196,7 +196,7 @@ class StatusMessage(Message):
 
     Attributes:
         role: ``network``, ``plant`` or ``agent``.
-        state: ``ready``, ``done`` or ``error``.
+        state: ``ready``, ``running`` (a heartbeat, every few seconds), ``done`` or ``error``.
         detail: human-readable detail.
         counters: named counts the process kept (rejected, discarded, deadline_misses, ...).
     """

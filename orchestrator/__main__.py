@@ -80,7 +80,8 @@ def _parser() -> argparse.ArgumentParser:
 
     # stress and bench live in their own modules: each adds its arguments and runs its command
     for name, help_ in (("stress", "sweep delay profiles, loss and any scenario field; write stress.csv/md/png"),
-                        ("bench", "measure solver, run, scaling and transport speed against the targets")):
+                        ("bench", "measure solver, run, scaling and transport speed against the targets"),
+                        ("soak", "a long realtime run watched from outside: memory and queue lengths over time")):
         module = importlib.import_module(f"orchestrator.{name}")
         module.add_arguments(sub.add_parser(name, help=help_, description=module.__doc__))
     return parser
@@ -175,7 +176,7 @@ def _module_command(name: str) -> Callable[[argparse.Namespace], int]:
 
 
 COMMANDS = {"up": cmd_up, "compare": cmd_compare, "report": cmd_report,
-            "stress": _module_command("stress"), "bench": _module_command("bench")}
+            "stress": _module_command("stress"), "bench": _module_command("bench"), "soak": _module_command("soak")}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -348,7 +348,7 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
                     restart(child)
                 for key in supervisor.waiting():
                     said = rec.status.get(key)
-                    if said is not None and said is not before_restart.get(key) and said.state == "ready":
+                    if said is not None and said is not before_restart.get(key) and said.state in ("ready", "running"):
                         supervisor.on_ready(*key, time.monotonic() - t_up)
 
             def restart(child: ProcessInfo) -> None:
@@ -363,10 +363,10 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
                     started(group.children, endpoint)  # the manifest shows the new pid
 
             deadline = time.monotonic() + opts.ready_timeout_s
-            while not set(expected) <= reported("ready", "done"):
+            while not set(expected) <= reported("ready", "running", "done"):
                 check()
                 if time.monotonic() > deadline:
-                    missing = sorted(set(expected) - reported("ready", "done"))
+                    missing = sorted(set(expected) - reported("ready", "running", "done"))
                     raise _RunFailed(f"not ready within {opts.ready_timeout_s:.0f} s: {missing}")
                 bus.pump(0.05)
             bus.publish(keys.status("orchestrator", 0),

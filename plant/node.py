@@ -181,7 +181,7 @@ class PlantNode:
         """The node's account."""
         return wire.StatusMessage(
             id=0, seq=self._seq, k=self.k, role="plant", state="done" if self.done else "running",
-            counters={"rejected": self.rejected,
+            counters={"rejected": self.rejected, "controls_held": len(self._controls),
                       **{f"deadline_misses/{i}": n for i, n in self.deadline_misses.items()},
                       **{f"failsafe_steps/{i}": n for i, n in self.failsafe_steps.items()},
                       **self.backend.counters()},
