@@ -44,6 +44,15 @@ class StepWatch:
         self.bus.close()
 
 
+def wait_for_step(port: int, run_id: str, k: int, timeout_s: float = 120.0) -> None:
+    """Until the run on the router at ``port`` has published the states of step k."""
+    watch = StepWatch(f"tcp/127.0.0.1:{port}", run_id)
+    try:
+        wait_for(lambda: watch.at_least(k), timeout_s, f"step {k}")
+    finally:
+        watch.close()
+
+
 def _pid(manifest: dict, role: str, id_: int) -> int:
     return next(p["pid"] for p in manifest["processes"] if (p["role"], p["id"]) == (role, id_))
 
@@ -96,11 +105,7 @@ def test_a_frozen_orchestrator_is_noticed_and_every_child_ends_by_itself(cli, tm
     up = cli("up", "--duration", "600", "--quiet", "--listen", f"tcp/127.0.0.1:{port}", "--run-id", run_id,
              out=tmp_path / "frozen-orchestrator")
     manifest = wait_for(lambda: (m := up.manifest()) and m.get("processes") and m, 60, "the processes")
-    watch = StepWatch(f"tcp/127.0.0.1:{port}", run_id)
-    try:
-        wait_for(lambda: watch.at_least(10), 120, "step 10")
-    finally:
-        watch.close()
+    wait_for_step(port, run_id, 10)
     children = [p["pid"] for p in manifest["processes"] if p.get("pid")]
     assert len(children) >= 8  # router, network, plant, five agents
     os.kill(up.proc.pid, signal.SIGSTOP)
@@ -126,11 +131,7 @@ def test_a_killed_agent_is_restarted_and_the_formation_recovers(cli, tmp_path: P
     up = cli("up", "--on-exit", "restart", "--duration", "40", "--quiet", "--listen", f"tcp/127.0.0.1:{port}",
              "--run-id", run_id, out=run_dir)
     wait_for(lambda: _agent_pid(up, 3), 60, "agent 3's pid")
-    watch = StepWatch(f"tcp/127.0.0.1:{port}", run_id)
-    try:
-        wait_for(lambda: watch.at_least(120), 120, "step 120")
-    finally:
-        watch.close()
+    wait_for_step(port, run_id, 120)
     first = _agent_pid(up, 3)
     os.kill(first, signal.SIGKILL)
     wait_for(lambda: _agent_pid(up, 3) not in (None, first), 30, "agent 3 started again")
@@ -172,11 +173,7 @@ def test_a_restarted_agent_in_a_realtime_run_leaves_its_vehicle_on_held_controls
     up = cli("up", "--on-exit", "restart", "--clock", "realtime", "--duration", "24", "--quiet",
              "--listen", f"tcp/127.0.0.1:{port}", "--run-id", run_id, out=run_dir)
     wait_for(lambda: _agent_pid(up, 3), 60, "agent 3's pid")
-    watch = StepWatch(f"tcp/127.0.0.1:{port}", run_id)
-    try:
-        wait_for(lambda: watch.at_least(40), 120, "step 40")
-    finally:
-        watch.close()
+    wait_for_step(port, run_id, 40)
     os.kill(_agent_pid(up, 3), signal.SIGKILL)
     assert up.wait(300) == 0, up.output()[-3000:]
     m = json.loads((run_dir / "metrics.json").read_text())
