@@ -68,7 +68,8 @@ def _parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated controllers")
     cmp_.add_argument("--out", type=Path, help="folder of the comparison (default: runs/<UTC time>-compare-<scenario>)")
 
-    rep = sub.add_parser("report", help="rebuild the figures, report.md and run.mcap of a run folder")
+    rep = sub.add_parser("report", help="rebuild the figures, report.md and run.mcap of a run folder (and, for a "
+                                        "killed run, its metrics and data from journal.msgpack)")
     rep.add_argument("run_dir", type=Path)
 
     # stress and bench live in their own modules: each adds its arguments and runs its command
@@ -148,15 +149,25 @@ def cmd_compare(ns: argparse.Namespace) -> int:
 
 
 def cmd_report(ns: argparse.Namespace) -> int:
-    """``report RUN_DIR``: rebuild figures, report and run.mcap from the run folder (older ones too)."""
+    """``report RUN_DIR``: rebuild figures, report and run.mcap from the run folder (older ones too); a folder
+    whose orchestrator was killed (manifest still ``running``) is first rebuilt from its journal."""
+    from orchestrator.journal import JOURNAL
     from orchestrator.metrics import compute_metrics
     from orchestrator.record import load_run
     from orchestrator.report import write_report
+    from orchestrator.run import recover_run
     from orchestrator.scene import write_mcap
 
-    rec = load_run(ns.run_dir)
     manifest = json.loads((ns.run_dir / "manifest.json").read_text())
-    print(write_report(ns.run_dir, rec, compute_metrics(rec), manifest))
+    if manifest.get("status") == "running" and (ns.run_dir / JOURNAL).exists():
+        rec, metrics, manifest = recover_run(ns.run_dir)
+        note = manifest["recovered"]
+        print(f"{ns.run_dir}: killed; rebuilt from {JOURNAL} (whole up to {note['journal_ends_at']}): steps "
+              f"0..{note['steps_complete']} of {note['steps']} complete")
+    else:
+        rec = load_run(ns.run_dir)
+        metrics = compute_metrics(rec)
+    print(write_report(ns.run_dir, rec, metrics, manifest))
     print(write_mcap(ns.run_dir, rec, manifest))
     return EXIT_OK
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -32,15 +33,20 @@ _RECORDED = {
 }
 
 
-def attach_recorder(bus: Bus, keys: KeySpace, recording: Recording) -> None:
-    """Record every state, telemetry, broadcast plan, link record and status message of the run."""
+def attach_recorder(bus: Bus, keys: KeySpace, recording: Recording,
+                    on_kept: Callable[[bytes], None] | None = None) -> None:
+    """Record every state, telemetry, broadcast plan, link record and status message of the run; ``on_kept`` gets
+    the payload of each message the recording kept (the journal)."""
 
     def on_message(key: str, payload: bytes) -> None:
         kind = key.removeprefix(keys.prefix + "/").split("/", 1)[0]
         try:
-            recording.add(wire.decode(payload, _RECORDED[kind]))
+            kept = recording.add(wire.decode(payload, _RECORDED[kind]))
         except wire.WireError as exc:
             log.debug("recorder rejected on %s: %s", key, exc)
+            return
+        if kept and on_kept is not None:
+            on_kept(payload)
 
     for key_expr in (keys.state("*"), keys.telemetry("*"), keys.tx("*"), keys.link_records(), keys.status("*", "*")):
         bus.subscribe(key_expr, on_message)

@@ -2,9 +2,9 @@
 
 The orchestrator starts a Zenoh router child on a loopback port (or joins ``--connect``), serves each process
 its config slice over a Zenoh queryable, spawns the processes in one process group it owns, waits until each
-has declared itself ready (no sleeps), says ``start``, records everything, and stops the group at the end,
-on Ctrl-C, or as soon as one process dies. Every child also watches the orchestrator's liveliness token and
-ends by itself if it disappears.
+has declared itself ready (no sleeps), says ``start``, records everything (appending it to the run's journal as
+it comes: ``orchestrator/journal.py``), and stops the group at the end, on Ctrl-C, or as soon as one process
+dies. Every child also watches the orchestrator's liveliness token and ends by itself if it disappears.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from network.bus import KeySpace, ZenohBus, ZenohOptions, free_tcp_port, open_se
 from network.config import to_mapping
 from orchestrator import px4_sitl
 from orchestrator.harness import attach_recorder, record_timing
+from orchestrator.journal import JOURNAL, Journal
 from orchestrator.record import Recording
 from orchestrator.scenario import Resolved
 
@@ -246,6 +247,7 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
     logs.mkdir(parents=True, exist_ok=True)
     keys = KeySpace(opts.run_id)
     rec = Recording(resolved.info)
+    journal = Journal(opts.run_dir / JOURNAL, resolved.info)
     group = _Group(logs)
     stop_reason: list[str] = []
     previous = {sig: signal.signal(sig, lambda s, _f: stop_reason.append(signal.Signals(s).name))
@@ -274,7 +276,7 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
                 payload = wire.encode_config(data)
                 bus.serve(keys.config(role, pid_), lambda payload=payload: payload)
             bus.declare_token(keys.alive("orchestrator", 0))
-            attach_recorder(bus, keys, rec)
+            attach_recorder(bus, keys, rec, journal.append)
 
             def reported(*states: str) -> set[tuple[str, int]]:
                 # from the recording itself: a second subscription could run later than the recorder's
@@ -309,6 +311,7 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
                     missing = sorted(set(expected) - reported("ready", "done"))
                     raise _RunFailed(f"not ready within {opts.ready_timeout_s:.0f} s: {missing}")
                 bus.pump(0.05)
+                journal.flush_if_due()
             bus.publish(keys.status("orchestrator", 0),
                         wire.encode(wire.StatusMessage(id=0, seq=0, k=0, role="orchestrator", state="start")))
             progress = _Progress(rec, opts.quiet)
@@ -317,11 +320,13 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
             while not (("plant", 0) in reported("done") and rec.steps_recorded >= steps):
                 check()
                 bus.pump(0.05)
+                journal.flush_if_due()  # the appends flush too; this covers a quiet bus
                 k = rec.steps_recorded
                 if on_step is not None:
                     on_step(rec)
                 if first_step is None and bool(rec.state_seen.any()):
                     first_step = time.monotonic()
+                    journal.mark("first_step")
                 if k != last_k:
                     last_k, last_progress = k, time.monotonic()
                 elif time.monotonic() - last_progress > opts.stall_timeout_s:
@@ -344,6 +349,7 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
         if status != "completed":
             _broadcast_stop(opts, keys, endpoint, status)
         group.stop(opts.stop_timeout_s)
+        journal.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     if failure:

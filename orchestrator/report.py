@@ -110,7 +110,21 @@ def _header(manifest: dict[str, Any], m: dict[str, Any]) -> list[str]:
     facts = ", ".join(f"{k} {_fmt(manifest.get(k))}" for k in keys if k in manifest)
     return [f"# Run {manifest.get('run_id', '')}", "",
             f"Scenario {_fmt(name)}, controller {m['controller']}, {m['steps']} steps "
-            f"({m['duration_s']:g} s); {facts}.", ""]
+            f"({m['duration_s']:g} s); {facts}.", "", *_recovered(manifest.get("recovered"))]
+
+
+def _recovered(note: dict[str, Any] | None) -> list[str]:
+    """The warning of a folder rebuilt from a killed run's journal (``report RUN_DIR``)."""
+    if not note:
+        return []
+    n = note["steps_complete"]
+    missing = ", ".join(note["missing_final_status"]) or "none"
+    return [f"**Rebuilt from `{note['from']}`**: the orchestrator ended without completing this run. The journal "
+            f"was whole up to {note['journal_ends_at']} ({note['journal_bytes']} bytes; {note['torn_bytes']} torn "
+            f"bytes dropped, {note['skipped_records']} records skipped). Steps 0..{n} of {note['steps']} are "
+            f"complete (t ≤ {note['t_complete_s']:g} s: every state of steps 0..{n}, every telemetry of steps "
+            f"0..{n - 1}); the rest of the run is missing, and so are the final counters (rejected, discarded, "
+            f"deadline misses) of the processes that never reported done: {missing}.", ""]
 
 
 def write_report(run_dir: Path, recording: Recording, metrics: dict[str, Any], manifest: dict[str, Any], *,

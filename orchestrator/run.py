@@ -1,5 +1,6 @@
 """One run end to end: the run folder, the manifest (written at start, completed at the end), the processes,
-the metrics, the time series, the message log, the plans, the figures, the report and run.mcap (SPEC section 3)."""
+the metrics, the time series, the message log, the plans, the figures, the report and run.mcap (SPEC section 3);
+and the rebuild of a folder whose orchestrator was killed, from its journal."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from typing import Any
 
 from network.config import ConfigError
 from network.runtime import EXIT_CONFIG, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
+from orchestrator.journal import JOURNAL, JournalContent, journal_in_use, read_journal, replay
 from orchestrator.launch import LaunchOptions, LaunchResult, ProcessInfo, run_processes
 from orchestrator.metrics import compute_metrics
 from orchestrator.record import Recording, save_run
@@ -117,6 +119,17 @@ def _now() -> str:
     return dt.datetime.now(dt.UTC).isoformat(timespec="milliseconds")
 
 
+def _iso(wall_s: float) -> str:
+    return dt.datetime.fromtimestamp(wall_s, dt.UTC).isoformat(timespec="milliseconds")
+
+
+def _write_json(path: Path, data: dict[str, Any]) -> None:
+    """Write atomically: a reader (or a kill) never sees half a file."""
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    tmp.replace(path)
+
+
 class Manifest:
     """``manifest.json``: written at the start, rewritten as the run goes, completed at the end."""
 
@@ -146,9 +159,7 @@ class Manifest:
 
     def write(self) -> None:
         """Write the manifest atomically."""
-        tmp = self.path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.data, indent=2))
-        tmp.replace(self.path)
+        _write_json(self.path, self.data)
 
     def processes(self, processes: list[ProcessInfo], endpoint: str) -> None:
         """Record the processes and the router endpoint."""
@@ -164,12 +175,63 @@ class Manifest:
         self.write()
 
 
-def write_metrics(run_dir: Path, rec: Recording) -> dict[str, Any]:
-    """metrics.json and the recorded data (timeseries.csv, messages.csv, recording.json); returns the metrics."""
+def write_metrics(run_dir: Path, rec: Recording, recovered: dict[str, Any] | None = None) -> dict[str, Any]:
+    """metrics.json and the recorded data (timeseries.csv, messages.csv, recording.json); returns the metrics.
+
+    ``recovered``: the note of a folder rebuilt from a killed run's journal, kept in metrics.json under that key.
+    """
     metrics = compute_metrics(rec)
+    if recovered is not None:
+        metrics["recovered"] = recovered
     (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     save_run(rec, run_dir)
     return metrics
+
+
+def _recovery_note(rec: Recording, content: JournalContent) -> dict[str, Any]:
+    """What a rebuilt folder holds: the complete steps, how much journal was whole, whose final counters are
+    missing (a process reports them only when the run stops)."""
+    n, info = rec.steps_recorded, rec.info
+    expected = [("network", 0), ("plant", 0), *(("agent", v) for v in info.vehicle_ids)]
+    final = {key for key, msg in rec.status.items() if msg.state in ("done", "error")}
+    return {
+        "from": JOURNAL,
+        "steps_complete": n,  # every state of steps 0..n and every telemetry of 0..n-1
+        "steps": info.steps,
+        "t_complete_s": n * info.dt_s,
+        "journal_ends_at": _iso(content.ended_at),
+        "journal_bytes": content.whole_bytes,
+        "torn_bytes": content.torn_bytes,
+        "skipped_records": content.skipped,
+        "missing_final_status": [f"{role}:{i}" for role, i in expected if (role, i) not in final],
+        "rebuilt_at": _now(),
+    }
+
+
+def recover_run(run_dir: Path) -> tuple[Recording, dict[str, Any], dict[str, Any]]:
+    """Rebuild a folder whose orchestrator ended without completing it (manifest still ``running``) from its
+    journal: metrics.json (with a ``recovered`` note), the recorded data, and the manifest marked ``killed`` with
+    the same note. Returns the recording, the metrics and the manifest.
+
+    Raises:
+        ConfigError: the orchestrator still holds the journal (the run goes on), the journal has no header, or
+            it holds no complete step (the manifest is marked all the same).
+    """
+    if journal_in_use(run_dir / JOURNAL):
+        raise ConfigError("RUN_DIR", f"{run_dir} is still being recorded: its orchestrator holds {JOURNAL}")
+    content = read_journal(run_dir / JOURNAL)
+    rec = replay(content)
+    note = _recovery_note(rec, content)
+    n = rec.steps_recorded
+    metrics = write_metrics(run_dir, rec, recovered=note) if n > 0 else {}
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    manifest.update({"status": "killed", "ended_at": note["journal_ends_at"], "recovered": note,
+                     "failure": f"the orchestrator ended without completing the run; rebuilt from {JOURNAL}: "
+                                f"steps 0..{n} of {rec.info.steps} complete"})
+    _write_json(run_dir / "manifest.json", manifest)  # last, like execute: a kill before it leaves "running"
+    if n == 0:
+        raise ConfigError("RUN_DIR", f"{JOURNAL} holds no complete step: nothing to report")
+    return rec, metrics, manifest
 
 
 def make_run_dir(run_dir: Path) -> None:
@@ -235,6 +297,8 @@ def execute(req: RunRequest) -> RunOutcome:
         if recorded and req.plots:
             write_report(run_dir, result.recording, metrics, manifest.data)  # draws the figures too
             write_mcap(run_dir, result.recording, manifest.data)
+        # all it holds is in the folder now: it is there for a killed orchestrator, and the folder stays as before
+        (run_dir / JOURNAL).unlink(missing_ok=True)
     code = {"completed": EXIT_OK, "diverged": EXIT_DIVERGED, "interrupted": EXIT_INTERRUPTED}.get(status, EXIT_FAILED)
     return RunOutcome(code, run_dir, status, metrics, result.recording, result.failure)
 
@@ -263,4 +327,4 @@ def _fmt(v: float | None) -> str:
     return "n/a" if v is None else f"{v:+.3f}"
 
 
-__all__ = ["EXIT_CONFIG", "RunOutcome", "RunRequest", "execute", "summary", "write_metrics"]
+__all__ = ["EXIT_CONFIG", "RunOutcome", "RunRequest", "execute", "recover_run", "summary", "write_metrics"]
