@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -196,6 +197,76 @@ def test_a_killed_orchestrator_leaves_no_process_behind(cli, tmp_path: Path) -> 
     os.kill(run.proc.pid, signal.SIGKILL)  # only the orchestrator; its children are in their own group
     run.proc.wait()
     wait_for(lambda: not any(pid_alive(p) for p in pids), 20, "the orphaned processes to end by themselves")
+
+
+class _StepClock:
+    """The wall time at which each step's state of vehicle 1 reached a session of the run (as the recorder's)."""
+
+    def __init__(self, endpoint: str, run_id: str, k_min: int) -> None:
+        self.arrived: dict[int, float] = {}
+        self.reached = threading.Event()
+        self.bus = ZenohBus(open_session(ZenohOptions(mode="client", connect=(endpoint,))), owns_session=True)
+
+        def on_state(_key: str, payload: bytes) -> None:
+            k = wire.decode(payload, wire.StateMessage).k
+            self.arrived.setdefault(k, time.monotonic())
+            if k >= k_min:
+                self.reached.set()
+
+        self.bus.subscribe(KeySpace(run_id).state(1), on_state)
+
+    def last_before(self, t: float) -> int:
+        return max((k for k, at in dict(self.arrived).items() if at <= t), default=-1)
+
+
+def test_a_killed_orchestrators_run_is_rebuilt_from_its_journal(cli, tmp_path: Path) -> None:
+    """SIGKILL the orchestrator of a lockstep run mid-way; its children stop by themselves; ``report`` rebuilds
+    the folder from journal.msgpack, equal to a clean run on the steps it covers, losing at most ~1 s."""
+    from orchestrator.journal import FLUSH_INTERVAL_S
+    from orchestrator.record import EXTRA_FIELDS, load_run
+    from orchestrator.scene import link_end_step
+
+    run_dir = tmp_path / "killed"
+    run = cli("up", "--quiet", out=run_dir)
+    clock = _StepClock(*_running(run), k_min=60)
+    with clock.bus:
+        assert clock.reached.wait(120), "the run did not reach step 60"
+        wait_for(lambda: (run_dir / "journal.msgpack").stat().st_size > 100_000, 30, "the journal to fill")
+        pids = run.child_pids()
+        t_kill = time.monotonic()
+        os.kill(run.proc.pid, signal.SIGKILL)  # the orchestrator only: its children are in their own group
+        run.proc.wait()
+        wait_for(lambda: not any(pid_alive(p) for p in pids), 20, "the orphaned processes to end by themselves")
+    assert json.loads((run_dir / "manifest.json").read_text())["status"] == "running"
+    rep = cli("report", str(run_dir))
+    assert rep.wait(120) == 0, rep.output()
+
+    manifest, m = json.loads((run_dir / "manifest.json").read_text()), _metrics(run_dir)
+    rec, clean = load_run(run_dir), harness_run("paper", "edmpc")[1]
+    n = rec.steps_recorded
+    assert manifest["status"] == "killed" and manifest["recovered"]["steps_complete"] == n == m["steps"]
+    assert m["recovered"]["steps"] == 300 and 0 < n < 300
+    assert "Rebuilt from `journal.msgpack`" in (run_dir / "report.md").read_text()
+    for name in ("timeseries.csv", "messages.csv", "plans.npz", "recording.json", "run.mcap", "top_view.png"):
+        assert (run_dir / name).exists(), name
+    # the rebuilt recording is the clean run's on the steps it covers (solve times are wall clock)
+    assert np.array_equal(rec.states[: n + 1], clean.states[: n + 1])
+    for name in ("thrust", "reference", "triggered", "reasons"):
+        assert np.array_equal(getattr(rec, name)[:n], getattr(clean, name)[:n]), name
+    for name in set(EXTRA_FIELDS) - {"solve_ms"}:
+        assert np.array_equal(rec.telemetry[name][:n], clean.telemetry[name][:n]), name
+    assert {key: p.k for key, p in rec.plans.items() if p.k < n} == {key: p.k for key, p in clean.plans.items()
+                                                                      if p.k < n}
+    assert ({key for key, r in rec.links.items() if link_end_step(r) < n}
+            == {key for key, r in clean.links.items() if link_end_step(r) < n})
+    # what the kill lost: the steps that had reached the run's sessions but not the journal
+    published = clock.last_before(t_kill)
+    lost_s = t_kill - clock.arrived[n + 1] if n < published else 0.0
+    after = max(clock.arrived) - published
+    print(f"SIGKILL at step {published}: the journal kept steps 0..{n}, lost {published - n} steps = "
+          f"{lost_s * 1e3:.1f} ms of the run's wall time (flush interval {FLUSH_INTERVAL_S} s, "
+          f"{manifest['recovered']['torn_bytes']} torn bytes); the orphans made {after} more steps before stopping")
+    assert lost_s <= 2 * FLUSH_INTERVAL_S
 
 
 def test_ctrl_c_stops_the_run_and_keeps_what_was_recorded(cli, tmp_path: Path) -> None:
