@@ -308,7 +308,8 @@ def decode(payload: bytes, expect: type[Message] | None = None, sender: int | No
         raise WireError("not a map")
     if body.get("v") != VERSION:
         raise WireError(f"schema version {body.get('v')!r} is not {VERSION}")
-    cls = MESSAGE_TYPES.get(body.get("t"))  # type: ignore[arg-type]
+    kind = body.get("t")
+    cls = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None  # a list or a map is no key: a TypeError
     if cls is None:
         raise WireError(f"unknown message type {body.get('t')!r:.40}")
     if expect is not None and cls is not expect:
