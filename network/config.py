@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import tomllib
 import types
 import typing
 from collections.abc import Mapping
@@ -29,6 +30,14 @@ def check(condition: bool, field: str, message: str) -> None:
     """Raise :class:`ConfigError` for ``field`` unless ``condition`` holds."""
     if not condition:
         raise ConfigError(field, message)
+
+
+def parse_toml(text: str, field: str, where: str) -> dict[str, Any]:
+    """The mapping of TOML ``text``; raises :class:`ConfigError` naming ``field`` if ``where`` is not valid TOML."""
+    try:
+        return tomllib.loads(text)
+    except (tomllib.TOMLDecodeError, RecursionError) as exc:  # tomllib recurses into nested arrays and tables
+        raise ConfigError(field, f"{where} is not valid TOML: {exc}") from None
 
 
 def _join(path: str, name: str | int) -> str:
@@ -82,8 +91,12 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
         check(
             isinstance(value, (int, float)) and not isinstance(value, bool), path, f"expected a number, got {value!r}"
         )
-        check(math.isfinite(value), path, f"expected a finite number, got {value!r}")
-        return float(value)
+        try:
+            number = float(value)
+        except OverflowError:  # an integer past the largest float (TOML integers have no bound in tomllib)
+            number = math.inf
+        check(math.isfinite(number), path, f"expected a finite number, got {value!r}")
+        return number
     if tp is str:
         check(isinstance(value, str), path, f"expected a string, got {value!r}")
         return value

@@ -84,7 +84,7 @@ def _external(text: str) -> tuple[tuple[str, int], ...]:
     out = []
     for item in filter(None, (t.strip() for t in text.split(","))):
         role, _, num = item.partition(":")
-        if role not in ("agent", "network", "plant") or not num.isdigit():
+        if role not in ("agent", "network", "plant") or not (num.isascii() and num.isdigit()):  # int() fails on "²"
             raise ConfigError("--external", f"{item!r} is not ROLE:ID with ROLE agent, network or plant")
         out.append((role, int(num)))
     return tuple(out)

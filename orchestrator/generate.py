@@ -157,7 +157,8 @@ def _toml_value(value: Any) -> str:
 def parse_name(name: str) -> FormationSpec:
     """``gen:SHAPE:N[:key=value,...]`` → the spec (keys: the fields of :class:`FormationSpec`)."""
     parts = name.removeprefix(PREFIX).split(":")
-    check(name.startswith(PREFIX) and len(parts) in (2, 3) and parts[1].isdigit(), "scenario",
+    digits = len(parts) > 1 and parts[1].isascii() and parts[1].isdigit()  # int() fails on "²"
+    check(name.startswith(PREFIX) and len(parts) in (2, 3) and digits, "scenario",
           f"{name!r} is not gen:SHAPE:N[:key=value,...] with SHAPE one of {', '.join(SHAPES)}")
     fields: dict[str, Any] = {"shape": parts[0], "vehicles": int(parts[1])}
     types = {"spacing_m": float, "spacing": float, "fanout": int, "start_scale": float,

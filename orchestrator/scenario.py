@@ -9,8 +9,8 @@ and every parameter of Section 5; ``extends = "NAME"`` inherits another scenario
 from __future__ import annotations
 
 import copy
+import math
 import re
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import resources
@@ -29,7 +29,7 @@ from agents.config import (
     TriggerConfig,
     TriggerKind,
 )
-from network.config import ConfigError, build, check, to_mapping
+from network.config import ConfigError, build, check, parse_toml, to_mapping
 from network.emulator import LinkSpec, NetworkConfig
 from network.profiles import parse_profile
 from orchestrator.record import RunInfo
@@ -183,6 +183,8 @@ class Scenario:
     def __post_init__(self) -> None:
         check(self.duration_s > 0, "duration_s", f"must be positive, got {self.duration_s}")
         check(self.dt_s > 0, "dt_s", f"must be positive, got {self.dt_s}")
+        check(math.isfinite(self.duration_s / self.dt_s), "duration_s",  # the step count must be an integer
+              f"{self.duration_s} s is too many steps of {self.dt_s} s")
         check(self.seed >= 0, "seed", f"must be >= 0, got {self.seed}")
         ids = [v.id for v in self.vehicles]
         check(len(ids) >= 1, "vehicles", "needs at least one vehicle")
@@ -247,10 +249,7 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
 def load_mapping(name_or_path: str, _depth: int = 0) -> dict[str, Any]:
     """The raw scenario mapping with ``extends`` resolved."""
     text, where = _scenario_text(name_or_path)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("scenario", f"{where} is not valid TOML: {exc}") from None
+    data = parse_toml(text, "scenario", where)
     parent = data.pop("extends", None)
     if parent is not None:
         check(isinstance(parent, str), "extends", f"must be a scenario name, got {parent!r}")
@@ -267,8 +266,8 @@ def parse_override(assignment: str) -> tuple[list[str], Any]:
     key, sep, raw = assignment.partition("=")
     check(bool(sep) and bool(key.strip()), "--set", f"{assignment!r} is not dotted.key=value")
     try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
+        value = parse_toml(f"v = {raw.strip()}", "--set", assignment)["v"]
+    except ConfigError:
         check(bool(_BARE_WORD.fullmatch(raw.strip())), "--set", f"{assignment!r}: the value is not a TOML literal")
         value = raw.strip()
     return key.strip().split("."), value
@@ -281,7 +280,7 @@ def apply_override(data: dict[str, Any], path: list[str], value: Any) -> None:
     for n, part in enumerate(path):
         last = n == len(path) - 1
         if isinstance(node, list):
-            check(part.isdigit() and int(part) < len(node), dotted,
+            check(part.isascii() and part.isdigit() and int(part) < len(node), dotted,  # int() fails on "²"
                   f"{part!r} is not an index of a list of {len(node)}")
             if last:
                 node[int(part)] = value

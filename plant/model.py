@@ -11,7 +11,6 @@ Input: the four motor thrusts F1..F4 (N), mapped to U = [U1 U2 U3 U4] by the all
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -20,7 +19,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from network.config import ConfigError, build, check
+from network.config import ConfigError, build, check, parse_toml
 
 NX = 12
 NU = 4
@@ -83,7 +82,7 @@ def load_airframe(name_or_path: str) -> Airframe:
         if not res.is_file():
             raise ConfigError("airframe", f"no airframe {name_or_path!r} (no file plant/airframes/{name_or_path}.toml)")
         text = res.read_text()
-    return build(Airframe, tomllib.loads(text), "airframe")
+    return build(Airframe, parse_toml(text, "airframe", name_or_path), "airframe")
 
 
 def allocation_matrix(af: Airframe) -> np.ndarray:

@@ -291,6 +291,7 @@ def test_ctrl_c_stops_the_run_and_keeps_what_was_recorded(cli, tmp_path: Path) -
         (["--scenario", "no-such-scenario"], "scenario"),
         (["--set", "disturbance.gusts.4.t0_s=1"], "disturbance.gusts"),
         (["--external", "drone:1"], "--external"),
+        (["--external", "agent:²"], "--external"),  # a digit to str.isdigit, not to int()
     ],
 )
 def test_bad_input_exits_2_naming_the_field(args: list[str], field: str, tmp_path: Path) -> None:
