@@ -231,7 +231,8 @@ def test_a_killed_orchestrators_run_is_rebuilt_from_its_journal(cli, tmp_path: P
     clock = _StepClock(*_running(run), k_min=60)
     with clock.bus:
         assert clock.reached.wait(120), "the run did not reach step 60"
-        wait_for(lambda: (run_dir / "journal.msgpack").stat().st_size > 100_000, 30, "the journal to fill")
+        journal = run_dir / "journal.msgpack"
+        wait_for(lambda: journal.exists() and journal.stat().st_size > 100_000, 30, "the journal to fill")
         pids = run.child_pids()
         t_kill = time.monotonic()
         os.kill(run.proc.pid, signal.SIGKILL)  # the orchestrator only: its children are in their own group
