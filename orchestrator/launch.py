@@ -247,7 +247,6 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
     logs.mkdir(parents=True, exist_ok=True)
     keys = KeySpace(opts.run_id)
     rec = Recording(resolved.info)
-    journal = Journal(opts.run_dir / JOURNAL, resolved.info)
     group = _Group(logs)
     stop_reason: list[str] = []
     previous = {sig: signal.signal(sig, lambda s, _f: stop_reason.append(signal.Signals(s).name))
@@ -262,6 +261,7 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
     status, failure = "failed", ""
     first_step: float | None = None
     t_end: float | None = None
+    journal = Journal(opts.run_dir / JOURNAL, resolved.info)
     try:
         if opts.connect is None:
             router = group.spawn("router", 0, _command("router", 0, opts.run_id, endpoint), stdout=subprocess.PIPE,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import msgpack
@@ -129,3 +130,17 @@ def test_replay_makes_the_recording_the_messages_make(tmp_path: Path) -> None:
     assert rebuilt.links == direct.links and rebuilt.status == direct.status
     assert rebuilt.plans.keys() == direct.plans.keys()
     assert rebuilt.timing["wall_s"] >= 0 and rebuilt.timing["startup_s"] >= 0
+
+
+def test_report_refuses_a_live_run_and_marks_a_killed_one_with_no_step(tmp_path: Path) -> None:
+    from orchestrator.__main__ import main
+
+    (tmp_path / "manifest.json").write_text(json.dumps({"run_id": "r", "status": "running"}))
+    journal = Journal(tmp_path / "journal.msgpack", INFO)
+    assert main(["report", str(tmp_path)]) == 2  # its orchestrator holds the journal: the run goes on
+    assert json.loads((tmp_path / "manifest.json").read_text())["status"] == "running"
+    journal.close()  # as a kill before the first step would
+    assert main(["report", str(tmp_path)]) == 2  # nothing to report
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert manifest["status"] == "killed" and manifest["recovered"]["steps_complete"] == 0
+    assert not (tmp_path / "metrics.json").exists()
