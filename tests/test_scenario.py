@@ -93,3 +93,10 @@ def test_scenario_file_path_and_extends(tmp_path: Path) -> None:
         load_scenario(str(bad))
     with pytest.raises(ConfigError, match="no scenario 'nope'"):
         load_scenario("nope")
+
+
+def test_a_bad_airframe_file_is_a_config_error(tmp_path: Path) -> None:
+    path = tmp_path / "frame.toml"
+    path.write_text("arm_m = = 0.2")  # its TOMLDecodeError escaped the loader once
+    with pytest.raises(ConfigError, match="^airframe: .* is not valid TOML"):
+        resolve(load_scenario("paper", (f'airframe="{path}"',)))
