@@ -13,12 +13,14 @@ import contextlib
 import dataclasses
 import json
 import logging
+import os
 import queue
 import socket
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
+from pathlib import Path
 from typing import Any, Literal, Protocol, get_args
 
 import zenoh
@@ -33,6 +35,50 @@ MODES: tuple[str, ...] = get_args(Mode)
 Callback = Callable[[str, bytes], None]
 Id = int | str  # a vehicle id (or a role name), or a wildcard "*" / "**"
 _FORBIDDEN = set("/*$?#")
+CA_FILE = "ca.pem"  # in a --tls-dir: the run's CA certificate
+
+
+def identity(role: str, id_: int) -> str:
+    """A process's identity, ``<role>-<id>`` (``agent-3``): its certificate's common name in secure mode."""
+    return f"{role}-{id_}"
+
+
+def tls_file_names(identity: str) -> tuple[str, str]:
+    """The certificate's and the private key's file names of ``identity`` (``agent-3``) in a ``--tls-dir``."""
+    return f"{identity}.pem", f"{identity}.key"
+
+
+@dataclasses.dataclass(frozen=True)
+class TlsFiles:
+    """Mutual TLS of one process (secure mode): paths of the run's CA certificate and of the process's own
+    certificate and private key. Only the paths go into the Zenoh config; Zenoh reads the files.
+
+    Attributes:
+        ca: the CA certificate that the other end's certificate must be signed by.
+        certificate: this process's certificate (its common name is the identity the router's ACL knows).
+        private_key: its private key (a file of mode 0600).
+    """
+
+    ca: str
+    certificate: str
+    private_key: str
+
+
+def tls_files(directory: str | Path, identity: str) -> TlsFiles:
+    """The TLS files of ``identity`` in ``directory`` (a run's ``secrets/``, or a copy of what is yours).
+
+    Raises:
+        ConfigError: for ``--tls-dir``: a file is missing, or the key can be read by others than its owner.
+    """
+    folder = Path(directory).expanduser().resolve()
+    cert_name, key_name = tls_file_names(identity)
+    files = TlsFiles(str(folder / CA_FILE), str(folder / cert_name), str(folder / key_name))
+    for path in (files.ca, files.certificate, files.private_key):
+        if not os.access(path, os.R_OK):
+            raise ConfigError("--tls-dir", f"{path} is missing or unreadable (the files of {identity} are expected)")
+    if (mode := os.stat(files.private_key).st_mode & 0o777) & 0o077:
+        raise ConfigError("--tls-dir", f"{files.private_key} has mode {mode:04o}: a private key must be 0600")
+    return files
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +94,7 @@ class ZenohOptions:
         cfg: ``KEY:VALUE`` overrides applied last: KEY a config path, VALUE JSON5
             (``transport/unicast/max_links:2``).
         no_multicast_scouting: turn multicast scouting off, so runs on one LAN never find each other.
+        tls: secure mode: mutual TLS with these files, on ``tls/`` endpoints only (every endpoint must be one).
     """
 
     mode: Mode | None = "client"
@@ -56,10 +103,16 @@ class ZenohOptions:
     config_file: str | None = None
     cfg: tuple[str, ...] = ()
     no_multicast_scouting: bool = True
+    tls: TlsFiles | None = None
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
             raise ConfigError("mode", f"{self.mode!r} is not one of {', '.join(MODES)}")
+        if self.tls is not None:
+            for name, endpoints in (("--connect", self.connect), ("--listen", self.listen)):
+                for endpoint in endpoints:
+                    if not endpoint.startswith("tls/"):
+                        raise ConfigError(name, f"{endpoint!r}: with --tls-dir every endpoint is tls/HOST:PORT")
 
 
 def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
@@ -104,6 +157,14 @@ def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
         conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
     if opts.no_multicast_scouting:
         conf.insert_json5("scouting/multicast/enabled", "false")
+    if opts.tls is not None:
+        tls = {"root_ca_certificate": opts.tls.ca, "enable_mtls": True,
+               "connect_certificate": opts.tls.certificate, "connect_private_key": opts.tls.private_key}
+        if opts.mode == "router":
+            tls |= {"listen_certificate": opts.tls.certificate, "listen_private_key": opts.tls.private_key}
+        conf.insert_json5("transport/link/protocols", json.dumps(["tls"]))  # no other link, in or out
+        for name, value in tls.items():
+            conf.insert_json5(f"transport/link/tls/{name}", json.dumps(value))
     for item in opts.cfg:
         key, sep, value = item.partition(":")  # the first ':' only: values may hold endpoints
         if not (sep and key and value):
@@ -122,15 +183,25 @@ def open_session(opts: ZenohOptions) -> zenoh.Session:
 
 
 @contextlib.contextmanager
-def start_router(listen_endpoint: str, *, cfg: tuple[str, ...] = ()) -> Iterator[zenoh.Session]:
+def start_router(listen_endpoint: str, *, cfg: tuple[str, ...] = (), tls: TlsFiles | None = None,
+                 access_control: Mapping[str, Any] | None = None) -> Iterator[zenoh.Session]:
     """Run an in-process Zenoh router on ``listen_endpoint`` (e.g. ``tcp/127.0.0.1:7447``) while in the block.
 
     It skips the scouting delay at opening (0.5 s by default): there is no multicast scouting to wait for.
 
+    Args:
+        listen_endpoint: where to listen (``tls/127.0.0.1:7447`` with ``tls``).
+        cfg: further ``KEY:VALUE`` overrides.
+        tls: secure mode: the router's certificate and the CA its clients' certificates must be signed by.
+        access_control: Zenoh's ``access_control`` section (``orchestrator.secure.access_control``).
+
     Raises:
         zenoh.ZError: the endpoint cannot be listened on (e.g. the port is taken).
+        ConfigError: the TLS files or the access control are rejected.
     """
-    opts = ZenohOptions(mode="router", listen=(listen_endpoint,), cfg=("scouting/delay:0", *cfg))
+    if access_control is not None:
+        cfg = (*cfg, f"access_control:{json.dumps(access_control)}")
+    opts = ZenohOptions(mode="router", listen=(listen_endpoint,), cfg=("scouting/delay:0", *cfg), tls=tls)
     with open_session(opts) as session:
         log.info("zenoh: router %s listening on %s", session.zid(), listen_endpoint)
         yield session

@@ -9,6 +9,7 @@ for longer than the grace period (so no process outlives a killed orchestrator).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import signal
 import sys
@@ -17,8 +18,19 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+import zenoh
+
 from network import wire
-from network.bus import KeySpace, ZenohBus, ZenohOptions, add_zenoh_args, open_session, zenoh_options_from_args
+from network.bus import (
+    KeySpace,
+    ZenohBus,
+    ZenohOptions,
+    add_zenoh_args,
+    identity,
+    open_session,
+    tls_files,
+    zenoh_options_from_args,
+)
 from network.config import ConfigError
 
 log = logging.getLogger(__name__)
@@ -55,6 +67,8 @@ class ProcessOptions:
         config_timeout_s: how long to wait for the orchestrator to serve the config slice (s).
         orphan_grace_s: how long the process outlives the orchestrator's liveliness token (s).
         log_level: logging level name.
+        tls_dir: secure mode: the folder of the run's CA certificate and of this process's certificate and key
+            (``<role>-<id>.pem``, ``<role>-<id>.key``); None: plain TCP.
     """
 
     role: str
@@ -64,6 +78,23 @@ class ProcessOptions:
     config_timeout_s: float = 30.0
     orphan_grace_s: float = 2.0
     log_level: str = "INFO"
+    tls_dir: str | None = None
+
+    @property
+    def identity(self) -> str:
+        """``<role>-<id>``: the common name of the process's certificate in secure mode."""
+        return identity(self.role, self.id)
+
+    def session_options(self) -> ZenohOptions:
+        """The Zenoh options, with this process's TLS files in secure mode.
+
+        Raises:
+            ConfigError: naming ``--tls-dir`` (a file missing, a key readable by others) or the endpoint
+                option (a ``tcp/`` endpoint in secure mode).
+        """
+        if self.tls_dir is None:
+            return self.zenoh
+        return dataclasses.replace(self.zenoh, tls=tls_files(self.tls_dir, self.identity))
 
 
 def process_parser(role: str, description: str, with_id: bool) -> argparse.ArgumentParser:
@@ -77,6 +108,9 @@ def process_parser(role: str, description: str, with_id: bool) -> argparse.Argum
                         help="seconds to outlive the orchestrator's liveliness token (2)")
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     add_zenoh_args(parser)
+    parser.add_argument("--tls-dir", metavar="DIR",
+                        help="secure mode: mutual TLS with DIR's ca.pem and this process's ROLE-ID.pem and ROLE-ID.key "
+                             "(mode 0600); the endpoints are then tls/HOST:PORT")
     return parser
 
 
@@ -90,6 +124,7 @@ def options_from_args(role: str, ns: argparse.Namespace) -> ProcessOptions:
         config_timeout_s=ns.config_timeout,
         orphan_grace_s=ns.orphan_grace,
         log_level=ns.log_level,
+        tls_dir=ns.tls_dir,
     )
 
 
@@ -117,10 +152,13 @@ def run_process(opts: ProcessOptions, make_node: Callable[[dict[str, Any], Zenoh
         signal.signal(sig, lambda signum, _frame: stop.set(signal.Signals(signum).name, True))
     try:
         keys = KeySpace(opts.run_id)
-        session = open_session(opts.zenoh)
+        session = open_session(opts.session_options())
     except ConfigError as exc:
         log.error("bad configuration: %s", exc)
         return EXIT_CONFIG
+    except zenoh.ZError as exc:  # no router there, or (secure mode) the TLS handshake refused
+        log.error("cannot join the router %s: %s", ", ".join(opts.zenoh.connect) or "(config)", exc)
+        return EXIT_FAILED
     with ZenohBus(session, inbox=True, owns_session=True) as bus:
         payload = bus.query(keys.config(opts.role, opts.id), opts.config_timeout_s)
         if payload is None:

@@ -155,7 +155,7 @@ def main(opts: ProcessOptions, sitl: Path, work: Path) -> int:
         signal.signal(sig, lambda signum, _frame: stopped.append(signal.Signals(signum).name))
     keys = KeySpace(opts.run_id)
     try:
-        session = open_session(opts.zenoh)
+        session = open_session(opts.session_options())
     except ConfigError as exc:
         log.error("bad configuration: %s", exc)
         return EXIT_CONFIG
