@@ -40,6 +40,9 @@ def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no live progress")
     p.add_argument("--ready-timeout", type=float, default=120.0, metavar="S",
                    help="seconds every process may take to become ready (120; PX4 start-up can need more)")
+    p.add_argument("--secure", action="store_true",
+                   help="secure mode: a CA and one certificate per process for the run (in RUN/secrets/), the router "
+                        "on tls/ with mutual TLS, and access control: each process puts and reads only its own keys")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -127,7 +130,7 @@ def cmd_up(ns: argparse.Namespace) -> int:
     outcome = execute(RunRequest(scenario=sc, out=ns.out, run_id=ns.run_id, listen=ns.listen, connect=ns.connect,
                                  external=_external(ns.external), quiet=ns.quiet,
                                  live_port=ns.live_port if ns.live else None,
-                                 timeouts={"ready_timeout_s": ns.ready_timeout}))
+                                 timeouts={"ready_timeout_s": ns.ready_timeout}, secure=ns.secure))
     print(summary(outcome))
     return outcome.exit_code
 
@@ -144,7 +147,7 @@ def cmd_compare(ns: argparse.Namespace) -> int:
     for sc in scenarios.values():
         _check_plant(sc)
     return compare(scenarios, ns.out, quiet=ns.quiet, listen=ns.listen, connect=ns.connect,
-                   ready_timeout_s=ns.ready_timeout)
+                   ready_timeout_s=ns.ready_timeout, secure=ns.secure)
 
 
 def cmd_report(ns: argparse.Namespace) -> int:

@@ -11,7 +11,7 @@ from orchestrator.scenario import Scenario
 
 
 def compare(scenarios: dict[str, Scenario], out: Path | None, quiet: bool = False, listen: str | None = None,
-            connect: str | None = None, ready_timeout_s: float = 120.0) -> int:
+            connect: str | None = None, ready_timeout_s: float = 120.0, secure: bool = False) -> int:
     """Run each controller's scenario through the processes, one after the other; 3 if a run failed."""
     first = next(iter(scenarios.values()))
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
@@ -21,7 +21,7 @@ def compare(scenarios: dict[str, Scenario], out: Path | None, quiet: bool = Fals
     worst = 0
     for controller, sc in scenarios.items():
         outcome = execute(RunRequest(scenario=sc, out=out / controller, quiet=quiet, listen=listen, connect=connect,
-                                     timeouts={"ready_timeout_s": ready_timeout_s}))
+                                     timeouts={"ready_timeout_s": ready_timeout_s}, secure=secure))
         print(summary(outcome))
         if outcome.recording is not None and outcome.metrics:
             runs[controller] = (outcome.recording, outcome.metrics)

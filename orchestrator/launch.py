@@ -5,6 +5,10 @@ its config slice over a Zenoh queryable, spawns the processes in one process gro
 has declared itself ready (no sleeps), says ``start``, records everything, and stops the group at the end,
 on Ctrl-C, or as soon as one process dies. Every child also watches the orchestrator's liveliness token and
 ends by itself if it disappears.
+
+With ``secure`` (``up --secure``), the run gets its own CA and certificates in ``<run>/secrets/`` first, the
+router listens on ``tls/`` with mutual TLS and the run's access control (``orchestrator.secure``), every child
+gets ``--tls-dir`` (a path, never key material), and the private keys are deleted when the run is over.
 """
 
 from __future__ import annotations
@@ -24,9 +28,9 @@ from typing import Any
 import numpy as np
 
 from network import wire
-from network.bus import KeySpace, ZenohBus, ZenohOptions, free_tcp_port, open_session
-from network.config import to_mapping
-from orchestrator import px4_sitl
+from network.bus import KeySpace, TlsFiles, ZenohBus, ZenohOptions, free_tcp_port, open_session, tls_files
+from network.config import ConfigError, to_mapping
+from orchestrator import px4_sitl, secure
 from orchestrator.harness import attach_recorder, record_timing
 from orchestrator.record import Recording
 from orchestrator.scenario import Resolved
@@ -50,6 +54,7 @@ class LaunchOptions:
         stall_timeout_s: lockstep: how long the run may make no progress before it is declared failed (s).
         quiet: no live progress.
         px4_sitl: a PX4 SITL build folder: start one autopilot per vehicle from it (None: they run already).
+        secure: secure mode: a CA and certificates for the run, mutual TLS and access control at the router.
     """
 
     run_dir: Path
@@ -62,6 +67,18 @@ class LaunchOptions:
     stall_timeout_s: float = 60.0
     quiet: bool = False
     px4_sitl: Path | None = None
+    secure: bool = False
+
+    def __post_init__(self) -> None:
+        if self.secure and self.connect is not None:
+            raise ConfigError("--connect", "secure mode starts the run's own router: it cannot join another one")
+        if self.secure and self.listen is not None and not self.listen.startswith("tls/"):
+            raise ConfigError("--listen", f"{self.listen!r}: secure mode listens on tls/HOST:PORT")
+
+    @property
+    def tls_dir(self) -> Path | None:
+        """The run's private folder of certificates and keys in secure mode (None otherwise)."""
+        return self.run_dir / secure.SECRETS_DIR if self.secure else None
 
 
 @dataclass
@@ -114,14 +131,44 @@ def config_slices(resolved: Resolved) -> dict[tuple[str, int], dict[str, Any]]:
     return slices
 
 
-def _command(role: str, pid: int, run_id: str, endpoint: str) -> list[str]:
+def _command(role: str, pid: int, run_id: str, endpoint: str, tls_dir: Path | None = None) -> list[str]:
     module = {"router": "orchestrator.router", "network": "network", "plant": "plant", "agent": "agents"}[role]
     cmd = [sys.executable, "-m", module, "--run", run_id]
+    if tls_dir is not None:  # a path: the key material stays in the files
+        cmd += ["--tls-dir", str(tls_dir)]
     if role == "router":
+        if tls_dir is not None:
+            cmd += ["--access-control", str(tls_dir / secure.POLICY_FILE)]
         return [*cmd, "--listen", endpoint]
     if role == "agent":
         cmd += ["--id", str(pid)]
     return [*cmd, "--connect", endpoint]
+
+
+def _endpoint_host(endpoint: str) -> str:
+    """``HOST`` of ``PROTO/HOST:PORT`` (IPv6 brackets removed)."""
+    host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0]
+    return host[1:-1] if host.startswith("[") and host.endswith("]") else host
+
+
+def prepare_secure(resolved: Resolved, opts: LaunchOptions, endpoint: str) -> Path:
+    """Secure mode: the run's CA, one certificate per identity and the router's policy in ``opts.tls_dir``.
+
+    The router's certificate names ``localhost``, 127.0.0.1, ::1 and the host of ``endpoint`` (unless it is a
+    wildcard address), the names a client may connect by.
+    """
+    assert opts.tls_dir is not None
+    rights = secure.run_rights(KeySpace(opts.run_id), resolved)
+    host = _endpoint_host(endpoint)
+    hosts = secure.ROUTER_HOSTS + (() if host in (*secure.ROUTER_HOSTS, "0.0.0.0", "::") else (host,))
+    secure.make_pki(opts.tls_dir, [secure.ROUTER, *rights], opts.run_id, hosts=hosts)
+    secure.write_policy(opts.tls_dir, secure.access_control(rights))
+    return opts.tls_dir
+
+
+def _session_options(endpoint: str, tls: TlsFiles | None) -> ZenohOptions:
+    """The orchestrator's own session: a client of the run's router."""
+    return ZenohOptions(mode="client", connect=(endpoint.replace("0.0.0.0", "127.0.0.1"),), tls=tls)
 
 
 class _Group:
@@ -251,7 +298,8 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
     previous = {sig: signal.signal(sig, lambda s, _f: stop_reason.append(signal.Signals(s).name))
                 for sig in (signal.SIGINT, signal.SIGTERM)}
     t_up = time.monotonic()
-    endpoint = opts.connect or opts.listen or f"tcp/127.0.0.1:{free_tcp_port()}"
+    endpoint = opts.connect or opts.listen or f"{'tls' if opts.secure else 'tcp'}/127.0.0.1:{free_tcp_port()}"
+    tls: TlsFiles | None = None
     external = set(opts.external)
     autopilots = []
     if opts.px4_sitl is not None:
@@ -261,14 +309,14 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
     first_step: float | None = None
     t_end: float | None = None
     try:
+        if opts.tls_dir is not None:
+            tls = tls_files(prepare_secure(resolved, opts, endpoint), secure.ORCHESTRATOR.name)
         if opts.connect is None:
-            router = group.spawn("router", 0, _command("router", 0, opts.run_id, endpoint), stdout=subprocess.PIPE,
-                                 signalled=True)
+            router = group.spawn("router", 0, _command("router", 0, opts.run_id, endpoint, opts.tls_dir),
+                                 stdout=subprocess.PIPE, signalled=True)
             if not wait_line(router.popen, b"ready", opts.ready_timeout_s):  # type: ignore[arg-type]
                 raise _RunFailed(f"the Zenoh router did not come up on {endpoint} (see logs/router-0.log)")
-        connect = endpoint.replace("0.0.0.0", "127.0.0.1")
-        with ZenohBus(open_session(ZenohOptions(mode="client", connect=(connect,))), inbox=True,
-                      owns_session=True) as bus:
+        with ZenohBus(open_session(_session_options(endpoint, tls)), inbox=True, owns_session=True) as bus:
             slices = config_slices(resolved)
             for (role, pid_), data in slices.items():
                 payload = wire.encode_config(data)
@@ -284,14 +332,15 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
                 group.spawn("px4", ap.vehicle, list(ap.command), cwd=ap.cwd, env=ap.env, signalled=True)
             for role, pid_ in expected:
                 if (role, pid_) not in external:
-                    group.spawn(role, pid_, _command(role, pid_, opts.run_id, endpoint))
+                    group.spawn(role, pid_, _command(role, pid_, opts.run_id, endpoint, opts.tls_dir))
             for role, pid_ in sorted(external):
                 group.children.append(ProcessInfo(role, pid_, None, ["(started by hand)"], external=True))
             if started is not None:
                 started(group.children, endpoint)
             if external and not opts.quiet:
                 print(f"waiting for {', '.join(f'{r}:{i}' for r, i in sorted(external))} on {endpoint} "
-                      f"(run id {opts.run_id})", flush=True)
+                      f"(run id {opts.run_id}"
+                      + (f"; start them with --tls-dir {opts.tls_dir}" if opts.tls_dir else "") + ")", flush=True)
 
             def check() -> None:
                 if stop_reason:
@@ -342,8 +391,10 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
         t_end = t_end or time.monotonic()
         record_timing(rec, t_end - (first_step or t_end), (first_step or t_end) - t_up)
         if status != "completed":
-            _broadcast_stop(opts, keys, endpoint, status)
+            _broadcast_stop(keys, _session_options(endpoint, tls), status)
         group.stop(opts.stop_timeout_s)
+        if opts.tls_dir is not None:
+            secure.remove_keys(opts.tls_dir)  # worthless once the router is gone (the CA's key was never kept)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     if failure:
@@ -363,14 +414,13 @@ def _stop_all(bus: ZenohBus, keys: KeySpace, reason: str) -> None:
     bus.publish(keys.stop(), wire.encode(wire.StopMessage(id=0, seq=0, k=0, reason=reason)))
 
 
-def _broadcast_stop(opts: LaunchOptions, keys: KeySpace, endpoint: str, reason: str) -> None:
+def _broadcast_stop(keys: KeySpace, session: ZenohOptions, reason: str) -> None:
     """Tell every process of the run to stop, on a fresh session (the run's may be gone)."""
     try:
-        with ZenohBus(open_session(ZenohOptions(mode="client", connect=(endpoint.replace("0.0.0.0", "127.0.0.1"),))),
-                      owns_session=True) as bus:
+        with ZenohBus(open_session(session), owns_session=True) as bus:
             _stop_all(bus, keys, reason)
     except Exception as exc:  # the router may be gone: the children then stop on the lost liveliness token
         log.debug("stop broadcast failed: %s", exc)
 
 
-__all__ = ["LaunchOptions", "LaunchResult", "ProcessInfo", "config_slices", "run_processes"]
+__all__ = ["LaunchOptions", "LaunchResult", "ProcessInfo", "config_slices", "prepare_secure", "run_processes"]

@@ -3,6 +3,10 @@
 A session of eclipse-zenoh itself in router mode: nothing else to install. It prints ``ready`` once it
 listens, and ends on SIGINT/SIGTERM or once the orchestrator's liveliness token has been gone for the grace
 period, so a killed orchestrator leaves no router behind.
+
+Secure mode (``--tls-dir DIR --access-control FILE``, as ``up --secure`` starts it): it listens on a ``tls/``
+endpoint with DIR's ``router-0`` certificate, accepts only clients whose certificates the run's CA signed
+(mutual TLS), and enforces FILE's access control (``orchestrator.secure.access_control``).
 """
 
 from __future__ import annotations
@@ -13,33 +17,57 @@ import signal
 import sys
 import threading
 import time
+from pathlib import Path
 
-from network.bus import KeySpace, ZenohBus, start_router
+import zenoh
+
+from network.bus import KeySpace, ZenohBus, identity, start_router, tls_files
+from network.config import ConfigError
+from network.runtime import EXIT_CONFIG, EXIT_FAILED
+from orchestrator.secure import read_policy
 
 log = logging.getLogger(__name__)
 
 
-def main(listen: str, run_id: str, grace_s: float) -> int:
-    """Run the router until stopped or orphaned."""
+def main(listen: str, run_id: str, grace_s: float, tls_dir: Path | None = None,
+         access_control: Path | None = None) -> int:
+    """Run the router until stopped or orphaned (secure with ``tls_dir`` and ``access_control``)."""
     logging.basicConfig(level="INFO", stream=sys.stderr, format="%(asctime)s router %(levelname)s: %(message)s")
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    keys = KeySpace(run_id)
+    try:
+        keys = KeySpace(run_id)
+        if (tls_dir is None) != (access_control is None):
+            raise ConfigError("--tls-dir", "secure mode needs both --tls-dir and --access-control")
+        tls = None if tls_dir is None else tls_files(tls_dir, identity("router", 0))
+        policy = None if access_control is None else read_policy(access_control)
+        with start_router(listen, tls=tls, access_control=policy) as session:
+            log.info("router listening on %s for run %s%s", listen, run_id,
+                     " with mutual TLS and access control" if tls is not None else "")
+            return _serve(session, keys, grace_s, stop)
+    except ConfigError as exc:
+        log.error("bad configuration: %s", exc)
+        return EXIT_CONFIG
+    except zenoh.ZError as exc:
+        log.error("cannot listen on %s: %s", listen, exc)
+        return EXIT_FAILED
+
+
+def _serve(session: zenoh.Session, keys: KeySpace, grace_s: float, stop: threading.Event) -> int:
     gone_at: list[float | None] = [None]
     run_over = threading.Event()
 
     def on_orchestrator(_key: str, alive: bool) -> None:
         gone_at[0] = None if alive else time.monotonic()
 
-    with start_router(listen) as session, ZenohBus(session) as bus:
+    with ZenohBus(session) as bus:
         bus.declare_token(keys.alive("router", 0))
         bus.watch_liveliness(keys.alive("orchestrator", "*"), on_orchestrator)
         # The run's stop message: the run is over, so going away with the orchestrator is then a normal exit.
         # (The router stays up after it: the processes still send their final statuses through it.)
         bus.subscribe(keys.stop(), lambda _key, _payload: run_over.set())
         print("ready", flush=True)
-        log.info("router listening on %s for run %s", listen, run_id)
         while not stop.wait(0.1):
             if gone_at[0] is not None and time.monotonic() - gone_at[0] > grace_s:
                 if run_over.is_set():
@@ -56,9 +84,13 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", required=True, help="endpoint to listen on, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--run", required=True, help="the run id")
     p.add_argument("--orphan-grace", type=float, default=2.0, help="seconds to outlive the orchestrator")
+    p.add_argument("--tls-dir", type=Path, metavar="DIR",
+                   help="secure mode: DIR's ca.pem and router-0.pem/.key; the endpoint is then tls/HOST:PORT")
+    p.add_argument("--access-control", type=Path, metavar="FILE",
+                   help="secure mode: the access_control section (JSON) to enforce, written by up --secure")
     return p
 
 
 if __name__ == "__main__":
     ns = parser().parse_args()
-    sys.exit(main(ns.listen, ns.run, ns.orphan_grace))
+    sys.exit(main(ns.listen, ns.run, ns.orphan_grace, ns.tls_dir, ns.access_control))

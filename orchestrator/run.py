@@ -44,6 +44,7 @@ class RunRequest:
         quiet: no live progress.
         plots: write the figures, the report and ``run.mcap``.
         live_port: serve the live view (Foxglove WebSocket) on this localhost port while the run goes.
+        secure: secure mode (``up --secure``): mutual TLS and access control (``orchestrator.secure``).
     """
 
     scenario: Scenario
@@ -56,6 +57,7 @@ class RunRequest:
     plots: bool = True
     live_port: int | None = None
     timeouts: dict[str, float] = field(default_factory=dict)
+    secure: bool = False
 
 
 @dataclass(frozen=True)
@@ -120,7 +122,7 @@ def _now() -> str:
 class Manifest:
     """``manifest.json``: written at the start, rewritten as the run goes, completed at the end."""
 
-    def __init__(self, path: Path, scenario: Scenario, run_id: str) -> None:
+    def __init__(self, path: Path, scenario: Scenario, run_id: str, secure: bool = False) -> None:
         self.path = path
         try:
             version = metadata.version("edmpc-sil")
@@ -133,7 +135,9 @@ class Manifest:
             "controller": scenario.controller,
             "plant": scenario.plant,
             "clock": scenario.clock,
-            "zenoh": {"endpoint": None, "prefix": f"edmpc/{run_id}"},
+            # secure: the run's certificates are in secrets/ (never their keys here, only where they are)
+            "zenoh": {"endpoint": None, "prefix": f"edmpc/{run_id}", "secure": secure,
+                      **({"tls_dir": "secrets"} if secure else {})},
             "processes": [],
             "started_at": _now(),
             "ended_at": None,
@@ -206,11 +210,11 @@ def execute(req: RunRequest) -> RunOutcome:
     make_run_dir(run_dir)
     run_id = req.run_id or _run_id(run_dir)
     resolved = resolve(sc)
-    manifest = Manifest(run_dir / "manifest.json", sc, run_id)
     opts = LaunchOptions(run_dir=run_dir, run_id=run_id, listen=req.listen, connect=req.connect,
                          external=req.external, quiet=req.quiet,
-                         px4_sitl=Path(sc.px4.sitl_dir) if sc.px4.sitl_dir else None,
+                         px4_sitl=Path(sc.px4.sitl_dir) if sc.px4.sitl_dir else None, secure=req.secure,
                          **req.timeouts)
+    manifest = Manifest(run_dir / "manifest.json", sc, run_id, secure=req.secure)
     live = None if req.live_port is None else LiveView(resolved.info, port=req.live_port, name=f"edmpc-sil {run_id}")
     if live is not None:
         manifest.data["live"] = {"url": live.url}
