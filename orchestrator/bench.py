@@ -19,7 +19,12 @@ Sections (each can be skipped with ``--skip``):
 - ``transport``: msgpack encode + decode of a plan message, and Zenoh publish → receive (half the measured
   round trip through a router on loopback);
 - ``startup_s``: time from ``up`` to the first step of the EDMPC run, with warm caches (the solver section,
-  or a build before the runs, fills the compiled-solver cache first).
+  or a build before the runs, fills the compiled-solver cache first);
+- ``secure`` (not with ``--quick``): what ``up --secure`` costs: EDMPC lockstep runs of the same scenario,
+  plain and secure, interleaved (``--secure-repeats`` of each; the medians are compared: start-up, wall time
+  per step, transport per step), that every secure run computed the plain run's metrics, what making the
+  run's certificates takes, and the publish → receive of a plan over mutual TLS with access control against
+  plain TCP.
 
 Targets (issue 5) are reported, never asserted: the exit code is 0 when every section ran, 3 when a run
 failed, 2 on a bad option.
@@ -55,7 +60,7 @@ from orchestrator.scenario import Scenario, load_scenario, resolve
 
 log = logging.getLogger(__name__)
 
-SECTIONS = ("solver", "accuracy", "run", "scaling", "transport")
+SECTIONS = ("solver", "accuracy", "run", "scaling", "transport", "secure")
 
 
 @dataclass(frozen=True)
@@ -70,6 +75,7 @@ class BenchConfig:
         scaling_shape: ``v`` or ``grid``.
         scaling_duration_s: simulated seconds of each scaling run.
         transport_messages: messages of each transport measurement.
+        secure_repeats: plain and secure runs of the secure section (each).
         skip: sections left out.
         out: where run folders go (None: a temporary folder, removed at the end).
         quick: the reduced settings (reported in the output).
@@ -83,6 +89,7 @@ class BenchConfig:
     scaling_shape: str = "v"
     scaling_duration_s: float = 60.0
     transport_messages: int = 1000
+    secure_repeats: int = 5
     skip: tuple[str, ...] = ()
     out: Path | None = None
     quick: bool = False
@@ -92,12 +99,13 @@ class BenchConfig:
         check(all(n >= 1 for n in self.scaling), "--scaling", f"sizes must be >= 1, got {self.scaling}")
         check(self.scaling_duration_s > 0, "--scaling-duration", "must be positive")
         check(self.transport_messages >= 10, "--transport-messages", "must be >= 10")
+        check(self.secure_repeats >= 1, "--secure-repeats", "must be >= 1")
         for s in self.skip:
             check(s in SECTIONS, "--skip", f"{s!r} is not one of {', '.join(SECTIONS)}")
 
 
 QUICK = {"instance_duration_s": 3.0, "run_duration_s": 10.0, "scaling": (5, 10), "scaling_duration_s": 6.0,
-         "transport_messages": 200, "skip_extra": ("accuracy",)}
+         "transport_messages": 200, "skip_extra": ("accuracy", "secure")}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -115,6 +123,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shape", choices=("v", "grid"), default="v", help="formation of the scaling runs")
     parser.add_argument("--scaling-duration", type=float, help="simulated s of each scaling run (60)")
     parser.add_argument("--transport-messages", type=int, help="messages per transport measurement (1000)")
+    parser.add_argument("--secure-repeats", type=int, help="plain and secure runs each of the secure section (5)")
     parser.add_argument("--skip", default="", help=f"sections to leave out: {','.join(SECTIONS)}")
     parser.add_argument("--out", type=Path, help="keep the run folders here (default: a temporary folder)")
 
@@ -127,7 +136,8 @@ def config_from_args(ns: argparse.Namespace) -> BenchConfig:
         base = {k: v for k, v in QUICK.items() if k != "skip_extra"}
         skip += [s for s in QUICK["skip_extra"] if s not in skip]
     explicit = {"instance_duration_s": ns.instance_duration, "run_duration_s": ns.duration,
-                "scaling_duration_s": ns.scaling_duration, "transport_messages": ns.transport_messages}
+                "scaling_duration_s": ns.scaling_duration, "transport_messages": ns.transport_messages,
+                "secure_repeats": ns.secure_repeats}
     base.update({k: v for k, v in explicit.items() if v is not None})
     if ns.scaling:
         try:
@@ -285,13 +295,14 @@ class RssSampler:
                 "mean_peak_rss_mb": float(np.mean(peaks)) if peaks else None, "agents_sampled": len(peaks)}
 
 
-def _execute(sc: Scenario, folder: Path, run_id: str, sample_rss: bool = False) -> dict[str, Any]:
+def _execute(sc: Scenario, folder: Path, run_id: str, sample_rss: bool = False, secure: bool = False,
+             keep_metrics: bool = False) -> dict[str, Any]:
     from orchestrator.run import RunRequest, execute
 
     t0 = time.perf_counter()
     with RssSampler(run_id) if sample_rss else contextlib.nullcontext() as rss:
         outcome = execute(RunRequest(scenario=sc, out=folder, run_id=run_id, quiet=True, plots=False,
-                                     timeouts={"ready_timeout_s": 300.0}))
+                                     timeouts={"ready_timeout_s": 300.0}, secure=secure))
     timing = outcome.metrics.get("timing", {}) if outcome.metrics else {}
     wall = timing.get("wall_s")
     out = {"status": outcome.status, "exit_code": outcome.exit_code, "elapsed_s": time.perf_counter() - t0,
@@ -303,6 +314,8 @@ def _execute(sc: Scenario, folder: Path, run_id: str, sample_rss: bool = False) 
         out["failure"] = outcome.failure
     if rss is not None:
         out.update(rss.summary())
+    if keep_metrics:
+        out["metrics"] = {k: v for k, v in (outcome.metrics or {}).items() if k != "timing"}
     return out
 
 
@@ -380,6 +393,67 @@ def bench_transport(sc: Scenario, messages: int) -> dict[str, Any]:
                       "round_trip_median_ms": float(np.median(rtt)), "messages": messages}}
 
 
+# ------------------------------------------------------------------------------------------------- secure
+
+
+def _overhead_pct(plain: float | None, secure: float | None) -> float | None:
+    return None if not plain or secure is None else 100.0 * (secure / plain - 1.0)
+
+
+def secure_transport(sc: Scenario, messages: int, folder: Path) -> dict[str, Any]:
+    """Half the round trip of a plan message through a router on loopback: plain TCP, then mutual TLS with an
+    access control that checks every message (one subject allowed the bench's keys)."""
+    from network.bus import free_tcp_port, start_router, tls_files
+    from orchestrator import secure
+
+    payload = wire.encode(plan_message(sc))
+    tcp = np.asarray(transport_latency(messages, payload, ZenohOptions())) / 2
+    me = secure.Identity("bench", 0)
+    pki = secure.make_pki(folder / "bench-secrets", [secure.ROUTER, me], "bench")
+    everything = secure.Rights(puts=("edmpc/**",), subscribes=("edmpc/**",))
+    endpoint = f"tls/127.0.0.1:{free_tcp_port()}"
+    with start_router(endpoint, tls=tls_files(pki, secure.ROUTER.name),
+                      access_control=secure.access_control({me: everything})):
+        tls = np.asarray(transport_latency(messages, payload, ZenohOptions(connect=(endpoint,),
+                                                                           tls=tls_files(pki, me.name)))) / 2
+    return {"bytes": len(payload), "messages": messages, "tcp_median_ms": float(np.median(tcp)),
+            "tls_acl_median_ms": float(np.median(tls)), "tcp_p99_ms": float(np.percentile(tcp, 99)),
+            "tls_acl_p99_ms": float(np.percentile(tls, 99))}
+
+
+def bench_secure(sc: Scenario, cfg: BenchConfig, root: Path) -> dict[str, Any]:
+    """Plain and secure EDMPC lockstep runs, interleaved (the order alternates), and their medians."""
+    from orchestrator.launch import LaunchOptions, prepare_secure
+
+    run_sc = dataclasses.replace(sc, controller="edmpc", clock="lockstep", plant="sim",
+                                 duration_s=cfg.run_duration_s or sc.duration_s)
+    steps = resolve(run_sc).info.steps
+    runs: dict[str, list[dict[str, Any]]] = {"plain": [], "secure": []}
+    for i in range(cfg.secure_repeats):
+        for mode in ("plain", "secure") if i % 2 == 0 else ("secure", "plain"):
+            r = _execute(run_sc, root / f"secure-{mode}-{i}", f"bench-{mode}-{i}-{os.getpid()}",
+                         secure=mode == "secure", keep_metrics=True)
+            r["ms_per_step"] = 1e3 * r["wall_s"] / steps if r["wall_s"] else None
+            runs[mode].append(r)
+    t0 = time.perf_counter()  # the certificates and the policy of one run of this scenario, alone
+    prepare_secure(resolve(run_sc), LaunchOptions(run_dir=root / "pki", run_id="pki", secure=True), "tls/127.0.0.1:0")
+    pki_ms = 1e3 * (time.perf_counter() - t0)
+
+    def median(mode: str, key: str) -> float | None:
+        values = [r[key] for r in runs[mode] if r[key] is not None]
+        return float(np.median(values)) if values else None
+
+    out: dict[str, Any] = {"duration_s": run_sc.duration_s, "repeats": cfg.secure_repeats, "pki_ms": pki_ms}
+    for key in ("startup_s", "ms_per_step", "transport_ms_per_step", "elapsed_s"):
+        plain, secure_ = median("plain", key), median("secure", key)
+        out[key] = {"plain": plain, "secure": secure_, "overhead_pct": _overhead_pct(plain, secure_)}
+    reference = runs["plain"][0]["metrics"]
+    out["same_metrics"] = all(r["metrics"] == reference for rs in runs.values() for r in rs)
+    out["status"] = sorted({r["status"] for rs in runs.values() for r in rs})
+    out["transport"] = secure_transport(sc, cfg.transport_messages, root)
+    return out
+
+
 # ------------------------------------------------------------------------------------------------- report
 
 
@@ -433,6 +507,10 @@ def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
     t = result.get("transport")
     if t:
         out.append(_target("plan publish->receive median", t["zenoh"]["median_ms"], "<=", 1, " ms"))
+    sec = result.get("secure")
+    if sec:
+        out += [_target("secure start-up overhead", sec["startup_s"]["overhead_pct"], "<=", 10, " %"),
+                _target("secure per-step overhead", sec["ms_per_step"]["overhead_pct"], "<=", 10, " %")]
     rec = result.get("recording")
     if rec:
         share = rec["share_of_run_wall"]
@@ -506,6 +584,21 @@ def format_table(result: dict[str, Any]) -> str:
                   f"p99 {t['zenoh']['p99_ms']:.3f} ms  "
                   f"(half of the round trip, {t['zenoh']['messages']} messages)",
                   ""]
+    sec = result.get("secure")
+    if sec:
+        lines += [f"secure mode: {sec['repeats']} plain and {sec['repeats']} secure EDMPC runs "
+                  f"({sec['duration_s']:g} s, interleaved), medians; the same metrics in every run: "
+                  f"{sec['same_metrics']}",
+                  f"  {'':24s} {'plain':>9s} {'secure':>9s} {'overhead':>9s}"]
+        for key, label in (("startup_s", "start-up s"), ("ms_per_step", "wall ms/step"),
+                           ("transport_ms_per_step", "transport ms/step"), ("elapsed_s", "whole up s")):
+            row = sec[key]
+            lines.append(f"  {label:24s} {_f(row['plain'], '9.3f')} {_f(row['secure'], '9.3f')} "
+                         f"{_f(row['overhead_pct'], '8.1f')}%")
+        t = sec["transport"]
+        lines += [f"  certificates and policy of a run: {sec['pki_ms']:.1f} ms",
+                  f"  plan publish->receive ({t['bytes']} bytes): tcp median {t['tcp_median_ms']:.3f} ms, "
+                  f"tls + access control median {t['tls_acl_median_ms']:.3f} ms", ""]
     if result.get("startup_s") is not None:
         lines += [f"start-up (up -> first step, warm caches): {result['startup_s']:.2f} s", ""]
     lines.append("targets (reported, not asserted)")
@@ -549,6 +642,8 @@ def bench(cfg: BenchConfig) -> dict[str, Any]:
                 result["recording"] = bench_recording(result["run"]["edmpc"], root / "run-edmpc")
         if "scaling" not in cfg.skip:
             result.update(bench_scaling(sc, cfg, root))
+        if "secure" not in cfg.skip:
+            result["secure"] = bench_secure(sc, cfg, root)
     if "transport" not in cfg.skip:
         result["transport"] = bench_transport(sc, cfg.transport_messages)
     result["bench_s"] = time.perf_counter() - t0
@@ -560,6 +655,7 @@ def _failed_runs(result: dict[str, Any]) -> list[str]:
     runs = result.get("run") or {}
     bad = [f"run {c}" for c in ("edmpc", "dmpc") if runs and runs[c]["status"] == "failed"]
     bad += [f"scaling N = {row['n']}" for row in result.get("scaling") or [] if row["status"] == "failed"]
+    bad += ["secure runs"] if "failed" in (result.get("secure") or {}).get("status", []) else []
     return bad
 
 

@@ -55,7 +55,7 @@ def _ns(*argv: str) -> argparse.Namespace:
 def test_quick_settings_and_explicit_options() -> None:
     cfg = bench.config_from_args(_ns("--quick", "--scaling", "5,8", "--skip", "transport"))
     assert cfg.quick and cfg.scaling == (5, 8) and cfg.run_duration_s == 10.0
-    assert set(cfg.skip) == {"transport", "accuracy"}
+    assert set(cfg.skip) == {"transport", "accuracy", "secure"}
     full = bench.config_from_args(_ns())
     assert full.scaling == (5, 10, 20, 40) and full.skip == () and full.run_duration_s is None
 
