@@ -400,25 +400,40 @@ def _overhead_pct(plain: float | None, secure: float | None) -> float | None:
     return None if not plain or secure is None else 100.0 * (secure / plain - 1.0)
 
 
+def _open_ms(opts: ZenohOptions, times: int) -> float:
+    """Median time to open (and then close) a client session, ms."""
+    from network.bus import open_session
+
+    ms = []
+    for _ in range(times):
+        t0 = time.perf_counter()
+        session = open_session(opts)
+        ms.append(1e3 * (time.perf_counter() - t0))
+        session.close()
+    return float(np.median(ms))
+
+
 def secure_transport(sc: Scenario, messages: int, folder: Path) -> dict[str, Any]:
-    """Half the round trip of a plan message through a router on loopback: plain TCP, then mutual TLS with an
-    access control that checks every message (one subject allowed the bench's keys)."""
+    """What a secure link costs against plain TCP, through a router on loopback: opening a client session, and
+    half the round trip of a plan message (mutual TLS, and an access control that checks every message: one
+    subject allowed the bench's keys)."""
     from network.bus import free_tcp_port, start_router, tls_files
     from orchestrator import secure
 
     payload = wire.encode(plan_message(sc))
-    tcp = np.asarray(transport_latency(messages, payload, ZenohOptions())) / 2
     me = secure.Identity("bench", 0)
     pki = secure.make_pki(folder / "bench-secrets", [secure.ROUTER, me], "bench")
     everything = secure.Rights(puts=("edmpc/**",), subscribes=("edmpc/**",))
-    endpoint = f"tls/127.0.0.1:{free_tcp_port()}"
-    with start_router(endpoint, tls=tls_files(pki, secure.ROUTER.name),
-                      access_control=secure.access_control({me: everything})):
-        tls = np.asarray(transport_latency(messages, payload, ZenohOptions(connect=(endpoint,),
-                                                                           tls=tls_files(pki, me.name)))) / 2
+    tcp_ep, tls_ep = f"tcp/127.0.0.1:{free_tcp_port()}", f"tls/127.0.0.1:{free_tcp_port()}"
+    plain, tls_opts = ZenohOptions(connect=(tcp_ep,)), ZenohOptions(connect=(tls_ep,), tls=tls_files(pki, me.name))
+    with start_router(tcp_ep), start_router(tls_ep, tls=tls_files(pki, secure.ROUTER.name),
+                                            access_control=secure.access_control({me: everything})):
+        opens = {"tcp_open_ms": _open_ms(plain, 20), "tls_open_ms": _open_ms(tls_opts, 20)}
+        tcp = np.asarray(transport_latency(messages, payload, plain)) / 2
+        tls = np.asarray(transport_latency(messages, payload, tls_opts)) / 2
     return {"bytes": len(payload), "messages": messages, "tcp_median_ms": float(np.median(tcp)),
             "tls_acl_median_ms": float(np.median(tls)), "tcp_p99_ms": float(np.percentile(tcp, 99)),
-            "tls_acl_p99_ms": float(np.percentile(tls, 99))}
+            "tls_acl_p99_ms": float(np.percentile(tls, 99)), **opens}
 
 
 def bench_secure(sc: Scenario, cfg: BenchConfig, root: Path) -> dict[str, Any]:
@@ -450,7 +465,14 @@ def bench_secure(sc: Scenario, cfg: BenchConfig, root: Path) -> dict[str, Any]:
     reference = runs["plain"][0]["metrics"]
     out["same_metrics"] = all(r["metrics"] == reference for rs in runs.values() for r in rs)
     out["status"] = sorted({r["status"] for rs in runs.values() for r in rs})
-    out["transport"] = secure_transport(sc, cfg.transport_messages, root)
+    out["transport"] = t = secure_transport(sc, cfg.transport_messages, root)
+    # what secure mode adds to start-up for certain, free of the noise of process start-up: the certificates,
+    # and every process opening its session over TLS (an upper bound: they open at once, not one by one)
+    processes = len(resolve(run_sc).agents) + 3  # the agents, the network, the plant, the orchestrator
+    added = pki_ms + processes * max(t["tls_open_ms"] - t["tcp_open_ms"], 0.0)
+    out["startup_added_ms"] = added
+    plain_startup = out["startup_s"]["plain"]
+    out["startup_added_pct"] = 100 * added / (1e3 * plain_startup) if plain_startup else None
     return out
 
 
@@ -510,6 +532,7 @@ def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
     sec = result.get("secure")
     if sec:
         out += [_target("secure start-up overhead", sec["startup_s"]["overhead_pct"], "<=", 10, " %"),
+                _target("secure start-up, added for certain", sec["startup_added_pct"], "<=", 10, " %"),
                 _target("secure per-step overhead", sec["ms_per_step"]["overhead_pct"], "<=", 10, " %")]
     rec = result.get("recording")
     if rec:
@@ -596,7 +619,9 @@ def format_table(result: dict[str, Any]) -> str:
             lines.append(f"  {label:24s} {_f(row['plain'], '9.3f')} {_f(row['secure'], '9.3f')} "
                          f"{_f(row['overhead_pct'], '8.1f')}%")
         t = sec["transport"]
-        lines += [f"  certificates and policy of a run: {sec['pki_ms']:.1f} ms",
+        lines += [f"  certificates and policy of a run: {sec['pki_ms']:.1f} ms; a session opens in "
+                  f"{t['tcp_open_ms']:.2f} ms (tcp), {t['tls_open_ms']:.2f} ms (tls): start-up gains at most "
+                  f"{sec['startup_added_ms']:.0f} ms ({_f(sec['startup_added_pct'], '.1f')} % of the plain median)",
                   f"  plan publish->receive ({t['bytes']} bytes): tcp median {t['tcp_median_ms']:.3f} ms, "
                   f"tls + access control median {t['tls_acl_median_ms']:.3f} ms", ""]
     if result.get("startup_s") is not None:
