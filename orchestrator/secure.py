@@ -19,12 +19,7 @@ import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
-
-from cryptography import x509
-from cryptography.hazmat.primitives import hashes, serialization
-from cryptography.hazmat.primitives.asymmetric import ec
-from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+from typing import TYPE_CHECKING, Any
 
 from network.bus import CA_FILE, KeySpace, identity, key_matches, tls_file_names
 from network.config import ConfigError
@@ -33,6 +28,9 @@ SECRETS_DIR = "secrets"  # the run folder's private folder
 POLICY_FILE = "access_control.json"  # the router's policy, beside the certificates
 ROUTER_HOSTS = ("localhost", "127.0.0.1", "::1")  # the names a client may connect to the router by
 VALIDITY = dt.timedelta(days=2)  # a run's certificates outlive any run, not by much
+
+if TYPE_CHECKING:
+    from cryptography import x509
 
 
 @dataclass(frozen=True, order=True)
@@ -211,6 +209,9 @@ def _write_private(path: Path, data: bytes) -> None:
 
 
 def _name(common_name: str) -> x509.Name:
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
     return x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "edmpc-sil"),
                       x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
 
@@ -236,6 +237,12 @@ def make_pki(directory: Path, identities: Iterable[Identity], run_id: str,
     Returns:
         ``directory``.
     """
+    # imported here: a plain run (the router, the orchestrator) never pays for cryptography's import
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID
+
     private_dir(directory)
     for stale in [*directory.glob("*.pem"), *directory.glob("*.key"), directory / POLICY_FILE]:
         stale.unlink(missing_ok=True)  # a run folder used again: nothing of the last run's PKI stays valid here
@@ -281,6 +288,8 @@ def make_pki(directory: Path, identities: Iterable[Identity], run_id: str,
 
 
 def _san(host: str) -> x509.GeneralName:
+    from cryptography import x509
+
     try:
         return x509.IPAddress(ipaddress.ip_address(host))
     except ValueError:
