@@ -501,6 +501,34 @@ def test_agent_3_reads_nothing_of_others(secure_router: _Secure) -> None:
 
 
 @pytest.mark.integration
+@pytest.mark.parametrize("mode", ["peer", "router"])
+def test_agent_3_joining_as_a_peer_or_a_router_gets_no_more(secure_router: _Secure, mode: str) -> None:
+    """Agent 3's certificate in a peer- or router-mode session (a router is sent the others' declarations):
+    the access control holds per link whatever the other end claims to be."""
+    net, keys = secure_router, secure_router.keys
+    attacker = zenoh.open(zenoh_config(ZenohOptions(mode=mode, connect=(net.endpoint,), tls=net.files("agent-3"),
+                                                    cfg=("listen/endpoints:[]",))))
+    net.sessions.append(attacker)
+    plant, agent2, network = net.session("plant-0"), net.session("agent-2"), net.session("network-0")
+    got, witness = _Received(), _Received()
+    attacker.declare_subscriber(f"{keys.prefix}/**", got)
+    attacker.declare_subscriber(keys.state(3), got)
+    network.declare_subscriber(keys.tx(2), witness)
+    network.declare_subscriber(keys.tx(3), witness)
+    _fence(plant, keys.state(3), got, b"ready")
+    _fence(agent2, keys.tx(2), witness, b"ready")
+    for _ in range(3):
+        attacker.put(keys.tx(2), b"forged")
+    _marker(attacker, net, witness)
+    _fence(agent2, keys.tx(2), witness, b"secret")  # the network has it: the router routed it
+    _fence(plant, keys.state(3), got, b"fence")
+    assert set(witness.on(keys.tx(2))) == {b"ready", b"secret"}
+    # the attacker's own puts come back to its own subscription inside its session; nothing else but state/3
+    others = {(k, p) for k, _, p in got.samples if k not in (keys.state(3), keys.tx(3))}  # tx/3: the marker
+    assert others == {(keys.tx(2), b"forged")}
+
+
+@pytest.mark.integration
 def test_agent_3_cannot_serve_a_config_slice_or_declare_the_tokens_of_others(secure_router: _Secure) -> None:
     net, keys = secure_router, secure_router.keys
     attacker, witness = net.session("agent-3"), _Received()
