@@ -32,6 +32,8 @@ VALIDITY = dt.timedelta(days=2)  # a run's certificates outlive any run, not by 
 if TYPE_CHECKING:
     from cryptography import x509
 
+    from orchestrator.scenario import Resolved
+
 
 @dataclass(frozen=True, order=True)
 class Identity:
@@ -92,7 +94,7 @@ def _merge(*parts: Rights) -> Rights:
     return Rights(**{name: union(name) for name in Rights.__dataclass_fields__})
 
 
-def run_rights(keys: KeySpace, resolved: Any) -> dict[Identity, Rights]:
+def run_rights(keys: KeySpace, resolved: Resolved) -> dict[Identity, Rights]:
     """Every identity of the resolved run and its rights: exactly what each node publishes, reads and declares.
 
     Agent i puts ``tx/i``, ``ctrl/i``, ``telemetry/i``, ``status/agent/i`` and reads its state, the plans its
@@ -104,7 +106,7 @@ def run_rights(keys: KeySpace, resolved: Any) -> dict[Identity, Rights]:
 
     Args:
         keys: the run's keys.
-        resolved: the resolved scenario (:class:`orchestrator.scenario.Resolved`).
+        resolved: the resolved scenario.
     """
     lockstep = resolved.plant.clock == "lockstep"
     agents = {cfg.id: cfg for cfg in resolved.agents}
