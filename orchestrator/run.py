@@ -48,6 +48,7 @@ class RunRequest:
         plots: write the figures, the report and ``run.mcap``.
         live_port: serve the live view (Foxglove WebSocket) on this localhost port while the run goes.
         restart: what to do when a process dies before the end (``--on-exit``).
+        secure: secure mode (``up --secure``): mutual TLS and access control (``orchestrator.secure``).
     """
 
     scenario: Scenario
@@ -61,6 +62,7 @@ class RunRequest:
     live_port: int | None = None
     restart: RestartPolicy = field(default_factory=RestartPolicy)
     timeouts: dict[str, float] = field(default_factory=dict)
+    secure: bool = False
 
 
 @dataclass(frozen=True)
@@ -136,7 +138,7 @@ def _write_json(path: Path, data: dict[str, Any]) -> None:
 class Manifest:
     """``manifest.json``: written at the start, rewritten as the run goes, completed at the end."""
 
-    def __init__(self, path: Path, scenario: Scenario, run_id: str) -> None:
+    def __init__(self, path: Path, scenario: Scenario, run_id: str, secure: bool = False) -> None:
         self.path = path
         try:
             version = metadata.version("edmpc-sil")
@@ -149,7 +151,9 @@ class Manifest:
             "controller": scenario.controller,
             "plant": scenario.plant,
             "clock": scenario.clock,
-            "zenoh": {"endpoint": None, "prefix": f"edmpc/{run_id}"},
+            # secure: the run's certificates are in secrets/ (never their keys here, only where they are)
+            "zenoh": {"endpoint": None, "prefix": f"edmpc/{run_id}", "secure": secure,
+                      **({"tls_dir": "secrets"} if secure else {})},
             "processes": [],
             "started_at": _now(),
             "ended_at": None,
@@ -271,11 +275,11 @@ def execute(req: RunRequest) -> RunOutcome:
     make_run_dir(run_dir)
     run_id = req.run_id or _run_id(run_dir)
     resolved = resolve(sc)
-    manifest = Manifest(run_dir / "manifest.json", sc, run_id)
     opts = LaunchOptions(run_dir=run_dir, run_id=run_id, listen=req.listen, connect=req.connect,
                          external=req.external, quiet=req.quiet,
-                         px4_sitl=Path(sc.px4.sitl_dir) if sc.px4.sitl_dir else None,
+                         px4_sitl=Path(sc.px4.sitl_dir) if sc.px4.sitl_dir else None, secure=req.secure,
                          restart=req.restart, **req.timeouts)
+    manifest = Manifest(run_dir / "manifest.json", sc, run_id, secure=req.secure)
     live = None if req.live_port is None else LiveView(resolved.info, port=req.live_port, name=f"edmpc-sil {run_id}")
     if live is not None:
         manifest.data["live"] = {"url": live.url}
