@@ -8,8 +8,8 @@ from typing import Any
 from agents.agent import Agent
 from agents.config import AgentConfig
 from agents.node import AgentNode
+from common.config import build
 from network.bus import KeySpace, ZenohBus
-from network.config import build
 from network.runtime import ProcessOptions, options_from_args, process_parser, run_process
 
 

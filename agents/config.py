@@ -6,7 +6,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
-from network.config import check
+from common.config import check
 from plant.model import NX, Airframe
 
 TriggerKind = Literal["event", "periodic"]

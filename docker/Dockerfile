@@ -28,6 +28,7 @@ COPY docker/wheelhouse /tmp/wheelhouse
 # Only what the package needs (pyproject's packages plus their data files); runs/, tests and .git stay out.
 WORKDIR /src
 COPY pyproject.toml README.md ./
+COPY common ./common
 COPY agents ./agents
 COPY network ./network
 COPY plant ./plant

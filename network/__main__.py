@@ -5,8 +5,8 @@ from __future__ import annotations
 import sys
 from typing import Any
 
+from common.config import build
 from network.bus import KeySpace, ZenohBus
-from network.config import build
 from network.emulator import NetworkConfig, NetworkNode
 from network.runtime import ProcessOptions, options_from_args, process_parser, run_process
 

@@ -25,7 +25,7 @@ from typing import Any, Literal, Protocol, get_args
 
 import zenoh
 
-from network.config import ConfigError
+from common.config import ConfigError
 from network.wire import WireError
 
 log = logging.getLogger(__name__)

@@ -36,7 +36,7 @@ from typing import ClassVar, TypeVar, get_type_hints
 
 import numpy as np
 
-from network.config import ConfigError, check
+from common.config import ConfigError, check
 
 FIELD = "network.profile"
 LAWS: dict[str, type[Law]] = {}

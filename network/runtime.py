@@ -20,6 +20,7 @@ from typing import Any, Protocol
 
 import zenoh
 
+from common.config import ConfigError
 from network import wire
 from network.bus import (
     KeySpace,
@@ -31,7 +32,6 @@ from network.bus import (
     tls_files,
     zenoh_options_from_args,
 )
-from network.config import ConfigError
 
 log = logging.getLogger(__name__)
 

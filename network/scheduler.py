@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from network.config import check
+from common.config import check
 from network.profiles import LinkSampler, ProfileSpec, parse_profile
 
 FIELD = "network.links"

@@ -11,7 +11,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from network.config import ConfigError, build
+from common.config import ConfigError, build
 from network.runtime import EXIT_CONFIG, EXIT_FAILED, EXIT_OK
 from orchestrator.scenario import CONTROLLERS, Scenario, load_scenario
 

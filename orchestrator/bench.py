@@ -52,9 +52,9 @@ import numpy as np
 
 from agents.config import SolverConfig
 from agents.ocp import LocalOcp, OcpInstance, recording_instances
+from common.config import ConfigError, check
 from network import wire
 from network.bus import ZenohOptions, transport_latency
-from network.config import ConfigError, check
 from network.runtime import EXIT_FAILED, EXIT_OK
 from orchestrator.scenario import Scenario, load_scenario, resolve
 

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from network.config import ConfigError, check
+from common.config import ConfigError, check
 from orchestrator.scenario import Scenario, load_scenario
 
 SHAPES = ("v", "grid")

@@ -27,8 +27,8 @@ from typing import Any
 
 import msgpack
 
+from common.config import ConfigError
 from network import wire
-from network.config import ConfigError
 from orchestrator.harness import record_timing
 from orchestrator.record import Recording, RunInfo
 

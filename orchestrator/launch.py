@@ -28,9 +28,9 @@ from typing import Any
 
 import numpy as np
 
+from common.config import ConfigError, to_mapping
 from network import wire
 from network.bus import KeySpace, TlsFiles, ZenohBus, ZenohOptions, free_tcp_port, open_session, tls_files
-from network.config import ConfigError, to_mapping
 from orchestrator import px4_sitl, secure
 from orchestrator.harness import attach_recorder, record_timing
 from orchestrator.journal import JOURNAL, Journal

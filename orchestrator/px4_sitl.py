@@ -26,9 +26,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from common.config import ConfigError, build
 from network import wire
 from network.bus import KeySpace, ZenohBus, open_session
-from network.config import ConfigError, build
 from network.runtime import (
     EXIT_CONFIG,
     EXIT_FAILED,

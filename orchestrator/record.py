@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from agents.config import LeaderPath
-from network.config import check
+from common.config import check
 from network.wire import LinkRecordMessage, Message, PlanMessage, StateMessage, StatusMessage, TelemetryMessage
 from plant.model import NU, NX
 

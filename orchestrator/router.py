@@ -21,8 +21,8 @@ from pathlib import Path
 
 import zenoh
 
+from common.config import ConfigError
 from network.bus import KeySpace, ZenohBus, identity, start_router, tls_files
-from network.config import ConfigError
 from network.runtime import EXIT_CONFIG, EXIT_FAILED
 from orchestrator.secure import read_policy
 

@@ -17,7 +17,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from network.config import ConfigError
+from common.config import ConfigError
 from network.runtime import EXIT_CONFIG, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
 from orchestrator.journal import JOURNAL, JournalContent, journal_in_use, read_journal, replay
 from orchestrator.launch import LaunchOptions, LaunchResult, ProcessInfo, run_processes

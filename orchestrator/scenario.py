@@ -29,7 +29,7 @@ from agents.config import (
     TriggerConfig,
     TriggerKind,
 )
-from network.config import ConfigError, build, check, parse_toml, to_mapping
+from common.config import ConfigError, build, check, parse_toml, to_mapping
 from network.emulator import LinkSpec, NetworkConfig
 from network.profiles import parse_profile
 from orchestrator.record import RunInfo

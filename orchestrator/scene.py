@@ -51,7 +51,7 @@ from foxglove.messages import (
     Vector3,
 )
 
-from network.config import ConfigError
+from common.config import ConfigError
 from network.wire import LinkRecordMessage
 from orchestrator.metrics import FormationErrors, formation_errors
 from orchestrator.record import PlanRecord, Recording, RunInfo

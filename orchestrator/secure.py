@@ -21,8 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from common.config import ConfigError
 from network.bus import CA_FILE, KeySpace, identity, key_matches, tls_file_names
-from network.config import ConfigError
 
 SECRETS_DIR = "secrets"  # the run folder's private folder
 POLICY_FILE = "access_control.json"  # the router's policy, beside the certificates

@@ -17,7 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from network.config import ConfigError, check
+from common.config import ConfigError, check
 
 POLICIES = ("stop", "restart")
 RESTARTABLE = ("agent",)

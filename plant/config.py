@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-from network.config import check
+from common.config import check
 from plant.model import NX, Airframe
 
 Clock = Literal["lockstep", "realtime"]

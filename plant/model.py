@@ -19,7 +19,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from network.config import ConfigError, build, check, parse_toml
+from common.config import ConfigError, build, check, parse_toml
 
 NX = 12
 NU = 4

@@ -73,7 +73,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from network.config import check
+from common.config import check
 from plant.config import PlantConfig
 from plant.model import ANG, POS, VEL, Airframe, allocation_matrix
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from network.config import ConfigError
+from common.config import ConfigError
 from orchestrator import bench
 from orchestrator.generate import FormationSpec, formation_mapping, main, offsets, to_toml, tree_edges
 from orchestrator.scenario import load_scenario, resolve

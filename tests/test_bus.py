@@ -12,6 +12,7 @@ from collections.abc import Iterator
 import pytest
 import zenoh
 
+from common.config import ConfigError
 from network.bus import (
     InMemoryBus,
     KeySpace,
@@ -26,7 +27,6 @@ from network.bus import (
     zenoh_config,
     zenoh_options_from_args,
 )
-from network.config import ConfigError
 from network.wire import WireError
 
 TIMEOUT_S = 5.0

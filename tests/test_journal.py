@@ -9,8 +9,8 @@ import msgpack
 import numpy as np
 import pytest
 
+from common.config import ConfigError
 from network import wire
-from network.config import ConfigError
 from orchestrator.journal import Journal, journal_in_use, read_journal, replay
 from orchestrator.record import Recording
 from orchestrator.scenario import load_scenario, resolve

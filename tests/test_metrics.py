@@ -13,7 +13,7 @@ import pytest
 
 from agents.config import LeaderPath
 from agents.reference import leader_path_state, path_frames
-from network.config import ConfigError
+from common.config import ConfigError
 from network.wire import LinkRecordMessage, StateMessage, StatusMessage, TelemetryMessage
 from orchestrator.metrics import compute_metrics
 from orchestrator.plots import COMPARISON_FIGURES, FIGURES, overlay_plots, plot_all

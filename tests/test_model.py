@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from network.config import ConfigError, build, to_mapping
+from common.config import ConfigError, build, to_mapping
 from plant.model import (
     NX,
     Airframe,

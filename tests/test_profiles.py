@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
+from common.config import ConfigError
 from network import profiles
-from network.config import ConfigError
 from network.profiles import LinkSampler, Loss, ProfileSpec, Uniform, parse_profile
 from tests.stats import ALPHA, Z, binomial_ok, chi2_sf
 

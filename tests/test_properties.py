@@ -22,8 +22,8 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+from common.config import ConfigError
 from network import wire
-from network.config import ConfigError
 from orchestrator.scenario import load_mapping, load_scenario, resolve
 
 pytestmark = pytest.mark.unit

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from network.config import ConfigError
+from common.config import ConfigError
 from plant.config import PlantConfig, Px4Config, VehicleSpec
 from plant.model import dynamics, load_airframe
 from plant.px4 import (

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from network.config import ConfigError
+from common.config import ConfigError
 from orchestrator.scenario import load_scenario, parse_override, resolve
 
 pytestmark = pytest.mark.unit

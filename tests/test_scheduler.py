@@ -8,7 +8,7 @@ from statistics import NormalDist
 import numpy as np
 import pytest
 
-from network.config import ConfigError
+from common.config import ConfigError
 from network.profiles import parse_profile
 from network.scheduler import DelayScheduler, Delivery, LinkRecord, delay_s
 

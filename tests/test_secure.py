@@ -31,6 +31,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from agents.agent import Agent
 from agents.node import AgentNode
+from common.config import ConfigError
 from network import wire
 from network.bus import (
     CA_FILE,
@@ -44,7 +45,6 @@ from network.bus import (
     tls_files,
     zenoh_config,
 )
-from network.config import ConfigError
 from network.emulator import NetworkNode
 from orchestrator import secure
 from orchestrator.harness import attach_recorder

@@ -9,7 +9,7 @@ import pytest
 
 from agents.config import OcpConfig, SolverConfig
 from agents.ocp import LocalOcp, OcpSolution, compiled_jacobian, recording_instances
-from network.config import ConfigError
+from common.config import ConfigError
 from plant.model import POS, load_airframe
 
 pytestmark = pytest.mark.unit

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from common.config import ConfigError, check
 from network import profiles as laws
-from network.config import ConfigError, check
 from orchestrator.scenario import CONTROLLERS, Scenario, load_scenario, parse_override, resolve
 
 DEFAULT_PROFILES = "uniform"

@@ -1,0 +1,1 @@
+"""What every package of the testbed uses and no role owns: the typed configuration (``common.config``)."""
