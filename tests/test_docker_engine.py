@@ -170,6 +170,14 @@ def test_px4_compose_flies_the_formation_on_five_autopilot_containers(project, t
     """docker/compose.yaml: five PX4 SITL containers from the mounted build, the px4 plant on the wall clock."""
     px4 = project("compose.yaml", EDMPC_PX4_SITL=str(PX4_BUILD))
     up = px4.compose("up", "--build", "--exit-code-from", "orchestrator", timeout_s=1800)
+    if up.returncode != 0 and "Preflight Fail: No valid data from Baro" in up.stdout and "not reached" in up.stdout:
+        # Seen once in four runs here: one SIH instance that never published sensor data (PX4's own pre-flight
+        # check says so), and the plant names the vehicle. A PX4 boot failure, not ours: one more run, said.
+        print("\nPX4 SITL boot failure (an instance without sensor data): the compose run is made once more")
+        px4.compose("down", "--volumes", timeout_s=300)
+        for old_run in (tmp_path / "runs").iterdir():
+            shutil.rmtree(old_run)
+        up = px4.compose("up", "--exit-code-from", "orchestrator", timeout_s=1800)
     assert up.returncode == 0, f"compose exit {up.returncode}\n{up.stdout[-4000:]}\n{up.stderr[-3000:]}"
     run = _one_run(tmp_path)
     manifest, metrics = _json(run / "manifest.json"), _json(run / "metrics.json")
