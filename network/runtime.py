@@ -139,6 +139,20 @@ class _StopFlag:
             self.reason, self.signalled = reason, signalled
 
 
+def join(opts: ProcessOptions) -> zenoh.Session | int:
+    """The process's Zenoh session, or the exit code after saying why there is none: 2 for a bad
+    configuration (an endpoint, ``--tls-dir``), 3 when the router is not there or refuses the TLS handshake."""
+    try:
+        KeySpace(opts.run_id)  # a bad run id is a configuration error too
+        return open_session(opts.session_options())
+    except ConfigError as exc:
+        log.error("bad configuration: %s", exc)
+        return EXIT_CONFIG
+    except zenoh.ZError as exc:
+        log.error("cannot join the router %s: %s", ", ".join(opts.zenoh.connect) or "(config)", exc)
+        return EXIT_FAILED
+
+
 def run_process(opts: ProcessOptions, make_node: Callable[[dict[str, Any], ZenohBus, KeySpace], Node]) -> int:
     """Run one testbed process to its end; returns the exit code.
 
@@ -151,15 +165,10 @@ def run_process(opts: ProcessOptions, make_node: Callable[[dict[str, Any], Zenoh
     stop = _StopFlag()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, _frame: stop.set(signal.Signals(signum).name, True))
-    try:
-        keys = KeySpace(opts.run_id)
-        session = open_session(opts.session_options())
-    except ConfigError as exc:
-        log.error("bad configuration: %s", exc)
-        return EXIT_CONFIG
-    except zenoh.ZError as exc:  # no router there, or (secure mode) the TLS handshake refused
-        log.error("cannot join the router %s: %s", ", ".join(opts.zenoh.connect) or "(config)", exc)
-        return EXIT_FAILED
+    session = join(opts)
+    if isinstance(session, int):
+        return session
+    keys = KeySpace(opts.run_id)
     with ZenohBus(session, inbox=True, owns_session=True) as bus:
         payload = bus.query(keys.config(opts.role, opts.id), opts.config_timeout_s)
         if payload is None:

@@ -42,6 +42,8 @@ from plant.model import POS
 
 log = logging.getLogger(__name__)
 
+ORCHESTRATOR_LEASE_MS = 3000  # Zenoh's default is 10 s; keep-alives go every quarter of it
+
 
 @dataclass(frozen=True)
 class LaunchOptions:
@@ -269,9 +271,6 @@ def wait_line(popen: subprocess.Popen[bytes], want: bytes, timeout_s: float) -> 
         if line.startswith(want):
             return True
     return False
-
-
-ORCHESTRATOR_LEASE_MS = 3000  # Zenoh's default is 10 s; keep-alives go every quarter of it
 
 
 def run_status(rec: Recording, wall_s: float) -> RunStatus:

@@ -28,7 +28,7 @@ from pathlib import Path
 
 from common.config import ConfigError, build
 from network import wire
-from network.bus import KeySpace, ZenohBus, open_session
+from network.bus import KeySpace, ZenohBus
 from network.runtime import (
     EXIT_CONFIG,
     EXIT_FAILED,
@@ -36,6 +36,7 @@ from network.runtime import (
     EXIT_OK,
     POLL_S,
     ProcessOptions,
+    join,
     options_from_args,
     process_parser,
 )
@@ -153,12 +154,10 @@ def main(opts: ProcessOptions, sitl: Path, work: Path) -> int:
     stopped: list[str] = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, _frame: stopped.append(signal.Signals(signum).name))
+    session = join(opts)
+    if isinstance(session, int):
+        return session
     keys = KeySpace(opts.run_id)
-    try:
-        session = open_session(opts.session_options())
-    except ConfigError as exc:
-        log.error("bad configuration: %s", exc)
-        return EXIT_CONFIG
     with ZenohBus(session, inbox=True, owns_session=True) as bus:
         payload = bus.query(keys.config("plant", 0), opts.config_timeout_s)
         if payload is None:
