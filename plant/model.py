@@ -131,8 +131,8 @@ def dynamics(xi: Any, thrust: Any, af: Airframe, mathlib: Any = _NumpyMath) -> A
     """ξ̇ = f(ξ, F) of (1) in ENU: the one definition used by the plant and by the OCP.
 
     Args:
-        xi: state ξ (12).
-        thrust: motor thrusts F1..F4 (N).
+        xi: state ξ (12), or numbers only, a batch of states as the columns of a (12, n) array.
+        thrust: motor thrusts F1..F4 (N), (4) or (4, n) with ``xi``.
         af: airframe parameters.
         mathlib: math backend (``_NumpyMath`` for numbers, ``_CasadiMath`` for symbols).
     """

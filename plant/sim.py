@@ -58,16 +58,21 @@ class Disturbance:
 
 
 class SimPlant:
-    """All vehicles of a run, integrated with RK4 and zero-order-hold thrust and disturbance."""
+    """All vehicles of a run, integrated with RK4 and zero-order-hold thrust and disturbance.
+
+    The vehicles are integrated together: :func:`plant.model.rk4_step` takes a (12, n) batch as it takes one
+    state, so a step costs one pass of NumPy calls for the formation, not one per vehicle.
+    """
 
     def __init__(self, cfg: PlantConfig) -> None:
         self.cfg = cfg
-        self._x = {v.id: np.array(v.initial_state, dtype=float) for v in cfg.vehicles}
-        self._dist = {v.id: Disturbance(cfg.disturbance.bound, cfg.seed, v.id) for v in cfg.vehicles}
+        self.ids = [v.id for v in cfg.vehicles]
+        self._x = np.array([v.initial_state for v in cfg.vehicles], dtype=float)  # (n, 12), rows in id order
+        self._dist = [Disturbance(cfg.disturbance.bound, cfg.seed, i) for i in self.ids]
 
     def states(self) -> dict[int, np.ndarray]:
         """The current state of every vehicle."""
-        return {i: x.copy() for i, x in self._x.items()}
+        return {i: x.copy() for i, x in zip(self.ids, self._x, strict=True)}
 
     def _gust(self, vehicle: int, t_s: float) -> np.ndarray:
         w = np.zeros(NX)
@@ -82,9 +87,9 @@ class SimPlant:
     def apply(self, k: int, thrusts: dict[int, np.ndarray]) -> None:
         """Integrate every vehicle over [k, k+1)."""
         cfg = self.cfg
-        for i, x in self._x.items():
-            w = self._dist[i].draw() + self._gust(i, k * cfg.dt_s)
-            self._x[i] = rk4_step(x, np.asarray(thrusts[i]), cfg.airframe, cfg.dt_s, cfg.rk4_substeps, disturbance=w)
+        w = np.array([d.draw() + self._gust(i, k * cfg.dt_s) for i, d in zip(self.ids, self._dist, strict=True)])
+        f = np.array([np.asarray(thrusts[i], dtype=float) for i in self.ids])
+        self._x = rk4_step(self._x.T, f.T, cfg.airframe, cfg.dt_s, cfg.rk4_substeps, disturbance=w.T).T.copy()
 
     def counters(self) -> dict[str, int]:
         """None."""
