@@ -71,16 +71,15 @@ class AgentOutput:
     """What agent i does at step k.
 
     Attributes:
-        control: motor thrusts F1..F4 applied over [k, k+1) (N).
-        prediction: (n, 12) the stored plan's states from step k on (empty before the first solve).
+        control: the control message of step k: motor thrusts F1..F4 applied over [k, k+1) (N), the stored
+            plan's states from step k on (empty before the first solve), and the agent's account of the step.
         plan: the broadcast (5) made at this step, or None.
-        telemetry: the agent's account of the step.
+        plan_payload: its encoded bytes, b"" if none (encoded once: the account holds their size).
     """
 
-    control: np.ndarray
-    prediction: np.ndarray
+    control: wire.ControlMessage
     plan: wire.PlanMessage | None
-    telemetry: wire.TelemetryMessage
+    plan_payload: bytes = b""
 
 
 class Agent:
@@ -100,7 +99,6 @@ class Agent:
         self._last_broadcast: Plan | None = None
         self._frame = np.eye(3)
         self._seq = first_seq - 1
-        self._telemetry_seq = 0
         self.rejected = 0
         self.solver_failures = 0
 
@@ -220,15 +218,18 @@ class Agent:
                 frames=broadcast.frames,
                 genuine=broadcast.genuine,
             )
+        payload = wire.encode(msg) if msg is not None else b""
         ages = ref.plan_ages if ref is not None else ()
-        telemetry = wire.TelemetryMessage(
+        control_msg = wire.ControlMessage(
             id=self.cfg.id,
-            seq=self._telemetry_seq,
+            seq=k,
             k=k,
+            thrust=np.array(control, dtype=float),
+            plan_seq=msg.seq if msg is not None else -1,
+            prediction=plan.ahead(k) if plan is not None else np.zeros((0, len(state))),
             triggered=sol is not None,
             reason=reason or "",
             reference=reference,
-            thrust=control,
             solve_ms=sol.solve_ms if sol else 0.0,
             iterations=sol.iterations if sol else 0,
             solver_failed=bool(sol is not None and not sol.success),
@@ -237,16 +238,13 @@ class Agent:
             plan_age_max=max(ages) if ages else -1,
             plan_age_mean=float(np.mean(ages)) if ages else -1.0,
             padding_fraction=ref.padding_fraction if ref is not None else 0.0,
-            broadcast_bytes=len(wire.encode(msg)) if msg is not None else 0,
+            broadcast_bytes=len(payload),
             rejected=self.rejected,
             discarded=self.store.discarded,
             deviation=deviation if np.isfinite(deviation) else -1.0,
             mode=self.mode(k),
         )
-        self._telemetry_seq += 1
-        prediction = plan.ahead(k) if plan is not None else np.zeros((0, len(state)))
-        return AgentOutput(control=np.array(control, dtype=float), prediction=prediction, plan=msg,
-                           telemetry=telemetry)
+        return AgentOutput(control=control_msg, plan=msg, plan_payload=payload)
 
 
 def plan_from_message(msg: wire.PlanMessage) -> Plan:

@@ -6,6 +6,8 @@ from __future__ import annotations
 import logging
 import time
 
+import numpy as np
+
 from agents.agent import Agent, plan_from_message
 from network import wire
 from network.bus import Bus, KeySpace
@@ -34,11 +36,11 @@ class AgentNode:
         self._origin: tuple[int, float] | None = None  # (k, when it arrived) of the first state
         self._rejoining = rejoin
         self.id = agent.cfg.id
-        self._states: dict[int, wire.StateMessage] = {}
+        self._states: dict[int, np.ndarray] = {}  # step -> ξ_i(k), from the plant's step messages
         self._named: dict[int, set[tuple[int, int]]] = {}
         self._received: set[tuple[int, int]] = set()
         self._k = 0
-        bus.subscribe(keys.state(self.id), self._on_state)
+        bus.subscribe(keys.clock(), self._on_state)
         for n in agent.cfg.in_neighbours:
             bus.subscribe(keys.rx(self.id, n.id), self._on_plan)
         if lockstep:
@@ -50,9 +52,13 @@ class AgentNode:
 
     def _on_state(self, key: str, payload: bytes) -> None:
         try:
-            msg = wire.decode(payload, wire.StateMessage, sender=self.id)
+            msg = wire.decode(payload, wire.ClockMessage, sender=0)
         except wire.WireError as exc:
             self._reject(key, exc)
+            return
+        state = msg.state_of(self.id)
+        if state is None:
+            self._reject(key, wire.WireError(f"clock: no state of vehicle {self.id}"))
             return
         if self._origin is None:
             self._origin = (msg.k, time.monotonic())
@@ -61,7 +67,7 @@ class AgentNode:
             self._k = msg.k
             self._named[msg.k] = set()
         if msg.k >= self._k:
-            self._states[msg.k] = msg
+            self._states[msg.k] = state
             if self.lockstep:
                 self._advance()
             # realtime: stepped from poll(), once the bus has handed over everything queued, so a slow step
@@ -91,20 +97,21 @@ class AgentNode:
         if not self.lockstep:
             # realtime: only the newest state matters; those that queued up behind a slow step are skipped
             if self._states:
-                newest = self._states.pop(max(self._states))
+                k = max(self._states)
+                newest = self._states.pop(k)
                 self._states.clear()
-                self._k = newest.k + 1
-                if self._stale(newest.k):
+                self._k = k + 1
+                if self._stale(k):
                     self.stale_states_skipped += 1
                 else:
-                    self._step(newest)
+                    self._step(k, newest)
             return
         while self._k in self._states:
             named = self._named.get(self._k)
             if named is None or not named <= self._received:
                 return
             self._named.pop(self._k)
-            self._step(self._states.pop(self._k))
+            self._step(self._k, self._states.pop(self._k))
             self._k += 1
 
     def _stale(self, k: int) -> bool:
@@ -114,16 +121,12 @@ class AgentNode:
         k0, t0 = self._origin
         return k < k0 + (time.monotonic() - t0) / self.period_s - STALE_STEPS
 
-    def _step(self, state: wire.StateMessage) -> None:
-        out = self.agent.step(state.k, state.state)
-        plan_seq = -1
+    def _step(self, k: int, state: np.ndarray) -> None:
+        out = self.agent.step(k, state)
         if out.plan is not None:
-            self.bus.publish(self.keys.tx(self.id), wire.encode(out.plan))
-            plan_seq = out.plan.seq
-        ctrl = wire.ControlMessage(id=self.id, seq=state.k, k=state.k, thrust=out.control, plan_seq=plan_seq,
-                                   prediction=out.prediction)
-        self.bus.publish(self.keys.ctrl(self.id), wire.encode(ctrl))  # the plan first, then the control: the
-        self.bus.publish(self.keys.telemetry(self.id), wire.encode(out.telemetry))  # step waits on nothing else
+            self.bus.publish(self.keys.tx(self.id), out.plan_payload)
+        # the plan first, then the control (with the step's account): the step waits on nothing else
+        self.bus.publish(self.keys.ctrl(self.id), wire.encode(out.control))
 
     def poll(self) -> float | None:
         """Realtime: step on the newest state received (those that queued up behind a slow step are skipped)."""

@@ -237,12 +237,8 @@ class KeySpace:
     def _key(self, kind: str, *ids: Id) -> str:
         return "/".join((self.prefix, kind, *(_chunk(i, kind) for i in ids)))
 
-    def state(self, i: Id) -> str:
-        """The plant's measured state of vehicle ``i``."""
-        return self._key("state", i)
-
     def ctrl(self, i: Id) -> str:
-        """Agent ``i``'s control for the plant."""
+        """Agent ``i``'s control for the plant, with its account of the step (the recorder's time series)."""
         return self._key("ctrl", i)
 
     def tx(self, i: Id) -> str:
@@ -254,7 +250,7 @@ class KeySpace:
         return self._key("rx", dst, src)
 
     def clock(self) -> str:
-        """The plant clock."""
+        """The plant's step: every vehicle's state and, in lockstep, the clock."""
         return self._key("clock")
 
     def deliveries(self) -> str:
@@ -264,10 +260,6 @@ class KeySpace:
     def link_records(self) -> str:
         """The network's per-message link records (sent, delivered or dropped)."""
         return self._key("links")
-
-    def telemetry(self, i: Id) -> str:
-        """Agent ``i``'s per-step telemetry."""
-        return self._key("telemetry", i)
 
     def status(self, role: str, id_: Id) -> str:
         """A process's status reports."""

@@ -104,6 +104,8 @@ class NetworkNode:
             self.rejected += 1
             log.debug("rejected clock: %s", exc)
             return
+        if msg.k < self._step or msg.k >= self.cfg.steps:
+            return  # sent again for a restarted agent, or the final state (nothing is stepped on it)
         # plans of agents without out-links have nowhere to go
         self._ticks[msg.k] = sorted((int(s), int(q)) for s, q in msg.plans if int(s) in self.senders)
         self._advance()

@@ -16,7 +16,8 @@ from typing import Any, ClassVar, get_type_hints
 import msgpack
 import numpy as np
 
-VERSION = 3  # 2: the control message carries the plan's prediction; 3: telemetry carries the agent's mode
+VERSION = 4  # 2: the control message carries the plan's prediction; 3: telemetry carries the agent's mode;
+# 4: one message a step each way: the clock carries every state, the control carries the step's telemetry
 MAX_MESSAGE_BYTES = 1 << 20  # 1 MiB: a plan of 5 vehicles is about 7 kB
 MAX_ARRAY_ELEMENTS = 1 << 16
 MAX_STRING = 4096
@@ -28,7 +29,8 @@ class WireError(ValueError):
 
 
 def _array(shape: tuple[int | None, ...], dtype: str = "<f8", empty: bool = False) -> Any:
-    """Field metadata: an array of this shape (``None`` = any length) and dtype; ``empty``: defaults to no rows."""
+    """Field metadata: an array of this shape (``None`` = any length) and dtype; ``empty``: defaults to no rows
+    (to zeros where the shape is fixed)."""
     meta = {"shape": shape, "dtype": dtype}
     if empty:
         rows = tuple(0 if s is None else s for s in shape)
@@ -76,42 +78,83 @@ class PlanMessage(Message):
 
 
 @dataclass(frozen=True, kw_only=True)
-class StateMessage(Message):
-    """The plant's measured state ξ_i(k) of vehicle ``id`` at step k."""
-
-    TYPE: ClassVar[str] = "state"
-    state: np.ndarray = _array((12,))
-
-
-@dataclass(frozen=True, kw_only=True)
 class ClockMessage(Message):
-    """Lockstep tick k from the plant: which plans were broadcast at step k − 1.
+    """The plant's one message of step k: every vehicle's measured state ξ_i(k) and, in lockstep, which plans were
+    broadcast at step k − 1 (SPEC section 4). One message a step, not one per vehicle plus a clock: on a busy
+    machine a put costs far more than its bytes.
 
     Attributes:
+        vehicles: (n,) the vehicle ids, in the plant's order.
+        states: (n, 12) their states ξ_i(k), row by row.
         plans: (m, 2) int pairs (sender id, plan seq) of the plans broadcast at step k − 1.
         t_s: simulated time of step k (s).
     """
 
     TYPE: ClassVar[str] = "clock"
-    plans: np.ndarray = _array((None, 2), "<i8")
+    vehicles: np.ndarray = _array((None,), "<i8")
+    states: np.ndarray = _array((None, 12))
+    plans: np.ndarray = _array((None, 2), "<i8", empty=True)
     t_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.states.shape[0] != self.vehicles.shape[0]:
+            raise WireError(f"clock: {self.states.shape[0]} states for {self.vehicles.shape[0]} vehicles")
+
+    def state_of(self, vehicle: int) -> np.ndarray | None:
+        """ξ_i(k) of ``vehicle``, or None if the message has no row for it."""
+        rows = np.flatnonzero(self.vehicles == vehicle)
+        return self.states[rows[0]] if rows.size else None
 
 
 @dataclass(frozen=True, kw_only=True)
 class ControlMessage(Message):
-    """Agent ``id``'s motor thrusts for step k, held over [k, k+1), and the plan they come from.
+    """Agent ``id``'s motor thrusts for step k, held over [k, k+1), the plan they come from, and the agent's
+    account of the step (the recorder builds the time series from it; one message a step, not a control and a
+    telemetry message).
 
     Attributes:
-        thrust: F1..F4 (N).
+        thrust: F1..F4 (N), the thrusts applied.
         plan_seq: seq of the plan broadcast at this step, or −1.
         prediction: (n, 12) the stored plan's predicted states ξ*(k), ξ*(k+1), … of the steps still ahead of
             it (none before the first solve): what a plant that takes setpoints rather than thrusts (PX4) flies.
+        triggered: whether K_i was solved at this step.
+        reason: trigger reason (``initial``, ``first_plan``, ``deviation``, ``max_interval``, ``periodic``) or "".
+        reference: ξ_i,r(k), the reference at this step (12).
+        solve_ms: wall time of the solve (0 if none).
+        iterations: solver iterations (0 if none).
+        solver_failed: the solve failed and the shifted previous plan (11) ran instead.
+        consistency_slack: the consistency constraint (10) needed its slack.
+        terminal_violation: Ω_ε or the decaying bound was violated (soft).
+        plan_age_max: largest age (steps) of the in-neighbour plans used at this solve, −1 if none.
+        plan_age_mean: mean age of those plans, −1 if none.
+        padding_fraction: share of the horizon's reference samples taken from a plan's padding.
+        broadcast_bytes: encoded size of the plan broadcast at this step (0 if none).
+        rejected: messages rejected so far. discarded: valid but not newer plans discarded so far.
+        deviation: ‖ξ̄ − ξ*‖ of (7) at this step (0 when no stored plan).
+        mode: what the reference rests on (``path``, ``waiting``, ``tracking``, ``silent``, ``holding``:
+            :func:`agents.reference.neighbour_mode`), "" if not told.
     """
 
     TYPE: ClassVar[str] = "control"
     thrust: np.ndarray = _array((4,))
     plan_seq: int = -1
     prediction: np.ndarray = _array((None, 12), empty=True)
+    triggered: bool = False
+    reason: str = ""
+    reference: np.ndarray = _array((12,), empty=True)
+    solve_ms: float = 0.0
+    iterations: int = 0
+    solver_failed: bool = False
+    consistency_slack: bool = False
+    terminal_violation: bool = False
+    plan_age_max: int = -1
+    plan_age_mean: float = -1.0
+    padding_fraction: float = 0.0
+    broadcast_bytes: int = 0
+    rejected: int = 0
+    discarded: int = 0
+    deviation: float = 0.0
+    mode: str = ""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -147,50 +190,6 @@ class LinkRecordMessage(Message):
 
 
 @dataclass(frozen=True, kw_only=True)
-class TelemetryMessage(Message):
-    """Agent ``id``'s account of step k (one per step; the recorder builds the time series from it).
-
-    Attributes:
-        triggered: whether K_i was solved at this step.
-        reason: trigger reason (``initial``, ``first_plan``, ``deviation``, ``max_interval``, ``periodic``) or "".
-        reference: ξ_i,r(k), the reference at this step (12).
-        thrust: the applied thrust (4).
-        solve_ms: wall time of the solve (0 if none).
-        iterations: solver iterations (0 if none).
-        solver_failed: the solve failed and the shifted previous plan (11) ran instead.
-        consistency_slack: the consistency constraint (10) needed its slack.
-        terminal_violation: Ω_ε or the decaying bound was violated (soft).
-        plan_age_max: largest age (steps) of the in-neighbour plans used at this solve, −1 if none.
-        plan_age_mean: mean age of those plans, −1 if none.
-        padding_fraction: share of the horizon's reference samples taken from a plan's padding.
-        broadcast_bytes: encoded size of the plan broadcast at this step (0 if none).
-        rejected: messages rejected so far. discarded: valid but not newer plans discarded so far.
-        deviation: ‖ξ̄ − ξ*‖ of (7) at this step (0 when no stored plan).
-        mode: what the reference rests on (``path``, ``waiting``, ``tracking``, ``silent``, ``holding``:
-            :func:`agents.reference.neighbour_mode`), "" if not told.
-    """
-
-    TYPE: ClassVar[str] = "telemetry"
-    triggered: bool = False
-    reason: str = ""
-    reference: np.ndarray = _array((12,))
-    thrust: np.ndarray = _array((4,))
-    solve_ms: float = 0.0
-    iterations: int = 0
-    solver_failed: bool = False
-    consistency_slack: bool = False
-    terminal_violation: bool = False
-    plan_age_max: int = -1
-    plan_age_mean: float = -1.0
-    padding_fraction: float = 0.0
-    broadcast_bytes: int = 0
-    rejected: int = 0
-    discarded: int = 0
-    deviation: float = 0.0
-    mode: str = ""
-
-
-@dataclass(frozen=True, kw_only=True)
 class StatusMessage(Message):
     """A process's life-cycle report.
 
@@ -220,12 +219,10 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.TYPE: cls
     for cls in (
         PlanMessage,
-        StateMessage,
         ClockMessage,
         ControlMessage,
         DeliveriesMessage,
         LinkRecordMessage,
-        TelemetryMessage,
         StatusMessage,
         StopMessage,
     )

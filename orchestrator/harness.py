@@ -25,8 +25,8 @@ from plant.sim import SimPlant
 log = logging.getLogger(__name__)
 
 _RECORDED = {
-    "state": wire.StateMessage,
-    "telemetry": wire.TelemetryMessage,
+    "clock": wire.ClockMessage,
+    "ctrl": wire.ControlMessage,
     "links": wire.LinkRecordMessage,
     "status": wire.StatusMessage,
     "tx": wire.PlanMessage,
@@ -35,8 +35,8 @@ _RECORDED = {
 
 def attach_recorder(bus: Bus, keys: KeySpace, recording: Recording,
                     on_kept: Callable[[bytes], None] | None = None) -> None:
-    """Record every state, telemetry, broadcast plan, link record and status message of the run; ``on_kept`` gets
-    the payload of each message the recording kept (the journal)."""
+    """Record every step's states, every control (with the agent's account of the step), broadcast plan, link
+    record and status message of the run; ``on_kept`` gets the payload of each message kept (the journal)."""
 
     def on_message(key: str, payload: bytes) -> None:
         kind = key.removeprefix(keys.prefix + "/").split("/", 1)[0]
@@ -48,7 +48,7 @@ def attach_recorder(bus: Bus, keys: KeySpace, recording: Recording,
         if kept and on_kept is not None:
             on_kept(payload)
 
-    for key_expr in (keys.state("*"), keys.telemetry("*"), keys.tx("*"), keys.link_records(), keys.status("*", "*")):
+    for key_expr in (keys.clock(), keys.ctrl("*"), keys.tx("*"), keys.link_records(), keys.status("*", "*")):
         bus.subscribe(key_expr, on_message)
 
 

@@ -33,7 +33,7 @@ import numpy as np
 
 from agents.config import LeaderPath
 from common.config import check
-from network.wire import LinkRecordMessage, Message, PlanMessage, StateMessage, StatusMessage, TelemetryMessage
+from network.wire import ClockMessage, ControlMessage, LinkRecordMessage, Message, PlanMessage, StatusMessage
 from plant.model import NU, NX
 
 logger = logging.getLogger(__name__)
@@ -204,17 +204,26 @@ class Recording:
             self.plans[(msg.id, msg.seq)] = PlanRecord(msg.id, msg.seq, msg.k, msg.genuine,
                                                        np.ascontiguousarray(msg.states[:, [0, 2, 4]]))
             return True
-        if v is not None and isinstance(msg, StateMessage) and 0 <= msg.k <= self.info.steps:
-            self.states[msg.k, v] = msg.state
-            self.state_seen[msg.k, v] = True
-            return True
-        if v is not None and isinstance(msg, TelemetryMessage) and 0 <= msg.k < self.info.steps:
+        if isinstance(msg, ClockMessage) and 0 <= msg.k <= self.info.steps:
+            kept = [self.add_state(int(vid), msg.k, state) for vid, state in zip(msg.vehicles, msg.states,
+                                                                                 strict=True)]
+            return any(kept)
+        if v is not None and isinstance(msg, ControlMessage) and 0 <= msg.k < self.info.steps:
             self._add_telemetry(msg, v)
             return True
         logger.debug("not recorded: %s from %d at step %d", type(msg).__name__, msg.id, msg.k)
         return False
 
-    def _add_telemetry(self, msg: TelemetryMessage, v: int) -> None:
+    def add_state(self, vehicle_id: int, k: int, state: np.ndarray) -> bool:
+        """Record ξ(k) of one vehicle; return whether it was kept (a known vehicle, a step in range)."""
+        v = self._index.get(vehicle_id)
+        if v is None or not 0 <= k <= self.info.steps:
+            return False
+        self.states[k, v] = state
+        self.state_seen[k, v] = True
+        return True
+
+    def _add_telemetry(self, msg: ControlMessage, v: int) -> None:
         k = msg.k
         self.thrust[k, v] = msg.thrust
         self.reference[k, v] = msg.reference
@@ -339,11 +348,11 @@ def _floats(row: dict[str, str], names: tuple[str, ...]) -> np.ndarray:
     return np.array([float(row[c]) if row[c] else np.nan for c in names])
 
 
-def _telemetry_from_row(row: dict[str, str], k: int, vid: int, extras: dict[str, list]) -> TelemetryMessage:
+def _telemetry_from_row(row: dict[str, str], k: int, vid: int, extras: dict[str, list]) -> ControlMessage:
     kinds = {**dict.fromkeys(FLAG_FIELDS, bool), **dict.fromkeys(INT_FIELDS, int)}
     values = {n: kinds.get(n, float)(extras[n][k]) for n in EXTRA_FIELDS if extras[n][k] is not None}
-    return TelemetryMessage(
-        id=vid, seq=0, k=k, triggered=row["triggered"] == "1", reason=row["reason"], mode=row.get("mode") or "",
+    return ControlMessage(
+        id=vid, seq=k, k=k, triggered=row["triggered"] == "1", reason=row["reason"], mode=row.get("mode") or "",
         reference=_floats(row, REFERENCE_NAMES), thrust=_floats(row, THRUST_NAMES), **values,
     )
 
@@ -361,7 +370,7 @@ def load_run(run_dir: Path) -> Recording:
         for row in csv.DictReader(fh):
             k, vid = int(row["step"]), int(row["vehicle"])
             if any(row[c] for c in STATE_NAMES):
-                rec.add(StateMessage(id=vid, seq=0, k=k, state=_floats(row, STATE_NAMES)))
+                rec.add_state(vid, k, _floats(row, STATE_NAMES))
             if row["triggered"]:
                 rec.add(_telemetry_from_row(row, k, vid, body["telemetry"][str(vid)]))
     with (run_dir / "messages.csv").open(newline="") as fh:

@@ -117,8 +117,9 @@ def run_rights(keys: KeySpace, resolved: Resolved) -> dict[Identity, Rights]:
     for i, cfg in agents.items():
         me = Identity("agent", i)
         rights[me] = _merge(_process_rights(keys, me), Rights(
-            puts=(keys.tx(i), keys.ctrl(i), keys.telemetry(i)),
-            subscribes=(keys.state(i), *(keys.rx(i, n.id) for n in cfg.in_neighbours),
+            puts=(keys.tx(i), keys.ctrl(i)),
+            # the plant's one message a step holds every vehicle's state, so every agent reads them all
+            subscribes=(keys.clock(), *(keys.rx(i, n.id) for n in cfg.in_neighbours),
                         *((keys.deliveries(),) if lockstep else ())),
         ))
     network = Identity("network", 0)
@@ -130,7 +131,7 @@ def run_rights(keys: KeySpace, resolved: Resolved) -> dict[Identity, Rights]:
     ))
     plant = Identity("plant", 0)
     rights[plant] = _merge(_process_rights(keys, plant), Rights(
-        puts=(*(keys.state(i) for i in vehicles), *((keys.clock(),) if lockstep else ())),
+        puts=(keys.clock(),),
         subscribes=(*(keys.ctrl(i) for i in vehicles), keys.status(ORCHESTRATOR.role, ORCHESTRATOR.id)),
         # a restarted agent (orchestrator.supervision) is handed the state it waits on when its token is back
         watches=(keys.alive("agent", "*"),),
@@ -138,7 +139,7 @@ def run_rights(keys: KeySpace, resolved: Resolved) -> dict[Identity, Rights]:
     rights[ORCHESTRATOR] = Rights(
         puts=(keys.status(ORCHESTRATOR.role, ORCHESTRATOR.id), keys.stop()),
         # what orchestrator.harness.attach_recorder subscribes to
-        subscribes=(keys.state("*"), keys.telemetry("*"), keys.tx("*"), keys.link_records(), keys.status("*", "*")),
+        subscribes=(keys.clock(), keys.ctrl("*"), keys.tx("*"), keys.link_records(), keys.status("*", "*")),
         serves=tuple(keys.config(p.role, p.id) for p in processes),
         tokens=(keys.alive(ORCHESTRATOR.role, ORCHESTRATOR.id),),
     )

@@ -74,10 +74,8 @@ class PlantNode:
         except wire.WireError:
             return
         if i in self.ids and i not in self._controls:
-            state = self.backend.states()[i]
-            self.bus.publish(self.keys.state(i), wire.encode(wire.StateMessage(id=i, seq=self.k, k=self.k,
-                                                                               state=state)))
-            log.info("agent %d is back: the state of step %d sent again", i, self.k)
+            self._publish_states()  # the others have moved past step k and ignore it
+            log.info("agent %d is back: the states of step %d sent again", i, self.k)
 
     @property
     def period_s(self) -> float:
@@ -90,16 +88,19 @@ class PlantNode:
         self._publish_step()
 
     def _publish_step(self) -> None:
-        states = self.backend.states()
         self._step_read_at = time.monotonic()
-        for i in self.ids:
-            msg = wire.StateMessage(id=i, seq=self.k, k=self.k, state=states[i])
-            self.bus.publish(self.keys.state(i), wire.encode(msg))
+        self._publish_states()
         if self.k >= self.cfg.steps:
             self._finish()
-            return
-        plans = np.array(self._plans_prev, dtype=np.int64).reshape(-1, 2)
-        clock = wire.ClockMessage(id=0, seq=self.k, k=self.k, plans=plans, t_s=self.k * self.cfg.dt_s)
+
+    def _publish_states(self) -> None:
+        """Step k in one message: every state and the plans broadcast at k − 1 (SPEC section 4). The final state
+        (k = steps) is published too, for the recording; nobody steps on it."""
+        states = self.backend.states()
+        clock = wire.ClockMessage(id=0, seq=self.k, k=self.k, vehicles=np.array(self.ids, dtype=np.int64),
+                                  states=np.stack([states[i] for i in self.ids]),
+                                  plans=np.array(self._plans_prev, dtype=np.int64).reshape(-1, 2),
+                                  t_s=self.k * self.cfg.dt_s)
         self.bus.publish(self.keys.clock(), wire.encode(clock))
 
     def _on_control(self, key: str, payload: bytes) -> None:

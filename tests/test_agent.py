@@ -22,15 +22,15 @@ def configs():  # noqa: ANN201
 def test_follower_holds_until_the_first_plan_then_triggers(configs) -> None:  # noqa: ANN001
     leader, follower = Agent(configs["edmpc"][0]), Agent(configs["edmpc"][1])
     out = follower.step(0, np.array(follower.cfg.initial_state))
-    assert not out.telemetry.triggered and out.plan is None
-    np.testing.assert_allclose(out.control, follower.hover)
+    assert not out.control.triggered and out.plan is None
+    np.testing.assert_allclose(out.control.thrust, follower.hover)
     lead = leader.step(0, np.array(leader.cfg.initial_state))
-    assert lead.telemetry.reason == "initial" and lead.plan is not None
+    assert lead.control.reason == "initial" and lead.plan is not None
     assert lead.plan.states.shape == (25 + 1 + leader.cfg.broadcast.pad_steps, 12)
     follower.receive(plan_from_message(lead.plan))
     out = follower.step(2, np.array(follower.cfg.initial_state))
-    assert out.telemetry.reason == "first_plan" and out.plan is not None
-    assert out.telemetry.plan_age_max == 2
+    assert out.control.reason == "first_plan" and out.plan is not None
+    assert out.control.plan_age_max == 2
     # the follower relays the leader's frame, sampled at the same absolute steps
     np.testing.assert_allclose(out.plan.frames[0], lead.plan.frames[2])
 
@@ -42,8 +42,8 @@ def test_between_triggers_the_stored_plan_runs_open_loop(configs) -> None:  # no
     stored = leader._plan
     assert stored is not None
     out = leader.step(1, stored.states[1])  # exactly on the prediction: no trigger
-    assert not out.telemetry.triggered
-    np.testing.assert_allclose(out.control, stored.thrusts[1])
+    assert not out.control.triggered
+    np.testing.assert_allclose(out.control.thrust, stored.thrusts[1])
     assert first.plan is not None
 
 
@@ -59,16 +59,16 @@ def test_solver_failure_runs_the_shifted_plan_and_is_counted(configs, monkeypatc
 
     monkeypatch.setattr(leader.ocp, "solve", fail)
     out = leader.step(1, stored.states[1])
-    assert out.telemetry.triggered and out.telemetry.solver_failed and out.plan is None
+    assert out.control.triggered and out.control.solver_failed and out.plan is None
     assert leader.solver_failures == 1
-    np.testing.assert_allclose(out.control, stored.thrusts[1])  # (11): the shifted previous plan
-    assert np.all(np.isfinite(out.control))
+    np.testing.assert_allclose(out.control.thrust, stored.thrusts[1])  # (11): the shifted previous plan
+    assert np.all(np.isfinite(out.control.thrust))
 
 
 def test_decoupled_control_neither_waits_nor_broadcasts(configs) -> None:  # noqa: ANN001
     follower = Agent(configs["decoupled"][1])
     out = follower.step(0, np.array(follower.cfg.initial_state))
-    assert out.telemetry.reason == "initial" and out.plan is None
+    assert out.control.reason == "initial" and out.plan is None
 
 
 def test_dmpc_has_no_consistency_constraint(configs) -> None:  # noqa: ANN001

@@ -62,7 +62,7 @@ def test_key_matches_agrees_with_zenoh(key_expr: str, key: str, expected: bool) 
 @pytest.mark.unit
 def test_keyspace_keys_wildcards_and_ids() -> None:
     ks = KeySpace("run1")
-    assert ks.state(3) == "edmpc/run1/state/3"
+    assert ks.ctrl(3) == "edmpc/run1/ctrl/3" and ks.clock() == "edmpc/run1/clock"
     assert ks.rx(2, 1) == "edmpc/run1/rx/2/1"
     assert ks.rx(2, "*") == "edmpc/run1/rx/2/*"
     assert ks.tx("*") == "edmpc/run1/tx/*"
@@ -71,13 +71,13 @@ def test_keyspace_keys_wildcards_and_ids() -> None:
     assert ks.stop() == "edmpc/run1/stop"
     assert ks.id_from_key(ks.rx(2, 1), -1) == 1
     assert ks.id_from_key(ks.rx(2, 1), -2) == 2
-    assert ks.id_from_key(ks.state(5), 1) == 5
-    for bad in ("edmpc/other/state/5", "edmpc/run1/state/x", "edmpc/run1/state/05", "edmpc/run1/clock"):
+    assert ks.id_from_key(ks.ctrl(5), 1) == 5
+    for bad in ("edmpc/other/ctrl/5", "edmpc/run1/ctrl/x", "edmpc/run1/ctrl/05", "edmpc/run1/clock"):
         with pytest.raises(WireError):
             ks.id_from_key(bad, 1)
     for bad_id in (-1, "a/b", "$x", True):
         with pytest.raises(ValueError):
-            ks.state(bad_id)  # type: ignore[arg-type]
+            ks.ctrl(bad_id)  # type: ignore[arg-type]
 
 
 @pytest.mark.unit
@@ -182,20 +182,20 @@ def test_pub_sub_roundtrip_after_liveliness(endpoint: str, ks: KeySpace) -> None
         got: list[tuple[str, bytes]] = []
         threads: set[int] = set()
 
-        def on_state(key: str, data: bytes) -> None:
+        def on_ctrl(key: str, data: bytes) -> None:
             got.append((key, data))
             threads.add(threading.get_ident())
 
-        receiver.subscribe(ks.state("*"), on_state)
+        receiver.subscribe(ks.ctrl("*"), on_ctrl)
         receiver.declare_token(ks.alive("agent", 2))  # declared after the subscriber: seeing it means ready
         alive: set[str] = set()
         sender.watch_liveliness(ks.alive("*", "*"), lambda key, up: (alive.add if up else alive.discard)(key))
         assert sender.pump_until(lambda: ks.alive("agent", 2) in alive, TIMEOUT_S)
         payloads = [bytes([i]) * 1000 for i in range(50)]
         for i, data in enumerate(payloads):
-            sender.publish(ks.state(i % 3), data)
+            sender.publish(ks.ctrl(i % 3), data)
         assert receiver.pump_until(lambda: len(got) == len(payloads), TIMEOUT_S), len(got)
-        assert got == [(ks.state(i % 3), data) for i, data in enumerate(payloads)]  # none lost, in order
+        assert got == [(ks.ctrl(i % 3), data) for i, data in enumerate(payloads)]  # none lost, in order
         assert threads == {threading.get_ident()}  # inbox: callbacks ran on the pumping thread
 
 

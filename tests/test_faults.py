@@ -23,16 +23,16 @@ pytestmark = pytest.mark.integration
 
 
 class StepWatch:
-    """The run's current step, from the plant's state messages of vehicle 1 (a subscriber of the test's own)."""
+    """The run's current step, from the plant's step messages (a subscriber of the test's own)."""
 
     def __init__(self, endpoint: str, run_id: str) -> None:
         self.k = -1
         self._lock = threading.Lock()
         self.bus = ZenohBus(open_session(ZenohOptions(mode="client", connect=(endpoint,))), owns_session=True)
-        self.bus.subscribe(KeySpace(run_id).state(1), self._on_state)
+        self.bus.subscribe(KeySpace(run_id).clock(), self._on_state)
 
     def _on_state(self, _key: str, payload: bytes) -> None:
-        k = wire.decode(payload, wire.StateMessage).k
+        k = wire.decode(payload, wire.ClockMessage).k
         with self._lock:
             self.k = max(self.k, k)
 

@@ -24,13 +24,15 @@ INFO = resolve(load_scenario("paper", duration_s=0.6)).info  # 3 steps of 5 vehi
 def _messages() -> list[wire.Message]:
     """Every kind the recorder keeps, for 3 steps of 5 vehicles."""
     out: list[wire.Message] = [wire.StatusMessage(id=0, seq=0, k=0, role="plant", state="ready")]
+    ids = np.array(INFO.vehicle_ids)
     for k in range(INFO.steps + 1):
+        out.append(wire.ClockMessage(id=0, seq=k, k=k, vehicles=ids,
+                                     states=np.linspace(-1, 1, 12) * (k + ids[:, None]), t_s=0.2 * k))
         for v in INFO.vehicle_ids:
-            out.append(wire.StateMessage(id=v, seq=k, k=k, state=np.linspace(-1, 1, 12) * (k + v)))
             if k < INFO.steps:
-                out.append(wire.TelemetryMessage(id=v, seq=k, k=k, triggered=k == 0, reason="initial" if k == 0
-                                                 else "", reference=np.full(12, 0.1 * v), thrust=np.full(4, 4.9),
-                                                 solve_ms=3.5, iterations=k, broadcast_bytes=6299 * (k == 0)))
+                out.append(wire.ControlMessage(id=v, seq=k, k=k, triggered=k == 0, reason="initial" if k == 0
+                                               else "", reference=np.full(12, 0.1 * v), thrust=np.full(4, 4.9),
+                                               solve_ms=3.5, iterations=k, broadcast_bytes=6299 * (k == 0)))
         if k == 0:
             out.append(wire.PlanMessage(id=1, seq=1, k=0, states=np.arange(37 * 12, dtype=float).reshape(37, 12),
                                         frames=np.repeat(np.eye(3)[None], 37, axis=0), genuine=26))

@@ -14,7 +14,7 @@ import pytest
 from agents.config import LeaderPath
 from agents.reference import leader_path_state, path_frames
 from common.config import ConfigError
-from network.wire import LinkRecordMessage, StateMessage, StatusMessage, TelemetryMessage
+from network.wire import ControlMessage, LinkRecordMessage, StatusMessage
 from orchestrator.metrics import compute_metrics
 from orchestrator.plots import COMPARISON_FIGURES, FIGURES, overlay_plots, plot_all
 from orchestrator.record import TIMESERIES_COLUMNS, Recording, RunInfo, load_run, save_run
@@ -59,12 +59,12 @@ def build(info: RunInfo, states: np.ndarray, **telemetry: np.ndarray) -> Recordi
     rec = Recording(info)
     for k in range(info.steps + 1):
         for v, vid in enumerate(info.vehicle_ids):
-            rec.add(StateMessage(id=vid, seq=k, k=k, state=states[k, v]))
+            rec.add_state(vid, k, states[k, v])
             if k == info.steps:
                 continue
             fields = {name: plain(values[k, v]) for name, values in telemetry.items()}
             fields.setdefault("thrust", np.full(4, HOVER))
-            rec.add(TelemetryMessage(id=vid, seq=k, k=k, reference=states[k, v], **fields))
+            rec.add(ControlMessage(id=vid, seq=k, k=k, reference=states[k, v], **fields))
     return rec
 
 
@@ -205,9 +205,9 @@ def test_thrust_violations_and_missing_samples() -> None:
     states = formation_states(10, ids)
     for k in range(11):
         for v, vid in enumerate(ids):
-            rec.add(StateMessage(id=vid, seq=k, k=k, state=states[k, v]))
+            rec.add_state(vid, k, states[k, v])
             if k < 10 and (k, vid) != (3, 2):
-                rec.add(TelemetryMessage(id=vid, seq=k, k=k, reference=states[k, v], thrust=thrust[k, v]))
+                rec.add(ControlMessage(id=vid, seq=k, k=k, reference=states[k, v], thrust=thrust[k, v]))
     m = compute_metrics(rec)
     assert rec.steps_recorded == 10
     assert m["thrust_bound_violations"] == 2
@@ -226,10 +226,10 @@ def test_empty_and_interrupted_recordings() -> None:
     cut = Recording(info)
     for (k, v), seen in np.ndenumerate(full.state_seen):
         if seen and k <= 5:
-            cut.add(StateMessage(id=info.vehicle_ids[v], seq=k, k=k, state=full.states[k, v]))
+            cut.add_state(info.vehicle_ids[v], k, full.states[k, v])
         if k < 5:
-            cut.add(TelemetryMessage(id=info.vehicle_ids[v], seq=k, k=k, reference=full.states[k, v],
-                                     thrust=np.full(4, HOVER)))
+            cut.add(ControlMessage(id=info.vehicle_ids[v], seq=k, k=k, reference=full.states[k, v],
+                                   thrust=np.full(4, HOVER)))
     m = compute_metrics(cut)
     assert cut.steps_recorded == 5 and m["steps"] == 5 and m["duration_s"] == pytest.approx(1.0)
     assert m["formation"]["distance_error_max_m"] is None and m["nan_count"] == 0
@@ -237,10 +237,10 @@ def test_empty_and_interrupted_recordings() -> None:
 
 def test_duplicates_replace_and_unknown_messages_are_ignored() -> None:
     rec = Recording(make_info(steps=3, ids=(1, 2)))
-    rec.add(StateMessage(id=1, seq=0, k=0, state=np.zeros(12)))
-    assert rec.add(StateMessage(id=1, seq=1, k=0, state=np.ones(12)))
-    assert not rec.add(StateMessage(id=9, seq=0, k=0, state=np.ones(12)))
-    assert not rec.add(TelemetryMessage(id=1, seq=0, k=3, reference=np.zeros(12), thrust=np.zeros(4)))
+    rec.add_state(1, 0, np.zeros(12))
+    assert rec.add_state(1, 0, np.ones(12))
+    assert not rec.add_state(9, 0, np.ones(12))
+    assert not rec.add(ControlMessage(id=1, seq=0, k=3, reference=np.zeros(12), thrust=np.zeros(4)))
     assert rec.states[0, 0, 0] == 1.0
 
 

@@ -132,10 +132,10 @@ def _on_step(endpoint: str, run_id: str, k_min: int) -> tuple[ZenohBus, threadin
     reached = threading.Event()
 
     def on_state(_key: str, payload: bytes) -> None:
-        if wire.decode(payload, wire.StateMessage).k >= k_min:
+        if wire.decode(payload, wire.ClockMessage).k >= k_min:
             reached.set()
 
-    bus.subscribe(KeySpace(run_id).state(1), on_state)
+    bus.subscribe(KeySpace(run_id).clock(), on_state)
     return bus, reached
 
 
@@ -161,13 +161,13 @@ def _junk(keys: KeySpace) -> list[tuple[str, bytes]]:
     assert bad_version != body
     huge = b"\x00" * (wire.MAX_MESSAGE_BYTES + 10)
     ctrl_spoof = wire.encode(wire.ControlMessage(id=3, seq=1, k=5, thrust=np.full(4, 15.0)))
-    nan_state = wire.encode(wire.StateMessage(id=3, seq=1, k=5, state=np.zeros(12))).replace(
-        np.zeros(12).tobytes(), np.full(12, np.nan).tobytes())
+    nan_state = wire.encode(wire.ClockMessage(id=0, seq=5, k=5, vehicles=np.array([3]), states=np.zeros((1, 12)))
+                            ).replace(np.zeros(12).tobytes(), np.full(12, np.nan).tobytes())
     return [
         (keys.tx(1), spoofed), (keys.tx(1), b"\x93junk"), (keys.tx(1), bad_version), (keys.tx(1), huge),
         (keys.rx(2, 1), spoofed), (keys.rx(2, 1), b"garbage"), (keys.rx(4, 2), bad_version),
-        (keys.state(3), nan_state), (keys.state(3), b"\xc1"), (keys.ctrl(2), ctrl_spoof), (keys.ctrl(2), b"x"),
-        (keys.clock(), b"\x81\xa1v\x01"), (keys.deliveries(), b"\xff\xff"), (keys.telemetry(4), b"junk"),
+        (keys.clock(), nan_state), (keys.clock(), b"\xc1"), (keys.ctrl(2), ctrl_spoof), (keys.ctrl(2), b"x"),
+        (keys.clock(), b"\x81\xa1v\x01"), (keys.deliveries(), b"\xff\xff"),
     ]
 
 
@@ -184,13 +184,13 @@ def test_junk_traffic_is_rejected_and_changes_nothing(cli, tmp_path: Path) -> No
                 bus.publish(key, payload)
         assert run.wait(300) == 0, run.output()
     m, clean = _metrics(run_dir), harness_run("paper", "edmpc")[0]
-    # who counts what: the network (tx, clock), agents 2, 3, 4 (their rx and state keys), every agent (the
-    # deliveries key), the plant (ctrl); the recorder drops telemetry junk without a count in metrics.json
-    counted = sum({"tx": 1, "rx": 1, "state": 1, "ctrl": 1, "clock": 1, "deliveries": 5}.get(key.split("/")[2], 0)
-                  for key, _ in junk)
+    # who counts what: the network (tx, clock), agents 2 and 4 (their rx keys), every agent (the clock and the
+    # deliveries keys), the plant (ctrl); the recorder drops junk without a count in metrics.json
+    by_agents = sum({"rx": 1, "clock": 5, "deliveries": 5}.get(key.split("/")[2], 0) for key, _ in junk)
+    by_others = sum({"tx": 1, "clock": 1, "ctrl": 1}.get(key.split("/")[2], 0) for key, _ in junk)
     # network.rejected: the agents' counts and the network's and the plant's
-    assert m["network"]["rejected"] == 3 * counted, {i: a["rejected"] for i, a in m["per_agent"].items()}
-    assert m["totals"]["rejected"] == 3 * (counted - 4 - 1 - 2)  # the agents' alone: not tx, clock, ctrl
+    assert m["network"]["rejected"] == 3 * (by_agents + by_others), {i: a["rejected"] for i, a in m["per_agent"].items()}
+    assert m["totals"]["rejected"] == 3 * by_agents
     assert m["formation"] == clean["formation"]
     for key in ("solves", "broadcasts", "bytes_sent"):
         assert m["totals"][key] == clean["totals"][key]
@@ -222,7 +222,7 @@ def test_a_killed_orchestrator_leaves_no_process_behind(cli, tmp_path: Path) -> 
 
 
 class _StepClock:
-    """The wall time at which each step's state of vehicle 1 reached a session of the run (as the recorder's)."""
+    """The wall time at which each step's states reached a session of the run (as the recorder's)."""
 
     def __init__(self, endpoint: str, run_id: str, k_min: int) -> None:
         self.arrived: dict[int, float] = {}
@@ -230,12 +230,12 @@ class _StepClock:
         self.bus = ZenohBus(open_session(ZenohOptions(mode="client", connect=(endpoint,))), owns_session=True)
 
         def on_state(_key: str, payload: bytes) -> None:
-            k = wire.decode(payload, wire.StateMessage).k
+            k = wire.decode(payload, wire.ClockMessage).k
             self.arrived.setdefault(k, time.monotonic())
             if k >= k_min:
                 self.reached.set()
 
-        self.bus.subscribe(KeySpace(run_id).state(1), on_state)
+        self.bus.subscribe(KeySpace(run_id).clock(), on_state)
 
     def last_before(self, t: float) -> int:
         return max((k for k, at in dict(self.arrived).items() if at <= t), default=-1)

@@ -73,12 +73,12 @@ def test_run_rights_give_each_process_exactly_its_keys() -> None:
     agents = [Identity("agent", i) for i in range(1, 6)]
     assert set(rights) == {ORCHESTRATOR, Identity("network", 0), Identity("plant", 0), *agents}
     a3 = rights[Identity("agent", 3)]
-    assert set(a3.puts) == {keys.tx(3), keys.ctrl(3), keys.telemetry(3), keys.status("agent", 3)}
-    assert set(a3.subscribes) == {keys.state(3), keys.rx(3, 1), keys.deliveries(), keys.stop()}
+    assert set(a3.puts) == {keys.tx(3), keys.ctrl(3), keys.status("agent", 3)}
+    assert set(a3.subscribes) == {keys.clock(), keys.rx(3, 1), keys.deliveries(), keys.stop()}
     assert a3.queries == (keys.config("agent", 3),) and a3.serves == ()
     assert a3.tokens == (keys.alive("agent", 3),) and a3.watches == (keys.alive("orchestrator", "*"),)
     plant = rights[Identity("plant", 0)]
-    assert set(plant.puts) == {*(keys.state(i) for i in range(1, 6)), keys.clock(), keys.status("plant", 0)}
+    assert set(plant.puts) == {keys.clock(), keys.status("plant", 0)}
     assert set(plant.subscribes) == {*(keys.ctrl(i) for i in range(1, 6)), keys.status("orchestrator", 0),
                                      keys.stop()}
     network = rights[Identity("network", 0)]
@@ -101,11 +101,12 @@ def test_run_rights_give_each_process_exactly_its_keys() -> None:
 
 
 @pytest.mark.unit
-def test_realtime_and_px4_runs_have_no_clock_or_deliveries_and_px4_has_its_autopilots() -> None:
+def test_realtime_and_px4_runs_have_no_deliveries_and_px4_has_its_autopilots() -> None:
     keys = KeySpace("r")
     rights = run_rights(keys, _resolved(clock="realtime"))
     every = {k for r in rights.values() for k in (*r.puts, *r.subscribes)}
-    assert keys.clock() not in every and keys.deliveries() not in every
+    assert keys.deliveries() not in every  # and the network, which paces deliveries by the wall clock, no clock
+    assert keys.clock() not in rights[Identity("network", 0)].subscribes
     px4 = run_rights(keys, _resolved(clock="realtime", plant="px4"))
     pilot = px4[Identity("autopilot", 4)]
     assert pilot.queries == (keys.config("plant", 0),) and pilot.puts == () and pilot.subscribes == ()
@@ -176,12 +177,11 @@ def test_access_control_is_default_deny_per_certificate_and_zenoh_takes_it() -> 
         return {k for rid in by_subject[name] for k in rules[rid]["key_exprs"]
                 if rules[rid]["messages"] == [message] and rules[rid]["flows"] == [flow]}
 
-    assert allowed("agent-3", "put", "ingress") == {keys.tx(3), keys.ctrl(3), keys.telemetry(3),
-                                                    keys.status("agent", 3)}
-    assert allowed("agent-3", "put", "egress") == {keys.state(3), keys.rx(3, 1), keys.deliveries(), keys.stop()}
+    assert allowed("agent-3", "put", "ingress") == {keys.tx(3), keys.ctrl(3), keys.status("agent", 3)}
+    assert allowed("agent-3", "put", "egress") == {keys.clock(), keys.rx(3, 1), keys.deliveries(), keys.stop()}
     # a publisher learns of the subscriptions its keys match, the recorder's wildcards included
     assert allowed("agent-3", "declare_subscriber", "egress") == {
-        keys.tx(3), keys.tx("*"), keys.ctrl(3), keys.telemetry("*"), keys.status("*", "*")}
+        keys.tx(3), keys.tx("*"), keys.ctrl(3), keys.ctrl("*"), keys.status("*", "*")}
     assert allowed("agent-3", "declare_queryable", "ingress") == set()
     assert allowed("agent-3", "liveliness_token", "ingress") == {keys.alive("agent", 3)}
     assert allowed("orchestrator-0", "declare_queryable", "ingress") == set(rights[ORCHESTRATOR].serves)
@@ -405,9 +405,8 @@ def _forged(keys: KeySpace) -> dict[str, tuple[str, str, bytes]]:
     return {
         keys.tx(2): ("agent-2", "network-0", b"plan of 2"),
         keys.ctrl(2): ("agent-2", "plant-0", wire.encode(wire.ControlMessage(id=2, seq=k, k=k, thrust=np.zeros(4)))),
-        keys.telemetry(2): ("agent-2", "orchestrator-0", b"telemetry of 2"),
-        keys.state(2): ("plant-0", "agent-2", wire.encode(wire.StateMessage(id=2, seq=k, k=k, state=np.ones(12)))),
-        keys.clock(): ("plant-0", "network-0", wire.encode(wire.ClockMessage(id=0, seq=k, k=k, plans=_NO_PLANS))),
+        keys.clock(): ("plant-0", "network-0", wire.encode(wire.ClockMessage(
+            id=0, seq=k, k=k, vehicles=np.array([2]), states=np.ones((1, 12)), plans=_NO_PLANS))),
         keys.status("plant", 0): ("plant-0", "orchestrator-0",
                                   wire.encode(wire.StatusMessage(id=0, seq=0, k=k, role="plant", state="done"))),
         keys.rx(2, 1): ("network-0", "agent-2", b"plan of 1 for 2"),
@@ -466,27 +465,25 @@ def test_agent_3_reads_nothing_of_others(secure_router: _Secure) -> None:
     orch.declare_queryable(keys.config("agent", 3), lambda q: q.reply(keys.config("agent", 3), b"slice of 3"))
     tokens = [orch.liveliness().declare_token(keys.alive("orchestrator", 0)),  # kept: a dropped token is undeclared
               plant.liveliness().declare_token(keys.alive("plant", 0))]
-    forbidden = [f"{keys.prefix}/**", keys.state(2), keys.state("*"), keys.tx(2), keys.tx("*"), keys.rx(2, 1),
-                 keys.rx("*", "*"), keys.ctrl(2), keys.clock(), keys.telemetry("*"), keys.link_records(),
-                 keys.status("*", "*"), keys.config("*", "*")]
+    forbidden = [f"{keys.prefix}/**", keys.tx(2), keys.tx("*"), keys.rx(2, 1), keys.rx("*", "*"), keys.ctrl(2),
+                 keys.ctrl("*"), keys.link_records(), keys.status("*", "*"), keys.config("*", "*")]
     for key_expr in forbidden:
         attacker.declare_subscriber(key_expr, got)
     attacker.liveliness().declare_subscriber(f"{keys.prefix}/**", lambda s: seen.append(str(s.key_expr)),
                                              history=True)
-    attacker.declare_subscriber(keys.state(3), got)  # its own, declared last: it is in place once it gets one
-    _fence(plant, keys.state(3), got, b"ready")
+    attacker.declare_subscriber(keys.clock(), got)  # its own, declared last: it is in place once it gets one
+    _fence(plant, keys.clock(), got, b"ready")
     # the others' traffic while agent 3 listens; each reaches its own reader first, then agent 3 gets a fence
     readers = {name: _Received() for name in ("agent-2", "network-0", "plant-0", "orchestrator-0")}
-    traffic = [(plant, keys.state(2), "agent-2"), (agent2, keys.tx(2), "network-0"),
-               (network, keys.rx(2, 1), "agent-2"), (agent2, keys.ctrl(2), "plant-0"),
-               (plant, keys.clock(), "network-0"), (network, keys.link_records(), "orchestrator-0")]
+    traffic = [(agent2, keys.tx(2), "network-0"), (network, keys.rx(2, 1), "agent-2"),
+               (agent2, keys.ctrl(2), "plant-0"), (network, keys.link_records(), "orchestrator-0")]
     sessions = {"agent-2": agent2, "network-0": network, "plant-0": plant, "orchestrator-0": orch}
     for _, key, reader in traffic:
         sessions[reader].declare_subscriber(key, readers[reader])
     for publisher, key, reader in traffic:
         _fence(publisher, key, readers[reader], b"secret")
-    _fence(plant, keys.state(3), got, b"fence")
-    assert {k for k, _, _ in got.samples} == {keys.state(3)}, got.samples  # its own state only
+    _fence(plant, keys.clock(), got, b"fence")
+    assert {k for k, _, _ in got.samples} == {keys.clock()}, got.samples  # the plant's step only (every state)
     # queries: none of the others' slices; its own, yes
     assert [r for r in attacker.get(keys.config("agent", 2), timeout=1.0)] == []
     assert [r for r in attacker.get(keys.config("plant", 0), timeout=1.0)] == []
@@ -516,19 +513,19 @@ def test_agent_3_joining_as_a_peer_or_a_router_gets_no_more(secure_router: _Secu
     plant, agent2, network = net.session("plant-0"), net.session("agent-2"), net.session("network-0")
     got, witness = _Received(), _Received()
     attacker.declare_subscriber(f"{keys.prefix}/**", got)
-    attacker.declare_subscriber(keys.state(3), got)
+    attacker.declare_subscriber(keys.clock(), got)
     network.declare_subscriber(keys.tx(2), witness)
     network.declare_subscriber(keys.tx(3), witness)
-    _fence(plant, keys.state(3), got, b"ready")
+    _fence(plant, keys.clock(), got, b"ready")
     _fence(agent2, keys.tx(2), witness, b"ready")
     for _ in range(3):
         attacker.put(keys.tx(2), b"forged")
     _marker(attacker, net, witness)
     _fence(agent2, keys.tx(2), witness, b"secret")  # the network has it: the router routed it
-    _fence(plant, keys.state(3), got, b"fence")
+    _fence(plant, keys.clock(), got, b"fence")
     assert set(witness.on(keys.tx(2))) == {b"ready", b"secret"}
-    # the attacker's own puts come back to its own subscription inside its session; nothing else but state/3
-    others = {(k, p) for k, _, p in got.samples if k not in (keys.state(3), keys.tx(3))}  # tx/3: the marker
+    # the attacker's own puts come back to its own subscription inside its session; nothing else but the clock
+    others = {(k, p) for k, _, p in got.samples if k not in (keys.clock(), keys.tx(3))}  # tx/3: the marker
     assert others == {(keys.tx(2), b"forged")}
 
 
@@ -581,8 +578,9 @@ def _flood(attacker: zenoh.Session, keys: KeySpace, steps: int) -> None:
     run they would be taken (a control of zeros for vehicle 2, states, clocks, stop, start, done)."""
     for k in range(steps + 1):
         attacker.put(keys.ctrl(2), wire.encode(wire.ControlMessage(id=2, seq=k, k=k, thrust=np.zeros(4))))
-        attacker.put(keys.state(2), wire.encode(wire.StateMessage(id=2, seq=k, k=k, state=np.zeros(12))))
-        attacker.put(keys.clock(), wire.encode(wire.ClockMessage(id=0, seq=k, k=k, plans=_NO_PLANS, t_s=k * 0.2)))
+        attacker.put(keys.clock(), wire.encode(wire.ClockMessage(id=0, seq=k, k=k, vehicles=np.arange(1, 6),
+                                                                 states=np.zeros((5, 12)), plans=_NO_PLANS,
+                                                                 t_s=k * 0.2)))
         attacker.put(keys.deliveries(), wire.encode(wire.DeliveriesMessage(id=0, seq=k, k=k, delivered=_NO_DELIVERIES)))
     attacker.put(keys.status("orchestrator", 0), wire.encode(
         wire.StatusMessage(id=0, seq=0, k=0, role="orchestrator", state="start")))

@@ -15,15 +15,16 @@ pytestmark = pytest.mark.unit
 MESSAGES = [
     wire.PlanMessage(id=2, seq=7, k=40, states=np.arange(37 * 12, dtype=float).reshape(37, 12),
                      frames=np.repeat(np.eye(3)[None], 37, axis=0), genuine=26),
-    wire.StateMessage(id=3, seq=5, k=5, state=np.linspace(-1, 1, 12)),
-    wire.ClockMessage(id=0, seq=9, k=9, plans=np.array([[1, 4], [3, 2]]), t_s=1.8),
-    wire.ClockMessage(id=0, seq=0, k=0, plans=np.zeros((0, 2), dtype=np.int64), t_s=0.0),
-    wire.ControlMessage(id=1, seq=3, k=3, thrust=np.array([4.9, 5.0, 4.8, 5.1]), plan_seq=-1),
+    wire.ClockMessage(id=0, seq=9, k=9, vehicles=np.array([1, 2, 3]), states=np.linspace(-1, 1, 36).reshape(3, 12),
+                      plans=np.array([[1, 4], [3, 2]]), t_s=1.8),
+    wire.ClockMessage(id=0, seq=0, k=0, vehicles=np.array([1]), states=np.zeros((1, 12)), t_s=0.0),
+    wire.ControlMessage(id=1, seq=3, k=3, thrust=np.array([4.9, 5.0, 4.8, 5.1]), plan_seq=-1, reference=np.zeros(12)),
     wire.DeliveriesMessage(id=0, seq=4, k=4, delivered=np.array([[1, 2, 1], [1, 3, 1]])),
     wire.LinkRecordMessage(id=0, seq=1, k=2, src=1, dst=2, plan_seq=1, sent_step=2, delivered_step=-1),
-    wire.TelemetryMessage(id=4, seq=11, k=11, triggered=True, reason="deviation", reference=np.ones(12),
-                          thrust=np.full(4, 4.905), solve_ms=3.2, iterations=6, plan_age_max=4, plan_age_mean=3.5,
-                          padding_fraction=0.25, broadcast_bytes=6299, rejected=1, discarded=2, deviation=0.9),
+    wire.ControlMessage(id=4, seq=11, k=11, thrust=np.full(4, 4.905), plan_seq=6, prediction=np.ones((20, 12)),
+                        triggered=True, reason="deviation", reference=np.ones(12), solve_ms=3.2, iterations=6,
+                        plan_age_max=4, plan_age_mean=3.5, padding_fraction=0.25, broadcast_bytes=6299, rejected=1,
+                        discarded=2, deviation=0.9, mode="tracking"),
     wire.StatusMessage(id=0, seq=0, k=300, role="plant", state="done", counters={"deadline_misses/1": 2}),
     wire.StopMessage(id=0, seq=0, k=0, reason="completed"),
 ]
@@ -99,7 +100,16 @@ def test_spoofed_sender_and_wrong_type_are_rejected() -> None:
     with pytest.raises(wire.WireError, match="does not match"):
         wire.decode(payload, wire.PlanMessage, sender=1)
     with pytest.raises(wire.WireError, match="expected"):
-        wire.decode(payload, wire.StateMessage)
+        wire.decode(payload, wire.ClockMessage)
+
+
+def test_clock_states_match_its_vehicles() -> None:
+    clock = MESSAGES[1]
+    assert np.array_equal(clock.state_of(2), clock.states[1]) and clock.state_of(9) is None
+    body = _body(clock)
+    body["vehicles"] = {"shape": [2], "data": np.array([1, 2], dtype="<i8").tobytes()}
+    with pytest.raises(wire.WireError, match="3 states for 2 vehicles"):
+        wire.decode(_pack(body), wire.ClockMessage)
 
 
 def test_config_round_trip_and_rejection() -> None:
