@@ -183,14 +183,17 @@ def open_session(opts: ZenohOptions) -> zenoh.Session:
 
 
 @contextlib.contextmanager
-def start_router(listen_endpoint: str, *, cfg: tuple[str, ...] = (), tls: TlsFiles | None = None,
-                 access_control: Mapping[str, Any] | None = None) -> Iterator[zenoh.Session]:
+def start_router(listen_endpoint: str, *, connect: tuple[str, ...] = (), cfg: tuple[str, ...] = (),
+                 tls: TlsFiles | None = None, access_control: Mapping[str, Any] | None = None
+                 ) -> Iterator[zenoh.Session]:
     """Run an in-process Zenoh router on ``listen_endpoint`` (e.g. ``tcp/127.0.0.1:7447``) while in the block.
 
     It skips the scouting delay at opening (0.5 s by default): there is no multicast scouting to wait for.
 
     Args:
         listen_endpoint: where to listen (``tls/127.0.0.1:7447`` with ``tls``).
+        connect: other routers to link with (a mesh: each routes the others' clients' traffic); Zenoh keeps
+            trying an endpoint that does not answer yet.
         cfg: further ``KEY:VALUE`` overrides.
         tls: secure mode: the router's certificate and the CA its clients' certificates must be signed by.
         access_control: Zenoh's ``access_control`` section (``orchestrator.secure.access_control``).
@@ -201,7 +204,8 @@ def start_router(listen_endpoint: str, *, cfg: tuple[str, ...] = (), tls: TlsFil
     """
     if access_control is not None:
         cfg = (*cfg, f"access_control:{json.dumps(access_control)}")
-    opts = ZenohOptions(mode="router", listen=(listen_endpoint,), cfg=("scouting/delay:0", *cfg), tls=tls)
+    opts = ZenohOptions(mode="router", listen=(listen_endpoint,), connect=connect, cfg=("scouting/delay:0", *cfg),
+                        tls=tls)
     with open_session(opts) as session:
         log.info("zenoh: router %s listening on %s", session.zid(), listen_endpoint)
         yield session

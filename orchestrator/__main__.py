@@ -37,6 +37,10 @@ def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--listen", metavar="ENDPOINT",
                    help="endpoint of the router to start (default: a free loopback port)")
     p.add_argument("--connect", metavar="ENDPOINT", help="join an existing Zenoh router instead of starting one")
+    p.add_argument("--routers", type=int, metavar="N",
+                   help="start N Zenoh routers, router r > 0 linked with router 0 as on another host, the agents "
+                        "split between them (default: the scenario's deployment.routers, 1; deployment.placement "
+                        "says which agents sit where)")
     p.add_argument("--quiet", action="store_true", help="no live progress")
     p.add_argument("--ready-timeout", type=float, default=120.0, metavar="S",
                    help="seconds every process may take to become ready (120; PX4 start-up can need more)")
@@ -103,6 +107,8 @@ def _external(text: str) -> tuple[tuple[str, int], ...]:
 
 def _load(ns: argparse.Namespace, controller: str | None) -> Scenario:
     overrides = tuple(ns.overrides)
+    if ns.routers is not None:
+        overrides += (f"deployment.routers={ns.routers}",)
     if ns.px4_sitl is not None:
         overrides += (f"px4.sitl_dir={json.dumps(str(ns.px4_sitl))}",)  # a TOML string literal
     clock = ns.clock or ("realtime" if ns.plant == "px4" else None)  # PX4 SITL runs on the wall clock

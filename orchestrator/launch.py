@@ -7,6 +7,11 @@ it comes: ``orchestrator/journal.py``), and stops the group at the end, on Ctrl-
 dies (or starts it again: ``orchestrator/supervision.py``). Every child also watches the orchestrator's
 liveliness token and ends by itself if it disappears.
 
+With ``deployment.routers = N`` (``up --routers N``) it starts N routers, each on its own loopback port, router
+r > 0 linked with router 0 the way a router on a second host would be; the network, the plant and the
+orchestrator sit behind router 0, each agent behind the router its placement names
+(``orchestrator.scenario.router_of``), and the manifest says which router each process used.
+
 With ``secure`` (``up --secure``), the run gets its own CA and certificates in ``<run>/secrets/`` first, the
 router listens on ``tls/`` with mutual TLS and the run's access control (``orchestrator.secure``), every child
 gets ``--tls-dir`` (a path, never key material), and the private keys are deleted when the run is over.
@@ -36,7 +41,7 @@ from orchestrator.harness import attach_recorder, record_timing
 from orchestrator.journal import JOURNAL, Journal
 from orchestrator.progress import Display, RunStatus, format_run
 from orchestrator.record import Recording
-from orchestrator.scenario import Resolved
+from orchestrator.scenario import Resolved, Scenario, router_of
 from orchestrator.supervision import RestartPolicy, Supervisor
 from plant.model import POS
 
@@ -101,13 +106,15 @@ class ProcessInfo:
     exit_code: int | None = None
     external: bool = False
     restarts: int = 0
+    router: int | None = None  # the router it sits behind (a router: its own number); None: not known
     signalled: bool = False  # ended by SIGTERM once the others are done (router, autopilots), not by the stop message
     popen: subprocess.Popen[bytes] | None = field(default=None, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
         """The manifest entry."""
         return {"role": self.role, "id": self.id, "pid": self.pid, "command": self.command,
-                "exit_code": self.exit_code, "external": self.external, "restarts": self.restarts}
+                "exit_code": self.exit_code, "external": self.external, "restarts": self.restarts,
+                "router": self.router}
 
 
 @dataclass
@@ -118,14 +125,14 @@ class LaunchResult:
         status: ``completed``, ``failed`` or ``interrupted``.
         recording: everything recorded (complete or up to the stop).
         processes: the processes with their exit codes.
-        endpoint: the router endpoint.
+        endpoints: router r's endpoint at index r (index 0: the one the orchestrator uses).
         failure: what failed, for the manifest and the user.
     """
 
     status: str
     recording: Recording
     processes: list[ProcessInfo]
-    endpoint: str
+    endpoints: tuple[str, ...]
     failure: str = ""
 
 
@@ -142,7 +149,9 @@ def config_slices(resolved: Resolved) -> dict[tuple[str, int], dict[str, Any]]:
     return slices
 
 
-def _command(role: str, pid: int, run_id: str, endpoint: str, tls_dir: Path | None = None) -> list[str]:
+def _command(role: str, pid: int, run_id: str, endpoint: str, tls_dir: Path | None = None,
+             link: str | None = None) -> list[str]:
+    """A child's command line; a router listens on ``endpoint`` and links with the router at ``link``."""
     module = {"router": "orchestrator.router", "network": "network", "plant": "plant", "agent": "agents"}[role]
     cmd = [sys.executable, "-m", module, "--run", run_id]
     if tls_dir is not None:  # a path: the key material stays in the files
@@ -150,10 +159,27 @@ def _command(role: str, pid: int, run_id: str, endpoint: str, tls_dir: Path | No
     if role == "router":
         if tls_dir is not None:
             cmd += ["--access-control", str(tls_dir / secure.POLICY_FILE)]
+        if link is not None:
+            cmd += ["--id", str(pid), "--connect", _loopback(link)]
         return [*cmd, "--listen", endpoint]
     if role == "agent":
         cmd += ["--id", str(pid)]
     return [*cmd, "--connect", endpoint]
+
+
+def _loopback(endpoint: str) -> str:
+    """How a process on this host reaches a router listening on ``endpoint`` (a wildcard address: loopback)."""
+    return endpoint.replace("0.0.0.0", "127.0.0.1")
+
+
+def check_deployment(sc: Scenario, opts: LaunchOptions) -> None:
+    """What several routers (``deployment.routers`` > 1) do not combine with (exit 2 naming ``--routers``)."""
+    if sc.deployment.routers == 1:
+        return
+    if opts.connect is not None:
+        raise ConfigError("--routers", "--connect joins an existing router: up starts no router to link with it")
+    if opts.secure:  # router-to-router links would need mutual TLS and each router the others' traffic in its ACL
+        raise ConfigError("--routers", "secure mode runs one router: several routers are not supported with --secure")
 
 
 def _endpoint_host(endpoint: str) -> str:
@@ -180,7 +206,7 @@ def prepare_secure(resolved: Resolved, opts: LaunchOptions, endpoint: str) -> Pa
 def _session_options(endpoint: str, tls: TlsFiles | None) -> ZenohOptions:
     """The orchestrator's own session: a client of the run's router, with a short lease so that a frozen
     orchestrator's token lapses within seconds and the children end by themselves."""
-    return ZenohOptions(mode="client", connect=(endpoint.replace("0.0.0.0", "127.0.0.1"),), tls=tls,
+    return ZenohOptions(mode="client", connect=(_loopback(endpoint),), tls=tls,
                         cfg=(f"transport/link/tx/lease:{ORCHESTRATOR_LEASE_MS}",))
 
 
@@ -205,9 +231,9 @@ class _Group:
         return popen
 
     def spawn(self, role: str, pid_: int, command: list[str], stdout: int | None = None, cwd: Path | None = None,
-              env: dict[str, str] | None = None, signalled: bool = False) -> ProcessInfo:
+              env: dict[str, str] | None = None, signalled: bool = False, router: int | None = None) -> ProcessInfo:
         popen = self._popen(role, pid_, command, stdout, cwd, env)
-        info = ProcessInfo(role, pid_, popen.pid, command, popen=popen, signalled=signalled)
+        info = ProcessInfo(role, pid_, popen.pid, command, popen=popen, signalled=signalled, router=router)
         self.children.append(info)
         return info
 
@@ -317,14 +343,16 @@ class _Progress:
         self.display.close()
 
 
-def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[list[ProcessInfo], str], None]
-                  | None = None, on_step: Callable[[Recording], object] | None = None) -> LaunchResult:
+def run_processes(resolved: Resolved, opts: LaunchOptions,
+                  started: Callable[[list[ProcessInfo], tuple[str, ...]], None] | None = None,
+                  on_step: Callable[[Recording], object] | None = None) -> LaunchResult:
     """Run ``resolved`` as real processes; returns how it ended (never raises for a failed child).
 
     Args:
         resolved: the scenario resolved for its controller.
         opts: launch options.
-        started: called once every process is spawned (the manifest is written there).
+        started: called with the processes and the routers' endpoints once every process is spawned (the
+            manifest is written there).
         on_step: called with the recording as the run goes, whenever the bus has been pumped (the live view).
     """
     logs = opts.run_dir / "logs"
@@ -337,6 +365,9 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
                 for sig in (signal.SIGINT, signal.SIGTERM)}
     t_up = time.monotonic()
     endpoint = opts.connect or opts.listen or f"{'tls' if opts.secure else 'tcp'}/127.0.0.1:{free_tcp_port()}"
+    others = resolved.scenario.deployment.routers - 1  # each on its own loopback port (never with --connect, --secure)
+    endpoints = (endpoint, *(f"tcp/127.0.0.1:{free_tcp_port()}" for _ in range(others)))
+    behind = {("network", 0): 0, ("plant", 0): 0, **{("agent", i): r for i, r in router_of(resolved.scenario).items()}}
     tls: TlsFiles | None = None
     external = set(opts.external)
     autopilots = []
@@ -353,10 +384,7 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
         if opts.tls_dir is not None:
             tls = tls_files(prepare_secure(resolved, opts, endpoint), secure.ORCHESTRATOR.name)
         if opts.connect is None:
-            router = group.spawn("router", 0, _command("router", 0, opts.run_id, endpoint, opts.tls_dir),
-                                 stdout=subprocess.PIPE, signalled=True)
-            if not wait_line(router.popen, b"ready", opts.ready_timeout_s):  # type: ignore[arg-type]
-                raise _RunFailed(f"the Zenoh router did not come up on {endpoint} (see logs/router-0.log)")
+            _start_routers(group, endpoints, opts)
         with ZenohBus(open_session(_session_options(endpoint, tls)), inbox=True, owns_session=True) as bus:
             slices = config_slices(resolved)
             payloads = {key: wire.encode_config(data) for key, data in slices.items()}  # a restart updates its own
@@ -373,14 +401,16 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
                 group.spawn("px4", ap.vehicle, list(ap.command), cwd=ap.cwd, env=ap.env, signalled=True)
             for role, pid_ in expected:
                 if (role, pid_) not in external:
-                    group.spawn(role, pid_, _command(role, pid_, opts.run_id, endpoint, opts.tls_dir))
-            for role, pid_ in sorted(external):
+                    r = behind[(role, pid_)]
+                    group.spawn(role, pid_, _command(role, pid_, opts.run_id, _loopback(endpoints[r]), opts.tls_dir),
+                                router=r)
+            for role, pid_ in sorted(external):  # where it connects is its own: the router is not known
                 group.children.append(ProcessInfo(role, pid_, None, ["(started by hand)"], external=True))
             if started is not None:
-                started(group.children, endpoint)
+                started(group.children, endpoints)
             if external and not opts.quiet:
-                print(f"waiting for {', '.join(f'{r}:{i}' for r, i in sorted(external))} on {endpoint} "
-                      f"(run id {opts.run_id}"
+                where = ", ".join(f"{r}:{i} on {endpoints[behind.get((r, i), 0)]}" for r, i in sorted(external))
+                print(f"waiting for {where} (run id {opts.run_id}"
                       + (f"; start them with --tls-dir {opts.tls_dir}" if opts.tls_dir else "") + ")", flush=True)
 
             supervisor = Supervisor(opts.restart)
@@ -411,7 +441,7 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
                             rec.steps_recorded)
                 group.respawn(child)
                 if started is not None:
-                    started(group.children, endpoint)  # the manifest shows the new pid
+                    started(group.children, endpoints)  # the manifest shows the new pid
 
             deadline = time.monotonic() + opts.ready_timeout_s
             while not set(expected) <= reported("ready", "running", "done"):
@@ -468,11 +498,30 @@ def run_processes(resolved: Resolved, opts: LaunchOptions, started: Callable[[li
             signal.signal(sig, handler)
     if failure:
         log.error("run %s: %s", opts.run_id, failure)
-    return LaunchResult(status, rec, group.children, endpoint, failure)
+    return LaunchResult(status, rec, group.children, endpoints, failure)
 
 
 class _RunFailed(Exception):
     pass
+
+
+def _start_routers(group: _Group, endpoints: tuple[str, ...], opts: LaunchOptions) -> None:
+    """Router 0 on ``endpoints[0]``, then the others at once, each linked with router 0; returns once each has
+    said ``ready`` (for r > 0: linked)."""
+    deadline = time.monotonic() + opts.ready_timeout_s
+
+    def spawn(r: int) -> ProcessInfo:
+        command = _command("router", r, opts.run_id, endpoints[r], opts.tls_dir, link=endpoints[0] if r else None)
+        return group.spawn("router", r, command, stdout=subprocess.PIPE, signalled=True, router=r)
+
+    def ready(r: int, router: ProcessInfo) -> None:
+        if not wait_line(router.popen, b"ready", max(deadline - time.monotonic(), 0.0)):  # type: ignore[arg-type]
+            raise _RunFailed(f"the Zenoh router {r} did not come up on {endpoints[r]}"
+                             + (f" linked with {endpoints[0]}" if r else "") + f" (see logs/router-{r}.log)")
+
+    ready(0, spawn(0))
+    for r, router in [(r, spawn(r)) for r in range(1, len(endpoints))]:
+        ready(r, router)
 
 
 class _Interrupted(Exception):
@@ -492,5 +541,5 @@ def _broadcast_stop(keys: KeySpace, session: ZenohOptions, reason: str) -> None:
         log.debug("stop broadcast failed: %s", exc)
 
 
-__all__ = ["LaunchOptions", "LaunchResult", "ProcessInfo", "config_slices", "prepare_secure", "run_processes",
-           "run_status"]
+__all__ = ["LaunchOptions", "LaunchResult", "ProcessInfo", "check_deployment", "config_slices", "prepare_secure",
+           "run_processes", "run_status"]

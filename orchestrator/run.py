@@ -20,7 +20,7 @@ from typing import Any
 from common.config import ConfigError
 from network.runtime import EXIT_CONFIG, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
 from orchestrator.journal import JOURNAL, JournalContent, journal_in_use, read_journal, replay
-from orchestrator.launch import LaunchOptions, LaunchResult, ProcessInfo, run_processes
+from orchestrator.launch import LaunchOptions, LaunchResult, ProcessInfo, check_deployment, run_processes
 from orchestrator.metrics import compute_metrics
 from orchestrator.record import Recording, save_run
 from orchestrator.report import write_report
@@ -152,7 +152,7 @@ class Manifest:
             "plant": scenario.plant,
             "clock": scenario.clock,
             # secure: the run's certificates are in secrets/ (never their keys here, only where they are)
-            "zenoh": {"endpoint": None, "prefix": f"edmpc/{run_id}", "secure": secure,
+            "zenoh": {"endpoint": None, "routers": [], "prefix": f"edmpc/{run_id}", "secure": secure,
                       **({"tls_dir": "secrets"} if secure else {})},
             "processes": [],
             "started_at": _now(),
@@ -168,10 +168,11 @@ class Manifest:
         """Write the manifest atomically."""
         _write_json(self.path, self.data)
 
-    def processes(self, processes: list[ProcessInfo], endpoint: str) -> None:
-        """Record the processes and the router endpoint."""
+    def processes(self, processes: list[ProcessInfo], endpoints: tuple[str, ...]) -> None:
+        """Record the processes and the routers' endpoints (the orchestrator's router first)."""
         self.data["processes"] = [p.to_dict() for p in processes]
-        self.data["zenoh"]["endpoint"] = endpoint
+        self.data["zenoh"]["endpoint"] = endpoints[0]
+        self.data["zenoh"]["routers"] = list(endpoints)
         self.write()
 
     def finish(self, status: str, failure: str = "") -> None:
@@ -279,6 +280,7 @@ def execute(req: RunRequest) -> RunOutcome:
                          external=req.external, quiet=req.quiet,
                          px4_sitl=Path(sc.px4.sitl_dir) if sc.px4.sitl_dir else None, secure=req.secure,
                          restart=req.restart, **req.timeouts)
+    check_deployment(sc, opts)
     manifest = Manifest(run_dir / "manifest.json", sc, run_id, secure=req.secure)
     live = None if req.live_port is None else LiveView(resolved.info, port=req.live_port, name=f"edmpc-sil {run_id}")
     if live is not None:
@@ -292,7 +294,7 @@ def execute(req: RunRequest) -> RunOutcome:
         if live is not None:
             live.close()
     with _sigterm_deferred():
-        manifest.processes(result.processes, result.endpoint)
+        manifest.processes(result.processes, result.endpoints)
         metrics: dict[str, Any] = {}
         recorded = result.recording.steps_recorded > 0
         if recorded:

@@ -136,6 +136,27 @@ class RealtimeSection:
 
 
 @dataclass(frozen=True)
+class DeploymentSection:
+    """Where the processes sit on Zenoh's router mesh (``up``).
+
+    Attributes:
+        routers: how many Zenoh routers ``up`` starts (``up --routers N``); router r > 0 connects to router 0,
+            as a router on a second host would. The network, the plant and the orchestrator sit behind router 0.
+        placement: the agent ids behind each router, one list per router (``[[1, 2, 3], [4, 5]]``), every
+            vehicle exactly once; empty: a balanced split, contiguous in id order.
+    """
+
+    routers: int = 1
+    placement: tuple[tuple[int, ...], ...] = ()
+
+    def __post_init__(self) -> None:
+        check(self.routers >= 1, "routers", f"must be >= 1, got {self.routers}")
+        check(not self.placement or len(self.placement) == self.routers, "placement",
+              f"{len(self.placement)} lists for {self.routers} router(s): one list per router "
+              f"(set deployment.routers or up --routers to {len(self.placement)})")
+
+
+@dataclass(frozen=True)
 class ControllerPreset:
     """What makes EDMPC, DMPC or the decoupled control (one agent, different settings).
 
@@ -183,6 +204,7 @@ class Scenario:
     network: NetworkSection = field(default_factory=NetworkSection)
     realtime: RealtimeSection = field(default_factory=RealtimeSection)
     px4: Px4Config = field(default_factory=Px4Config)
+    deployment: DeploymentSection = field(default_factory=DeploymentSection)
 
     def __post_init__(self) -> None:
         check(self.duration_s > 0, "duration_s", f"must be positive, got {self.duration_s}")
@@ -214,6 +236,14 @@ class Scenario:
                 unknown = sorted(law.named_links() - edges)
                 check(not unknown, name, f"{law}: {unknown} is not an edge of the topology")
         check(self.keeping_from_s >= 0, "keeping_from_s", f"must be >= 0, got {self.keeping_from_s}")
+        placed = [i for ids_ in self.deployment.placement for i in ids_]
+        if placed:
+            check(set(placed) <= set(ids), "deployment.placement",
+                  f"{sorted(set(placed) - set(ids))} is not a vehicle id")
+            check(len(set(placed)) == len(placed), "deployment.placement",
+                  f"{sorted({i for i in placed if placed.count(i) > 1})} placed twice")
+            check(set(placed) == set(ids), "deployment.placement",
+                  f"{sorted(set(ids) - set(placed))} placed behind no router (every vehicle exactly once)")
 
     @property
     def steps(self) -> int:
@@ -224,6 +254,18 @@ class Scenario:
     def leader_id(self) -> int:
         """The vehicle with no in-neighbour."""
         return next(v.id for v in self.vehicles if not any(dst == v.id for _, dst in self.topology.edges))
+
+
+def router_of(sc: Scenario) -> dict[int, int]:
+    """The router each agent sits behind (``deployment``): its placement, else contiguous blocks in id order
+    whose sizes differ by at most one (the first ones larger)."""
+    dep = sc.deployment
+    if dep.placement:
+        return {i: r for r, ids in enumerate(dep.placement) for i in ids}
+    ids = sorted(v.id for v in sc.vehicles)
+    q, extra = divmod(len(ids), dep.routers)
+    blocks = [r for r in range(dep.routers) for _ in range(q + (r < extra))]
+    return dict(zip(ids, blocks, strict=True))
 
 
 def _scenario_text(name_or_path: str) -> tuple[str, str]:

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from common.config import ConfigError
-from orchestrator.scenario import load_scenario, parse_override, resolve
+from orchestrator.scenario import load_scenario, parse_override, resolve, router_of
 
 pytestmark = pytest.mark.unit
 
@@ -74,12 +74,28 @@ def test_delay_profile_option_replaces_the_scenario_profile() -> None:
         (("reference.frame=\"compass\"",), "reference.frame"),
         (("trigger.max_interval_steps=30",), "trigger.max_interval_steps"),
         (("controller=\"mpc\"",), "controller"),
+        (("deployment.routers=0",), "deployment.routers"),
+        (("deployment.placement=[[1, 2, 3], [4, 5]]",), "deployment.placement"),  # 2 lists for 1 router
+        (("deployment.routers=2", "deployment.placement=[[1, 2, 3], [4, 9]]"), "deployment.placement"),
+        (("deployment.routers=2", "deployment.placement=[[1, 2, 3], [3, 4, 5]]"), "deployment.placement"),
+        (("deployment.routers=2", "deployment.placement=[[1, 2, 3], [4]]"), "deployment.placement"),
+        (("deployment.routers=2", "deployment.placement=[1, 2]"), "deployment.placement.0"),
     ],
 )
 def test_bad_values_name_the_field(overrides: tuple[str, ...], field: str) -> None:
     with pytest.raises(ConfigError) as err:
         resolve(load_scenario("paper", overrides))
     assert str(err.value).startswith(field), str(err.value)
+
+
+def test_agents_sit_behind_their_router() -> None:
+    """Router 0 by default; a balanced contiguous split with ``deployment.routers``; the placement as written."""
+    assert set(router_of(load_scenario("paper")).values()) == {0}
+    assert router_of(load_scenario("paper", ("deployment.routers=2",))) == {1: 0, 2: 0, 3: 0, 4: 1, 5: 1}
+    assert router_of(load_scenario("paper", ("deployment.routers=3",))) == {1: 0, 2: 0, 3: 1, 4: 1, 5: 2}
+    placed = load_scenario("paper", ("deployment.routers=2", "deployment.placement=[[5, 1], [2, 3, 4]]"))
+    assert router_of(placed) == {5: 0, 1: 0, 2: 1, 3: 1, 4: 1}
+    assert router_of(load_scenario("paper", ("deployment.routers=7",))) == {i: i - 1 for i in range(1, 6)}
 
 
 def test_scenario_file_path_and_extends(tmp_path: Path) -> None:
