@@ -216,7 +216,9 @@ def _serve(opts: ProcessOptions, node: Node, bus: ZenohBus, keys: KeySpace, stop
     bus.declare_token(keys.alive(opts.role, opts.id))
     ready = wire.StatusMessage(id=opts.id, seq=0, k=0, role=opts.role, state="ready")
     bus.publish(keys.status(opts.role, opts.id), wire.encode(ready))
-    log.info("%s %d ready in run %s", opts.role, opts.id, opts.run_id)
+    # the router(s) it joined, by Zenoh id (each router logs its own): where a process sits on the router mesh
+    log.info("%s %d ready in run %s via router %s", opts.role, opts.id, opts.run_id,
+             ",".join(str(zid) for zid in bus.session.info.routers_zid()) or "none")
     next_beat = time.monotonic() + HEARTBEAT_S
     while not stop.reason:
         if time.monotonic() >= next_beat:
