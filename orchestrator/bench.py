@@ -24,7 +24,11 @@ Sections (each can be skipped with ``--skip``):
   plain and secure, interleaved (``--secure-repeats`` of each; the medians are compared: start-up, wall time
   per step, transport per step), that every secure run computed the plain run's metrics, what making the
   run's certificates takes, and the publish → receive of a plan over mutual TLS with access control against
-  plain TCP.
+  plain TCP;
+- ``routers``: what a second Zenoh router costs: EDMPC lockstep runs of the same scenario with one router and
+  with two (router 1 linked with router 0, the agents split between them: ``up --routers 2``), interleaved
+  (``--routers-repeats`` of each); ``wall_ratio`` is the two-router median wall time of the stepping phase over
+  the one-router median, ``metrics_equal`` whether every run computed the same metrics (``timing`` aside).
 
 Targets (issue 5) are reported, never asserted: the exit code is 0 when every section ran, 3 when a run
 failed, 2 on a bad option.
@@ -56,11 +60,11 @@ from common.config import ConfigError, check
 from network import wire
 from network.bus import ZenohOptions, transport_latency
 from network.runtime import EXIT_FAILED, EXIT_OK
-from orchestrator.scenario import Scenario, load_scenario, resolve
+from orchestrator.scenario import DeploymentSection, Scenario, load_scenario, resolve, router_of
 
 log = logging.getLogger(__name__)
 
-SECTIONS = ("solver", "accuracy", "run", "scaling", "transport", "secure")
+SECTIONS = ("solver", "accuracy", "run", "scaling", "transport", "secure", "routers")
 
 
 @dataclass(frozen=True)
@@ -76,6 +80,7 @@ class BenchConfig:
         scaling_duration_s: simulated seconds of each scaling run.
         transport_messages: messages of each transport measurement.
         secure_repeats: plain and secure runs of the secure section (each).
+        routers_repeats: one-router and two-router runs of the routers section (each).
         skip: sections left out.
         out: where run folders go (None: a temporary folder, removed at the end).
         quick: the reduced settings (reported in the output).
@@ -90,6 +95,7 @@ class BenchConfig:
     scaling_duration_s: float = 60.0
     transport_messages: int = 1000
     secure_repeats: int = 5
+    routers_repeats: int = 3
     skip: tuple[str, ...] = ()
     out: Path | None = None
     quick: bool = False
@@ -100,12 +106,13 @@ class BenchConfig:
         check(self.scaling_duration_s > 0, "--scaling-duration", "must be positive")
         check(self.transport_messages >= 10, "--transport-messages", "must be >= 10")
         check(self.secure_repeats >= 1, "--secure-repeats", "must be >= 1")
+        check(self.routers_repeats >= 1, "--routers-repeats", "must be >= 1")
         for s in self.skip:
             check(s in SECTIONS, "--skip", f"{s!r} is not one of {', '.join(SECTIONS)}")
 
 
 QUICK = {"instance_duration_s": 3.0, "run_duration_s": 10.0, "scaling": (5, 10), "scaling_duration_s": 6.0,
-         "transport_messages": 200, "skip_extra": ("accuracy", "secure")}
+         "transport_messages": 200, "routers_repeats": 1, "skip_extra": ("accuracy", "secure")}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -124,6 +131,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scaling-duration", type=float, help="simulated s of each scaling run (60)")
     parser.add_argument("--transport-messages", type=int, help="messages per transport measurement (1000)")
     parser.add_argument("--secure-repeats", type=int, help="plain and secure runs each of the secure section (5)")
+    parser.add_argument("--routers-repeats", type=int,
+                        help="one-router and two-router runs each of the routers section (3; 1 with --quick)")
     parser.add_argument("--skip", default="", help=f"sections to leave out: {','.join(SECTIONS)}")
     parser.add_argument("--out", type=Path, help="keep the run folders here (default: a temporary folder)")
 
@@ -137,7 +146,7 @@ def config_from_args(ns: argparse.Namespace) -> BenchConfig:
         skip += [s for s in QUICK["skip_extra"] if s not in skip]
     explicit = {"instance_duration_s": ns.instance_duration, "run_duration_s": ns.duration,
                 "scaling_duration_s": ns.scaling_duration, "transport_messages": ns.transport_messages,
-                "secure_repeats": ns.secure_repeats}
+                "secure_repeats": ns.secure_repeats, "routers_repeats": ns.routers_repeats}
     base.update({k: v for k, v in explicit.items() if v is not None})
     if ns.scaling:
         try:
@@ -455,8 +464,7 @@ def bench_secure(sc: Scenario, cfg: BenchConfig, root: Path) -> dict[str, Any]:
     pki_ms = 1e3 * (time.perf_counter() - t0)
 
     def median(mode: str, key: str) -> float | None:
-        values = [r[key] for r in runs[mode] if r[key] is not None]
-        return float(np.median(values)) if values else None
+        return _median([r[key] for r in runs[mode]])
 
     out: dict[str, Any] = {"duration_s": run_sc.duration_s, "repeats": cfg.secure_repeats, "pki_ms": pki_ms}
     for key in ("startup_s", "ms_per_step", "transport_ms_per_step", "elapsed_s"):
@@ -474,6 +482,38 @@ def bench_secure(sc: Scenario, cfg: BenchConfig, root: Path) -> dict[str, Any]:
     plain_startup = out["startup_s"]["plain"]
     out["startup_added_pct"] = 100 * added / (1e3 * plain_startup) if plain_startup else None
     return out
+
+
+# ------------------------------------------------------------------------------------------------ routers
+
+
+def bench_routers(sc: Scenario, cfg: BenchConfig, root: Path) -> dict[str, Any]:
+    """EDMPC lockstep runs with one router and with two, interleaved (the order alternates), and their medians."""
+    run_sc = dataclasses.replace(sc, controller="edmpc", clock="lockstep", plant="sim",
+                                 duration_s=cfg.run_duration_s or sc.duration_s)
+    counts = {"one": 1, "two": 2}
+    runs: dict[str, list[dict[str, Any]]] = {key: [] for key in counts}
+    for i in range(cfg.routers_repeats):
+        for key in ("one", "two") if i % 2 == 0 else ("two", "one"):
+            deployed = dataclasses.replace(run_sc, deployment=DeploymentSection(routers=counts[key]))
+            runs[key].append(_execute(deployed, root / f"routers-{key}-{i}", f"bench-routers-{key}-{i}-{os.getpid()}",
+                                      keep_metrics=True))
+    behind = router_of(dataclasses.replace(run_sc, deployment=DeploymentSection(routers=2)))
+    out: dict[str, Any] = {"duration_s": run_sc.duration_s, "repeats": cfg.routers_repeats,
+                           "placement": [sorted(i for i, r in behind.items() if r == n) for n in (0, 1)]}
+    for key, rs in runs.items():
+        out[key] = {name: _median([r[name] for r in rs]) for name in ("wall_s", "startup_s", "elapsed_s")}
+    one, two = out["one"]["wall_s"], out["two"]["wall_s"]
+    out["wall_ratio"] = two / one if one and two is not None else None
+    reference = runs["one"][0]["metrics"]
+    out["metrics_equal"] = all(r["metrics"] == reference for rs in runs.values() for r in rs)
+    out["status"] = sorted({r["status"] for rs in runs.values() for r in rs})
+    return out
+
+
+def _median(values: Sequence[float | None]) -> float | None:
+    known = [v for v in values if v is not None]
+    return float(np.median(known)) if known else None
 
 
 # ------------------------------------------------------------------------------------------------- report
@@ -534,6 +574,9 @@ def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
         out += [_target("secure start-up overhead", sec["startup_s"]["overhead_pct"], "<=", 10, " %"),
                 _target("secure start-up, added for certain", sec["startup_added_pct"], "<=", 10, " %"),
                 _target("secure per-step overhead", sec["ms_per_step"]["overhead_pct"], "<=", 10, " %")]
+    rt = result.get("routers")
+    if rt:
+        out.append(_target("two-router wall ratio", rt["wall_ratio"], "<=", 1.10, ""))
     rec = result.get("recording")
     if rec:
         share = rec["share_of_run_wall"]
@@ -624,6 +667,18 @@ def format_table(result: dict[str, Any]) -> str:
                   f"{sec['startup_added_ms']:.0f} ms ({_f(sec['startup_added_pct'], '.1f')} % of the plain median)",
                   f"  plan publish->receive ({t['bytes']} bytes): tcp median {t['tcp_median_ms']:.3f} ms, "
                   f"tls + access control median {t['tls_acl_median_ms']:.3f} ms", ""]
+    rt = result.get("routers")
+    if rt:
+        lines += [f"two Zenoh routers, linked (agents {rt['placement'][0]} behind router 0, {rt['placement'][1]} "
+                  f"behind router 1): {rt['repeats']} one-router and {rt['repeats']} two-router EDMPC runs "
+                  f"({rt['duration_s']:g} s, interleaved), medians; the same metrics in every run: "
+                  f"{rt['metrics_equal']}",
+                  f"  {'':12s} {'wall s':>9s} {'start-up s':>11s} {'whole up s':>11s}"]
+        for key in ("one", "two"):
+            row = rt[key]
+            lines.append(f"  {key + (' routers' if key == 'two' else ' router'):12s} {_f(row['wall_s'], '9.3f')} "
+                         f"{_f(row['startup_s'], '11.3f')} {_f(row['elapsed_s'], '11.3f')}")
+        lines += [f"  wall ratio (two / one): {_f(rt['wall_ratio'], '.3f')}", ""]
     if result.get("startup_s") is not None:
         lines += [f"start-up (up -> first step, warm caches): {result['startup_s']:.2f} s", ""]
     lines.append("targets (reported, not asserted)")
@@ -669,6 +724,8 @@ def bench(cfg: BenchConfig) -> dict[str, Any]:
             result.update(bench_scaling(sc, cfg, root))
         if "secure" not in cfg.skip:
             result["secure"] = bench_secure(sc, cfg, root)
+        if "routers" not in cfg.skip:
+            result["routers"] = bench_routers(sc, cfg, root)
     if "transport" not in cfg.skip:
         result["transport"] = bench_transport(sc, cfg.transport_messages)
     result["bench_s"] = time.perf_counter() - t0
@@ -681,6 +738,7 @@ def _failed_runs(result: dict[str, Any]) -> list[str]:
     bad = [f"run {c}" for c in ("edmpc", "dmpc") if runs and runs[c]["status"] == "failed"]
     bad += [f"scaling N = {row['n']}" for row in result.get("scaling") or [] if row["status"] == "failed"]
     bad += ["secure runs"] if "failed" in (result.get("secure") or {}).get("status", []) else []
+    bad += ["routers runs"] if "failed" in (result.get("routers") or {}).get("status", []) else []
     return bad
 
 

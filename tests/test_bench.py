@@ -42,7 +42,11 @@ def test_quick_bench_json_has_every_key(cli: Callable[..., object]) -> None:
     for part in ("msgpack", "zenoh"):
         assert {"median_ms", "p99_ms"} <= set(result["transport"][part])
     assert result["startup_s"] > 0
-    assert {t["name"] for t in result["targets"]} >= {"solver median", "RTI median", "peak RSS per agent"}
+    routers = result["routers"]
+    assert routers["status"] == ["completed"] and routers["metrics_equal"] is True
+    assert routers["wall_ratio"] > 0 and routers["placement"] == [[1, 2, 3], [4, 5]]
+    assert {t["name"] for t in result["targets"]} >= {"solver median", "RTI median", "peak RSS per agent",
+                                                      "two-router wall ratio"}
 
 
 def _ns(*argv: str) -> argparse.Namespace:
@@ -55,13 +59,15 @@ def _ns(*argv: str) -> argparse.Namespace:
 def test_quick_settings_and_explicit_options() -> None:
     cfg = bench.config_from_args(_ns("--quick", "--scaling", "5,8", "--skip", "transport"))
     assert cfg.quick and cfg.scaling == (5, 8) and cfg.run_duration_s == 10.0
-    assert set(cfg.skip) == {"transport", "accuracy", "secure"}
+    assert set(cfg.skip) == {"transport", "accuracy", "secure"} and cfg.routers_repeats == 1
     full = bench.config_from_args(_ns())
     assert full.scaling == (5, 10, 20, 40) and full.skip == () and full.run_duration_s is None
+    assert full.routers_repeats == 3 and bench.config_from_args(_ns("--skip", "routers")).skip == ("routers",)
 
 
 @pytest.mark.unit
-@pytest.mark.parametrize("argv", [("--skip", "bogus"), ("--scaling", "5,x"), ("--scaling", "0")])
+@pytest.mark.parametrize("argv", [("--skip", "bogus"), ("--scaling", "5,x"), ("--scaling", "0"),
+                                  ("--routers-repeats", "0")])
 def test_bad_options_name_the_option(argv: tuple[str, ...]) -> None:
     with pytest.raises(ConfigError):
         bench.config_from_args(_ns(*argv))
@@ -79,10 +85,11 @@ def test_fit_exponent() -> None:
 def test_targets_are_reported_met_or_missed() -> None:
     stats = dict.fromkeys(STATS, 1.0)
     result = {"solver": {**stats, "median_ms": 4.0, "p95_ms": 20.0}, "reference": stats, "speedup": 5.0,
-              "rti": {**stats, "median_ms": 2.0}, "transport": {"zenoh": {"median_ms": 0.2}}}
+              "rti": {**stats, "median_ms": 2.0}, "transport": {"zenoh": {"median_ms": 0.2}},
+              "routers": {"wall_ratio": 1.2}}
     marks = {t["name"]: t["met"] for t in bench.targets(result)}
     assert marks == {"solver median": True, "solver p95": False, "speedup over IPOPT": True,
-                     "RTI median": True, "plan publish->receive median": True}
+                     "RTI median": True, "plan publish->receive median": True, "two-router wall ratio": False}
 
 
 @pytest.mark.unit
