@@ -57,7 +57,7 @@ class LaunchOptions:
     Attributes:
         run_dir: the run folder (logs go to ``logs/``).
         run_id: the run's id (key prefix ``edmpc/<run_id>``).
-        listen: endpoint of the router the orchestrator starts (None: a free loopback port).
+        listen: endpoint of the router the orchestrator starts, router 0 (None: a free loopback port).
         connect: join this existing router instead of starting one.
         external: processes started by hand that the orchestrator waits for instead of spawning
             (``("agent", 3)``, ...).
