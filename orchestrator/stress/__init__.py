@@ -5,8 +5,9 @@ of every ``--max-delay`` value: ``uniform`` → ``uniform:min=1,max=τ̄``), ``-
 ``loss:p`` part composed with the delay law; 0 adds none), every ``--sweep KEY=V1;V2;...`` (TOML literals
 applied like ``--set``), ``--controllers`` and ``--seeds N`` (seeds 0 … N−1). τ̄ = 1 is the ideal network
 ``none`` whatever the law. Each run goes through the processes with its own router, port and key prefix
-(``execute``), ``--jobs`` at a time in a pool of worker processes; grid points that resolve to the same run
-(``none`` reached from two laws) share it.
+(``execute``), ``--jobs`` at a time in a pool of worker processes, or with ``--scheduler`` on the workers of a
+Dask distributed cluster (``orchestrator.stress.cluster``); grid points that resolve to the same run (``none``
+reached from two laws) share it.
 
 Writes into ``--out``: one folder per run, ``stress.csv`` (one row per grid point), ``stress.md`` (pivot
 tables τ̄ × loss per controller, profile and sweep value) and ``stress.png`` (formation-error band and
@@ -17,6 +18,7 @@ when a run failed (a process died or the run did not complete), 0 otherwise, 2 o
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime as dt
 import sys
 import time
@@ -27,6 +29,7 @@ from orchestrator.progress import Display, SweepStatus, eta_s, format_sweep
 from orchestrator.stress import pool
 from orchestrator.stress.grid import (
     DEFAULT_CONTROLLERS,
+    DEFAULT_JOBS,
     DEFAULT_LOSSES,
     DEFAULT_MAX_DELAYS,
     DEFAULT_PROFILES,
@@ -62,7 +65,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"comma-separated controllers (default: {DEFAULT_CONTROLLERS})")
     parser.add_argument("--seeds", type=int, default=DEFAULT_SEEDS, metavar="N",
                         help=f"seeds 0 … N−1 (default: {DEFAULT_SEEDS})")
-    parser.add_argument("--jobs", type=int, default=2, metavar="J", help="runs at a time (default: 2)")
+    parser.add_argument("--jobs", type=int, metavar="J",
+                        help=f"runs at a time (default: {DEFAULT_JOBS}; with --scheduler, at most J, default every "
+                             "worker thread of the cluster)")
+    parser.add_argument("--scheduler", metavar="ADDRESS",
+                        help="run on the workers of this Dask distributed scheduler, e.g. tcp://HOST:8786 "
+                             "(needs the cluster extra; --out on a filesystem the workers share)")
     parser.add_argument("--duration", type=float, metavar="S",
                         help="simulated seconds per run (default: the scenario's, 60 for paper)")
     parser.add_argument("--out", type=Path, metavar="DIR",
@@ -137,6 +145,21 @@ def sweep(cfg: StressConfig) -> tuple[list[Row], int]:
 
     ``stress.csv`` is rewritten as each run ends, so an interrupted or killed sweep leaves what it made.
     """
+    if cfg.scheduler is None:
+        jobs = cfg.jobs or DEFAULT_JOBS
+        return _sweep(dataclasses.replace(cfg, jobs=jobs),
+                      lambda tasks, on_result: pool.run_tasks(tasks, jobs, on_result))
+    from orchestrator.stress import cluster
+
+    with cluster.connect(cfg.scheduler) as client:  # before anything is written
+        out = (cfg.out or default_out(cfg.scenario)).resolve()  # a worker's folder is not ours
+        return _sweep(dataclasses.replace(cfg, out=out, jobs=cluster.capacity(client, cfg.jobs)),
+                      lambda tasks, on_result: cluster.run_tasks(client, tasks, cfg.jobs, on_result))
+
+
+def _sweep(cfg: StressConfig, run_tasks: pool.Runner) -> tuple[list[Row], int]:
+    """:func:`sweep` with ``cfg.jobs`` resolved (runs at a time, for the progress and stress.md), the runs made
+    by ``run_tasks``."""
     points = expand(cfg)
     out = cfg.out or default_out(cfg.scenario)
     out.mkdir(parents=True, exist_ok=True)
@@ -159,7 +182,7 @@ def sweep(cfg: StressConfig) -> tuple[list[Row], int]:
 
     interrupted = False
     try:
-        results = pool.run_tasks(tasks, cfg.jobs, on_result)
+        results = run_tasks(tasks, on_result)
     except KeyboardInterrupt as exc:
         results, interrupted = getattr(exc, "results", []), True
     finally:

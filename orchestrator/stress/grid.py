@@ -21,6 +21,7 @@ DEFAULT_MAX_DELAYS = "1,2,4,6,8,12"
 DEFAULT_LOSSES = "0,0.1,0.3"
 DEFAULT_CONTROLLERS = "edmpc,dmpc"
 DEFAULT_SEEDS = 3
+DEFAULT_JOBS = 2  # runs at a time in the local pool
 DEFAULT_TOLERANCE_M = 0.5
 SPIKE_P = 0.2  # the spike probability of ``spikes`` when the item does not give one
 RESERVED = {"network.profile": "--profiles/--max-delay/--loss", "controller": "--controllers",
@@ -101,13 +102,14 @@ class StressConfig:
         sweeps: ``(dotted key, (TOML literal, ...))`` per ``--sweep``.
         controllers: controllers to run.
         seeds: number of seeds (0 … seeds − 1).
-        jobs: runs at a time.
+        jobs: runs at a time (None: :data:`DEFAULT_JOBS` in the local pool, every worker thread of a cluster).
         out: the sweep folder (None: ``runs/<UTC time>-stress-<scenario>``).
         duration_s: simulated seconds per run (None: the scenario's).
         overrides: ``--set`` assignments applied to every run.
         tolerance_m: keeping-phase max |distance error| above which the tables say the formation broke (m).
         run_plots: write every run's figures and report.
         quiet: no progress lines.
+        scheduler: address of the Dask scheduler to run on (None: the local pool).
     """
 
     scenario: str = "paper"
@@ -117,13 +119,14 @@ class StressConfig:
     sweeps: tuple[tuple[str, tuple[str, ...]], ...] = ()
     controllers: tuple[str, ...] = ("edmpc", "dmpc")
     seeds: int = DEFAULT_SEEDS
-    jobs: int = 2
+    jobs: int | None = None
     out: Path | None = None
     duration_s: float | None = None
     overrides: tuple[str, ...] = ()
     tolerance_m: float = DEFAULT_TOLERANCE_M
     run_plots: bool = False
     quiet: bool = False
+    scheduler: str | None = None
 
     def __post_init__(self) -> None:
         """Check the values that the option parser cannot."""
@@ -134,7 +137,9 @@ class StressConfig:
               f"needs probabilities in [0, 1], got {self.losses}")
         check(bool(self.controllers), "--controllers", "needs at least one controller")
         check(self.seeds >= 1, "--seeds", f"must be ≥ 1, got {self.seeds}")
-        check(self.jobs >= 1, "--jobs", f"must be ≥ 1, got {self.jobs}")
+        check(self.jobs is None or self.jobs >= 1, "--jobs", f"must be ≥ 1, got {self.jobs}")
+        check(self.scheduler is None or bool(self.scheduler.strip()), "--scheduler",
+              "needs an address, e.g. tcp://HOST:8786")
         check(self.duration_s is None or self.duration_s > 0, "--duration",
               f"must be > 0 s, got {self.duration_s}")
         check(self.tolerance_m > 0, "--tolerance", f"must be > 0 m, got {self.tolerance_m}")
@@ -252,6 +257,7 @@ def config_from_args(ns: argparse.Namespace) -> StressConfig:
         tolerance_m=ns.tolerance,
         run_plots=ns.run_plots,
         quiet=ns.quiet,
+        scheduler=ns.scheduler,
     )
     check_scenarios(cfg, expand(cfg))
     return cfg

@@ -70,8 +70,10 @@ class RunResult:
     elapsed_s: float
 
 
+Runner = Callable[[Sequence[RunTask], Callable[[RunResult], None]], list[RunResult]]  # makes the runs of a sweep
 
-def _worker_init(parent_pid: int) -> None:
+
+def worker_init(parent_pid: int) -> None:
     """Set a worker up: Ctrl-C is left to the run it makes, and it stops its run if the sweep dies.
 
     ``run_processes`` turns SIGINT/SIGTERM into an interrupted run that stops its processes; the sweep sends
@@ -138,8 +140,9 @@ def plan_tasks(cfg: StressConfig, points: Sequence[GridPoint], out: Path) -> tup
     return tasks, [by_key[p.run_key] for p in points]
 
 
-def _result(future: Future[RunResult], index: int) -> RunResult:
-    """A finished future's result; a worker that died (or a pool that broke) makes a failed run."""
+def result_of(future: Future[RunResult] | Any, index: int) -> RunResult:
+    """A finished future's (or Dask future's) result; a worker that died (or a pool that broke) makes a failed
+    run."""
     try:
         return future.result()
     except Exception as exc:
@@ -165,7 +168,7 @@ def run_tasks(tasks: Sequence[RunTask], jobs: int, on_result: Callable[[RunResul
     """
     results: list[RunResult] = []
     context = multiprocessing.get_context("spawn")  # no fork of a process that may hold Zenoh threads
-    with _interruptible(), ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=_worker_init,
+    with interruptible(), ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=worker_init,
                                                initargs=(os.getpid(),)) as pool:
         queue = iter(tasks)
         pending: dict[Future[RunResult], int] = {}
@@ -176,7 +179,7 @@ def run_tasks(tasks: Sequence[RunTask], jobs: int, on_result: Callable[[RunResul
             while pending:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for future in done:
-                    result = _result(future, pending.pop(future))
+                    result = result_of(future, pending.pop(future))
                     results.append(result)
                     on_result(result)
                     if (task := next(queue, None)) is not None:
@@ -184,14 +187,14 @@ def run_tasks(tasks: Sequence[RunTask], jobs: int, on_result: Callable[[RunResul
         except KeyboardInterrupt as exc:
             _stop_workers()
             for future, index in pending.items():  # the running ones end as interrupted runs
-                results.append(_result(future, index))
+                results.append(result_of(future, index))
             exc.results = results  # type: ignore[attr-defined]
             raise
     return results
 
 
 @contextlib.contextmanager
-def _interruptible() -> Iterator[None]:
+def interruptible() -> Iterator[None]:
     """SIGTERM (and SIGINT, unless the shell started the sweep with it ignored) raise KeyboardInterrupt."""
 
     def interrupt(signum: int, _frame: object) -> None:

@@ -203,7 +203,7 @@ def write_markdown(path: Path, cfg: StressConfig, rows: Sequence[Row], seconds: 
         f"{counts['diverged']} diverged, {counts['failed']} failed"
         + (f", {counts['interrupted']} interrupted" if counts["interrupted"] else "")
         + f") in {seconds / 60:.1f} min "
-        f"with {cfg.jobs} jobs. "
+        f"with {cfg.jobs} jobs" + (f" on the Dask cluster at {cfg.scheduler}" if cfg.scheduler else "") + ". "
         f"Controllers {', '.join(cfg.controllers)}; seeds 0–{cfg.seeds - 1}; "
         f"duration {'the scenario’s' if cfg.duration_s is None else f'{cfg.duration_s:g} s'}"
         + (f"; --set {' '.join(cfg.overrides)}" if cfg.overrides else "") + ".", "",
