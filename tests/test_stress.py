@@ -1,18 +1,23 @@
 """``python -m orchestrator stress``: option parsing and grid expansion, the outputs and exit codes with a
-stand-in for the runs, and (marker ``stress``) a reduced sweep through real processes."""
+stand-in for the runs, and (marker ``stress``) a reduced sweep through real processes, locally and on a local Dask
+cluster."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import os
 import signal
-from collections.abc import Callable, Sequence
+import sys
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 import pytest
 
+from network.bus import free_tcp_port
 from orchestrator import stress
 from orchestrator.__main__ import main
 from orchestrator.stress import grid, pool, tables
@@ -221,3 +226,95 @@ def test_sigterm_stops_the_runs_and_writes_what_finished(tmp_path: Path, cli: Ca
     assert [r["status"] for r in rows] == ["interrupted"]
     assert (out / "stress.md").exists()
     assert not [pid for pid in _run_pids(out) if pid_alive(pid)]
+
+
+# --------------------------------------------------------------------------- the sweep on a Dask cluster
+REDUCED = ("--controllers", "edmpc", "--max-delay", "4", "--loss", "0,0.3", "--seeds", "1", "--duration", "5",
+           "--set", "keeping_from_s=2")
+
+
+@pytest.fixture(scope="module")
+def dask_cluster() -> Iterator[tuple[Any, Any]]:
+    """A local Dask cluster of two one-thread worker processes (daemonic, under nannies, as ``dask worker``
+    starts them) and a client of it; closed at the end, workers and all."""
+    import distributed
+
+    with (distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
+          as cluster, distributed.Client(cluster, set_as_default=False) as client):
+        yield cluster, client
+
+
+def _without_wall_time(path: Path) -> list[dict[str, str]]:
+    rows = read_csv(path)
+    for r in rows:
+        del r["wall_s"]
+        r["run_dir"] = str(Path(r["run_dir"]).relative_to(path.parent))
+    return rows
+
+
+@pytest.mark.stress
+def test_a_sweep_on_a_dask_cluster_gives_the_pool_s_stress_csv(tmp_path: Path, dask_cluster: tuple[Any, Any],
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    cluster, client = dask_cluster
+    local, remote = tmp_path / "pool" / "sweep", tmp_path / "cluster" / "sweep"  # same name: same run ids
+    assert main(["stress", *REDUCED, "--out", str(local)]) == 0
+    assert main(["stress", *REDUCED, "--out", str(remote), "--scheduler", cluster.scheduler_address]) == 0
+    assert "2 runs (2 grid points), 2 at a time" in capsys.readouterr().out
+    rows = _without_wall_time(remote / "stress.csv")
+    assert len(rows) == 2 and {r["status"] for r in rows} == {"completed"}
+    assert rows == _without_wall_time(local / "stress.csv")  # lockstep: the same runs, to the last digit
+    for r in rows:  # the workers wrote the run folders where they were told
+        assert (remote / r["run_dir"] / "metrics.json").exists()
+    assert "on the Dask cluster at tcp://" in (remote / "stress.md").read_text()
+
+
+def _descendants(client: Any) -> list[int]:
+    """The pids of the processes under the cluster's workers (the runs' processes)."""
+    import psutil  # a dependency of distributed
+
+    pids = []
+    for pid in client.run(os.getpid).values():
+        with contextlib.suppress(psutil.NoSuchProcess):
+            pids += [p.pid for p in psutil.Process(pid).children(recursive=True)]
+    return pids
+
+
+@pytest.mark.stress
+def test_ctrl_c_stops_the_runs_on_the_cluster(tmp_path: Path, dask_cluster: tuple[Any, Any],
+                                               cli: Callable[..., Cli]) -> None:
+    cluster, client = dask_cluster
+    out = tmp_path / "sweep"
+    c = cli("stress", "--controllers", "edmpc", "--max-delay", "1", "--loss", "0", "--seeds", "3",
+            "--duration", "30", "--scheduler", cluster.scheduler_address, out=out)
+    wait_for(lambda: any(p for p in _run_pids(out)), 120, "a run's processes on a worker")
+    os.killpg(c.proc.pid, signal.SIGINT)  # what Ctrl-C in its terminal sends
+    assert c.wait(60) == 130
+    assert "interrupted: 0 of 3 runs finished" in c.output()
+    rows = read_csv(out / "stress.csv")
+    assert [r["status"] for r in rows] == ["interrupted", "interrupted"]  # the two under way, not the third
+    assert not [pid for pid in _run_pids(out) if pid_alive(pid)]
+    assert not _descendants(client)
+    idle = client.run_on_scheduler(lambda dask_scheduler: not dask_scheduler.tasks)
+    assert idle, "the scheduler still holds the sweep's tasks"
+
+
+@pytest.mark.unit
+def test_a_scheduler_that_does_not_answer_exits_2_naming_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    from orchestrator.stress import cluster
+
+    monkeypatch.setattr(cluster, "CONNECT_TIMEOUT_S", 0.5)
+    address = f"tcp://127.0.0.1:{free_tcp_port()}"
+    assert main(["stress", "--out", str(tmp_path / "s"), "--scheduler", address]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: --scheduler: no Dask scheduler answers at {address} within 0.5 s"), err
+    assert "Traceback" not in err and not (tmp_path / "s").exists()
+
+
+@pytest.mark.unit
+def test_scheduler_without_distributed_exits_2_naming_the_extra(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setitem(sys.modules, "distributed", None)  # as if not installed: import fails
+    assert main(["stress", "--out", str(tmp_path / "s"), "--scheduler", "tcp://127.0.0.1:8786"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --scheduler: needs the distributed package") and "[cluster]" in err, err
