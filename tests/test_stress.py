@@ -203,14 +203,19 @@ def test_reduced_sweep_through_real_processes(tmp_path: Path, capsys: pytest.Cap
     assert (out / "stress.png").stat().st_size > 10_000
 
 
-def _run_pids(out: Path) -> list[int]:
-    pids = []
+def _pids_by_run(out: Path) -> dict[str, list[int]]:
+    """The pids each run folder's manifest lists so far."""
+    pids: dict[str, list[int]] = {}
     for path in out.glob("runs/*/manifest.json"):
         try:
-            pids += [p["pid"] for p in json.loads(path.read_text())["processes"] if p["pid"]]
+            pids[path.parent.name] = [p["pid"] for p in json.loads(path.read_text())["processes"] if p["pid"]]
         except (json.JSONDecodeError, KeyError):
             pass  # being rewritten
     return pids
+
+
+def _run_pids(out: Path) -> list[int]:
+    return [pid for pids in _pids_by_run(out).values() for pid in pids]
 
 
 @pytest.mark.stress
@@ -286,7 +291,7 @@ def test_ctrl_c_stops_the_runs_on_the_cluster(tmp_path: Path, dask_cluster: tupl
     out = tmp_path / "sweep"
     c = cli("stress", "--controllers", "edmpc", "--max-delay", "1", "--loss", "0", "--seeds", "3",
             "--duration", "30", "--scheduler", cluster.scheduler_address, out=out)
-    wait_for(lambda: any(p for p in _run_pids(out)), 120, "a run's processes on a worker")
+    wait_for(lambda: sum(bool(p) for p in _pids_by_run(out).values()) == 2, 120, "a run under way on each worker")
     os.killpg(c.proc.pid, signal.SIGINT)  # what Ctrl-C in its terminal sends
     assert c.wait(60) == 130
     assert "interrupted: 0 of 3 runs finished" in c.output()
@@ -305,7 +310,7 @@ def test_a_scheduler_that_does_not_answer_exits_2_naming_it(tmp_path: Path, monk
 
     monkeypatch.setattr(cluster, "CONNECT_TIMEOUT_S", 0.5)
     address = f"tcp://127.0.0.1:{free_tcp_port()}"
-    assert main(["stress", "--out", str(tmp_path / "s"), "--scheduler", address]) == 2
+    assert main(["stress", *REDUCED, "--out", str(tmp_path / "s"), "--scheduler", address]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"error: --scheduler: no Dask scheduler answers at {address} within 0.5 s"), err
     assert "Traceback" not in err and not (tmp_path / "s").exists()
@@ -315,6 +320,6 @@ def test_a_scheduler_that_does_not_answer_exits_2_naming_it(tmp_path: Path, monk
 def test_scheduler_without_distributed_exits_2_naming_the_extra(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                                  capsys: pytest.CaptureFixture[str]) -> None:
     monkeypatch.setitem(sys.modules, "distributed", None)  # as if not installed: import fails
-    assert main(["stress", "--out", str(tmp_path / "s"), "--scheduler", "tcp://127.0.0.1:8786"]) == 2
+    assert main(["stress", *REDUCED, "--out", str(tmp_path / "s"), "--scheduler", "tcp://127.0.0.1:8786"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: --scheduler: needs the distributed package") and "[cluster]" in err, err
