@@ -303,16 +303,23 @@ def test_ctrl_c_stops_the_runs_on_the_cluster(tmp_path: Path, dask_cluster: tupl
     assert idle, "the scheduler still holds the sweep's tasks"
 
 
+UNUSED = f"tcp://127.0.0.1:{free_tcp_port()}"  # nothing listens there
+
+
 @pytest.mark.unit
-def test_a_scheduler_that_does_not_answer_exits_2_naming_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+@pytest.mark.parametrize(("address", "says"), [
+    (UNUSED, f"no Dask scheduler answers at {UNUSED} within 0.5 s"),
+    ("http://127.0.0.1:8786", "'http://127.0.0.1:8786' is not a scheduler address"),
+])
+def test_a_scheduler_that_does_not_answer_exits_2_naming_it(address: str, says: str, tmp_path: Path,
+                                                             monkeypatch: pytest.MonkeyPatch,
                                                              capsys: pytest.CaptureFixture[str]) -> None:
     from orchestrator.stress import cluster
 
     monkeypatch.setattr(cluster, "CONNECT_TIMEOUT_S", 0.5)
-    address = f"tcp://127.0.0.1:{free_tcp_port()}"
     assert main(["stress", *REDUCED, "--out", str(tmp_path / "s"), "--scheduler", address]) == 2
     err = capsys.readouterr().err
-    assert err.startswith(f"error: --scheduler: no Dask scheduler answers at {address} within 0.5 s"), err
+    assert err.startswith(f"error: --scheduler: {says}"), err
     assert "Traceback" not in err and not (tmp_path / "s").exists()
 
 

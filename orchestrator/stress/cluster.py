@@ -55,7 +55,9 @@ def connect(address: str) -> Iterator[Client]:
         raise ConfigError("--scheduler", f"needs the distributed package: {EXTRA}") from None
     try:
         client = Client(address, timeout=timeout_s)  # the default client: distributed.wait finds it
-    except (OSError, TimeoutError, ValueError) as exc:  # refused, unresolvable or malformed: nothing ran
+    except ValueError as exc:
+        raise ConfigError("--scheduler", f"{address!r} is not a scheduler address ({exc})") from None
+    except (OSError, TimeoutError) as exc:  # refused, unresolvable or silent: nothing ran
         raise ConfigError("--scheduler", f"no Dask scheduler answers at {address} within {timeout_s:g} s "
                                          f"({type(exc).__name__}: {exc})") from None
     try:
@@ -127,7 +129,7 @@ def run_tasks(client: Client, tasks: Sequence[RunTask], jobs: int | None,
     queue = iter(tasks)
     pending: dict[Any, int] = {}
 
-    def submit(tasks_: Iterator[RunTask]) -> list[Any]:
+    def submit(tasks_: Sequence[RunTask]) -> list[Any]:
         futures = [client.submit(run_on_worker, t, name, pure=False) for t in tasks_]  # equal tasks: two runs
         pending.update(zip(futures, (t.index for t in tasks_), strict=True))
         return futures
@@ -144,7 +146,10 @@ def run_tasks(client: Client, tasks: Sequence[RunTask], jobs: int | None,
         except KeyboardInterrupt as exc:
             stop.set()
             done, not_done = wait_futures(list(pending), timeout=pool.STOP_GRACE_S)
-            client.cancel(list(not_done))
+            if not_done:
+                log.warning("%d runs did not stop within %.0f s: their tasks are cancelled (the event stays set: "
+                            "they still stop their runs)", len(not_done), pool.STOP_GRACE_S)
+                client.cancel(list(not_done))
             for future in done:  # the runs under way end as interrupted runs
                 if (result := pool.result_of(future, pending[future])) is not None:
                     results.append(result)
