@@ -47,22 +47,27 @@ def frame_from_velocity(velocity: np.ndarray, previous: np.ndarray, min_speed_mp
     undefined on straight pieces, so the normal is taken horizontal; below ``min_speed_mps`` of horizontal
     speed the previous frame is held, which also keeps the frame from flipping.
     """
-    if np.hypot(velocity[0], velocity[1]) < min_speed_mps:
-        return previous
-    t = velocity / np.linalg.norm(velocity)
-    n = np.cross(_Z, t)
-    n /= np.linalg.norm(n)
-    b = np.cross(t, n)
-    return np.column_stack([t, n, b])
+    return frames_along(np.asarray(velocity, dtype=float)[None, :], previous, min_speed_mps)[0]
 
 
 def frames_along(velocities: np.ndarray, previous: np.ndarray, min_speed_mps: float) -> np.ndarray:
-    """Frames for a sequence of velocities (n, 3), each held from the one before where the speed is too low."""
-    out = np.empty((len(velocities), 3, 3))
-    prev = previous
-    for i, v in enumerate(velocities):
-        prev = frame_from_velocity(v, prev, min_speed_mps)
-        out[i] = prev
+    """Frames (n, 3, 3) for a sequence of velocities (n, 3), each held from the one before where the speed is
+    too low (:func:`frame_from_velocity`), all at once: a horizon's frames are one pass of array operations."""
+    v = np.asarray(velocities, dtype=float)
+    out = np.empty((len(v), 3, 3))
+    if not len(v):
+        return out
+    t = v / np.sqrt(np.einsum("ij,ij->i", v, v))[:, None]
+    n = np.stack([-t[:, 1], t[:, 0], np.zeros(len(t))], axis=1)  # ẑ × T
+    n /= np.sqrt(np.einsum("ij,ij->i", n, n))[:, None]
+    b = np.stack([-t[:, 2] * n[:, 1], t[:, 2] * n[:, 0], t[:, 0] * n[:, 1] - t[:, 1] * n[:, 0]], axis=1)  # T × N
+    fast = np.hypot(v[:, 0], v[:, 1]) >= min_speed_mps
+    out[:, :, 0], out[:, :, 1], out[:, :, 2] = t, n, b
+    # a slow sample holds the last fast one before it, or ``previous``
+    last_fast = np.maximum.accumulate(np.where(fast, np.arange(len(v)), -1))
+    held = last_fast >= 0
+    out[held] = out[last_fast[held]]
+    out[~held] = previous
     return out
 
 

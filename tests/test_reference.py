@@ -41,7 +41,7 @@ def test_frame_is_orthonormal_right_handed_and_held_at_low_speed() -> None:
     assert np.linalg.det(r) == pytest.approx(1.0)
     assert r[2, 1] == pytest.approx(0.0)  # N is horizontal
     prev = np.eye(3)[:, [1, 0, 2]] * np.array([1, -1, 1])
-    assert frame_from_velocity(np.array([0.01, 0.0, 0.5]), prev, 0.1) is prev
+    assert np.array_equal(frame_from_velocity(np.array([0.01, 0.0, 0.5]), prev, 0.1), prev)
 
 
 def test_path_frames_follow_the_path_without_flipping() -> None:
