@@ -335,6 +335,7 @@ class InMemoryBus:
     def __init__(self) -> None:
         """Start with no subscribers and an empty queue."""
         self._subs: list[tuple[str, Callback]] = []
+        self._matching: dict[str, list[Callback]] = {}  # key -> its subscribers' callbacks, until a subscribe
         self._queue: collections.deque[tuple[str, bytes]] = collections.deque()
         self._pumping = False
         self.counts: collections.Counter[str] = collections.Counter()
@@ -351,6 +352,7 @@ class InMemoryBus:
     def subscribe(self, key_expr: str, callback: Callback) -> None:
         """Deliver messages on keys matching ``key_expr`` to ``callback``, from the next delivery on."""
         self._subs.append((key_expr, callback))
+        self._matching.clear()
 
     def pump(self, timeout_s: float = 0.0) -> int:
         """Deliver queued messages in order, including those published by callbacks, until none is left.
@@ -368,9 +370,11 @@ class InMemoryBus:
             while self._queue:
                 key, payload = self._queue.popleft()
                 delivered += 1
-                for key_expr, callback in list(self._subs):
-                    if key_matches(key_expr, key):
-                        callback(key, payload)
+                callbacks = self._matching.get(key)
+                if callbacks is None:
+                    callbacks = self._matching[key] = [cb for expr, cb in self._subs if key_matches(expr, key)]
+                for callback in callbacks:
+                    callback(key, payload)
         finally:
             self._pumping = False
         return delivered
@@ -378,6 +382,7 @@ class InMemoryBus:
     def close(self) -> None:
         """Drop subscribers and queued messages."""
         self._subs.clear()
+        self._matching.clear()
         self._queue.clear()
 
 

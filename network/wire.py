@@ -22,6 +22,7 @@ MAX_MESSAGE_BYTES = 1 << 20  # 1 MiB: a plan of 5 vehicles is about 7 kB
 MAX_ARRAY_ELEMENTS = 1 << 16
 MAX_STRING = 4096
 MAX_LIST = 4096
+_DTYPES = {name: np.dtype(name) for name in ("<f8", "<i8")}
 
 
 class WireError(ValueError):
@@ -228,20 +229,22 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
     )
 }
 _HINTS = {name: get_type_hints(cls) for name, cls in MESSAGE_TYPES.items()}
+# per message type, its fields once: (name, array metadata or None, type hint); decode runs on every message
+_FIELDS = {name: tuple((f.name, f.metadata if "shape" in f.metadata else None, _HINTS[name][f.name])
+                       for f in dataclasses.fields(cls)) for name, cls in MESSAGE_TYPES.items()}
+_FIELD_NAMES = {name: {f[0] for f in fields} for name, fields in _FIELDS.items()}
 
 
-def _encode_value(value: Any, meta: Any) -> Any:
-    if "shape" in meta:
-        arr = np.ascontiguousarray(value, dtype=np.dtype(meta["dtype"]))
-        return {"shape": list(arr.shape), "data": arr.tobytes()}
-    return value
+def _encode_array(value: Any, meta: Any) -> dict[str, Any]:
+    arr = np.ascontiguousarray(value, dtype=_DTYPES[meta["dtype"]])
+    return {"shape": list(arr.shape), "data": arr.tobytes()}
 
 
 def encode(msg: Message) -> bytes:
     """The msgpack bytes of ``msg``."""
     body: dict[str, Any] = {"v": VERSION, "t": msg.TYPE}
-    for f in dataclasses.fields(msg):
-        body[f.name] = _encode_value(getattr(msg, f.name), f.metadata)
+    for name, meta, _ in _FIELDS[msg.TYPE]:
+        body[name] = getattr(msg, name) if meta is None else _encode_array(getattr(msg, name), meta)
     return msgpack.packb(body, use_bin_type=True)
 
 
@@ -257,11 +260,11 @@ def _decode_array(raw: Any, meta: Any, name: str) -> np.ndarray:
     count = math.prod(shape)
     if count > MAX_ARRAY_ELEMENTS:
         raise WireError(f"{name}: {count} elements exceed {MAX_ARRAY_ELEMENTS}")
-    dtype = np.dtype(meta["dtype"])
+    dtype = _DTYPES[meta["dtype"]]
     if not isinstance(data, bytes) or len(data) != count * dtype.itemsize:
         raise WireError(f"{name}: {len(data) if isinstance(data, bytes) else '?'} bytes for shape {shape}")
     arr = np.frombuffer(data, dtype=dtype).reshape(shape)
-    if dtype.kind == "f" and not np.all(np.isfinite(arr)):
+    if dtype.kind == "f" and not np.isfinite(arr).all():
         raise WireError(f"{name}: non-finite values")
     return arr
 
@@ -314,16 +317,15 @@ def decode(payload: bytes, expect: type[Message] | None = None, sender: int | No
         raise WireError(f"unknown message type {body.get('t')!r:.40}")
     if expect is not None and cls is not expect:
         raise WireError(f"a {cls.TYPE} message where {expect.TYPE} was expected")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    if set(body) - {"v", "t"} != set(fields):
-        raise WireError(f"{cls.TYPE}: fields {sorted(set(body) - {'v', 't'})} are not {sorted(fields)}")
-    hints = _HINTS[cls.TYPE]
+    names = _FIELD_NAMES[cls.TYPE]
+    if len(body) != len(names) + 2 or not names <= body.keys():
+        raise WireError(f"{cls.TYPE}: fields {sorted(set(body) - {'v', 't'})} are not {sorted(names)}")
     kwargs = {}
-    for name, f in fields.items():
-        if "shape" in f.metadata:
-            kwargs[name] = _decode_array(body[name], f.metadata, name)
+    for name, meta, hint in _FIELDS[cls.TYPE]:
+        if meta is not None:
+            kwargs[name] = _decode_array(body[name], meta, name)
         else:
-            kwargs[name] = _decode_scalar(body[name], hints[name], name)
+            kwargs[name] = _decode_scalar(body[name], hint, name)
     if kwargs["seq"] < 0 or kwargs["k"] < 0:
         raise WireError("negative seq or step")
     if sender is not None and kwargs["id"] != sender:
