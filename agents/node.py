@@ -37,7 +37,8 @@ class AgentNode:
         self._rejoining = rejoin
         self.id = agent.cfg.id
         self._states: dict[int, np.ndarray] = {}  # step -> ξ_i(k), from the plant's step messages
-        self._named: dict[int, set[tuple[int, int]]] = {}
+        # step -> the plans the network delivered for it; nothing is due at step 0 (τ ≥ 1, SPEC section 4)
+        self._named: dict[int, set[tuple[int, int]]] = {0: set()} if lockstep else {}
         self._received: set[tuple[int, int]] = set()
         self._k = 0
         bus.subscribe(keys.clock(), self._on_state)

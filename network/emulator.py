@@ -1,8 +1,10 @@
 """The network-emulation node: sits on every inter-agent link and delivers each plan after its delay.
 
-In ``lockstep`` the plant's clock message for step k names the plans broadcast at k − 1; the node waits until it
-holds exactly those, hands them to the :class:`DelayScheduler`, forwards the deliveries due at k on
-``rx/<dst>/<src>`` and closes the step with a deliveries message naming them (SPEC section 4). In ``realtime``
+In ``lockstep`` the senders' controls of step k − 1 name the plans they broadcast then (or none); once the node
+holds every sender's control and exactly the plans named, it hands them to the :class:`DelayScheduler`, forwards
+the deliveries due at k on ``rx/<dst>/<src>`` and closes step k with a deliveries message naming them (SPEC
+section 4). It learns this from the controls, not from the plant's next step message, so step k's deliveries go
+out while the plant integrates, not one hop after it. In ``realtime``
 each delivery is released after τ Δt (plus jitter) of wall time. Every delivery and drop is published as a
 link record for the message log. Malformed traffic is dropped and counted, never raised.
 """
@@ -75,14 +77,16 @@ class NetworkNode:
         self.rejected = 0
         self._plans: dict[tuple[int, int], bytes] = {}  # (src, seq) -> encoded plan, until delivered or dropped
         self._outstanding: dict[tuple[int, int], int] = {}  # (src, seq) -> deliveries still scheduled
-        self._ticks: dict[int, list[tuple[int, int]]] = {}  # lockstep: step -> plans it names
+        self._ticks: dict[int, dict[int, int]] = {}  # lockstep: step k -> sender -> seq broadcast at k − 1 (−1)
         self._record_seq = itertools.count()
         self._timers: list[tuple[float, int, int, int, int, int, float]] = []  # realtime heap
         self._step = 0
         for src in self.senders:
             bus.subscribe(keys.tx(src), self._on_plan)
         if cfg.clock == "lockstep":
-            bus.subscribe(keys.clock(), self._on_clock)
+            for src in self.senders:
+                bus.subscribe(keys.ctrl(src), self._on_control)
+            self._step = 1  # nothing is due at step 0 (τ ≥ 1): the agents do not wait for its deliveries
 
     def _on_plan(self, key: str, payload: bytes) -> None:
         try:
@@ -97,27 +101,26 @@ class NetworkNode:
         else:
             self._submit_realtime(msg)
 
-    def _on_clock(self, key: str, payload: bytes) -> None:
+    def _on_control(self, key: str, payload: bytes) -> None:
         try:
-            msg = wire.decode(payload, wire.ClockMessage, sender=0)
+            msg = wire.decode(payload, wire.ControlMessage, sender=self.keys.id_from_key(key, -1))
         except wire.WireError as exc:
             self.rejected += 1
-            log.debug("rejected clock: %s", exc)
+            log.debug("rejected on %s: %s", key, exc)
             return
-        if msg.k < self._step or msg.k >= self.cfg.steps:
-            return  # sent again for a restarted agent, or the final state (nothing is stepped on it)
-        # plans of agents without out-links have nowhere to go
-        self._ticks[msg.k] = sorted((int(s), int(q)) for s, q in msg.plans if int(s) in self.senders)
+        if msg.k + 1 < self._step or msg.k + 1 > self.cfg.steps - 1:
+            return  # a repeat, or the last step's (nothing is delivered after the run)
+        self._ticks.setdefault(msg.k + 1, {})[msg.id] = msg.plan_seq
         self._advance()
 
     def _advance(self) -> None:
-        """Close every step whose named plans are all in hand, in order."""
-        while self._step in self._ticks:
-            named = self._ticks[self._step]
+        """Close every step whose senders' controls and named plans are all in hand, in order."""
+        while len(tick := self._ticks.get(self._step, {})) == len(self.senders):
+            named = sorted((src, seq) for src, seq in tick.items() if seq >= 0)
             if any(p not in self._plans for p in named):
                 return
-            k = self._ticks.pop(self._step)
-            self._close_step(self._step, k)
+            del self._ticks[self._step]
+            self._close_step(self._step, named)
             self._step += 1
 
     def _close_step(self, k: int, named: list[tuple[int, int]]) -> None:

@@ -17,7 +17,8 @@ import msgpack
 import numpy as np
 
 VERSION = 4  # 2: the control message carries the plan's prediction; 3: telemetry carries the agent's mode;
-# 4: one message a step each way: the clock carries every state, the control carries the step's telemetry
+# 4: one message a step each way: the clock carries every state, the control the step's telemetry, and the
+# network learns the plans broadcast from the controls
 MAX_MESSAGE_BYTES = 1 << 20  # 1 MiB: a plan of 5 vehicles is about 7 kB
 MAX_ARRAY_ELEMENTS = 1 << 16
 MAX_STRING = 4096
@@ -80,21 +81,18 @@ class PlanMessage(Message):
 
 @dataclass(frozen=True, kw_only=True)
 class ClockMessage(Message):
-    """The plant's one message of step k: every vehicle's measured state ξ_i(k) and, in lockstep, which plans were
-    broadcast at step k − 1 (SPEC section 4). One message a step, not one per vehicle plus a clock: on a busy
-    machine a put costs far more than its bytes.
+    """The plant's one message of step k, its clock: every vehicle's measured state ξ_i(k) (SPEC section 4). One
+    message a step, not one per vehicle: on a busy machine a put costs far more than its bytes.
 
     Attributes:
         vehicles: (n,) the vehicle ids, in the plant's order.
         states: (n, 12) their states ξ_i(k), row by row.
-        plans: (m, 2) int pairs (sender id, plan seq) of the plans broadcast at step k − 1.
         t_s: simulated time of step k (s).
     """
 
     TYPE: ClassVar[str] = "clock"
     vehicles: np.ndarray = _array((None,), "<i8")
     states: np.ndarray = _array((None, 12))
-    plans: np.ndarray = _array((None, 2), "<i8", empty=True)
     t_s: float = 0.0
 
     def __post_init__(self) -> None:
@@ -115,7 +113,7 @@ class ControlMessage(Message):
 
     Attributes:
         thrust: F1..F4 (N), the thrusts applied.
-        plan_seq: seq of the plan broadcast at this step, or −1.
+        plan_seq: seq of the plan broadcast at this step, or −1 (lockstep: the network waits for that plan).
         prediction: (n, 12) the stored plan's predicted states ξ*(k), ξ*(k+1), … of the steps still ahead of
             it (none before the first solve): what a plant that takes setpoints rather than thrusts (PX4) flies.
         triggered: whether K_i was solved at this step.

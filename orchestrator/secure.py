@@ -126,8 +126,9 @@ def run_rights(keys: KeySpace, resolved: Resolved) -> dict[Identity, Rights]:
     rights[network] = _merge(_process_rights(keys, network), Rights(
         puts=(*(keys.rx(dst, src) for src, dst in links), *((keys.deliveries(),) if lockstep else ()),
               keys.link_records()),
+        # lockstep: the senders' controls name the plans they broadcast, which the network waits for
         subscribes=(*(keys.tx(src) for src in sorted({src for src, _ in links})),
-                    *((keys.clock(),) if lockstep else ())),
+                    *((keys.ctrl(src) for src in sorted({src for src, _ in links})) if lockstep else ())),
     ))
     plant = Identity("plant", 0)
     rights[plant] = _merge(_process_rights(keys, plant), Rights(

@@ -1,7 +1,7 @@
 """The plant node: owns the vehicles and, in lockstep, the time (SPEC section 4).
 
-Lockstep: publish the states of step k and the clock message naming the plans broadcast at k − 1; once every
-agent's control for k is in, integrate to k + 1. Realtime: publish on a wall-clock tick, hand every control to
+Lockstep: publish step k, every vehicle's state in one clock message; once every agent's control for k is in,
+integrate to k + 1. Realtime: publish on a wall-clock tick, hand every control to
 the backend the moment it arrives (PX4 flies it at once), and a control that has not arrived by its deadline is a
 counted deadline miss, the last received control held. Nothing here waits on an agent or an autopilot: the
 backend's calls return at once (SPEC section 4).
@@ -43,7 +43,6 @@ class PlantNode:
         self._controls: dict[int, wire.ControlMessage] = {}
         self._held = {i: np.full(4, cfg.airframe.hover_thrust_n) for i in self.ids}
         self._step_read_at = 0.0  # time.monotonic() when the states of step k were read
-        self._plans_prev: list[tuple[int, int]] = []
         self._seq = 0
         self._on_done = on_done
         self.started_at: float | None = None
@@ -94,13 +93,11 @@ class PlantNode:
             self._finish()
 
     def _publish_states(self) -> None:
-        """Step k in one message: every state and the plans broadcast at k − 1 (SPEC section 4). The final state
-        (k = steps) is published too, for the recording; nobody steps on it."""
+        """Step k in one message, every state (SPEC section 4). The final state (k = steps) is published too, for
+        the recording; nobody steps on it."""
         states = self.backend.states()
         clock = wire.ClockMessage(id=0, seq=self.k, k=self.k, vehicles=np.array(self.ids, dtype=np.int64),
-                                  states=np.stack([states[i] for i in self.ids]),
-                                  plans=np.array(self._plans_prev, dtype=np.int64).reshape(-1, 2),
-                                  t_s=self.k * self.cfg.dt_s)
+                                  states=np.stack([states[i] for i in self.ids]), t_s=self.k * self.cfg.dt_s)
         self.bus.publish(self.keys.clock(), wire.encode(clock))
 
     def _on_control(self, key: str, payload: bytes) -> None:
@@ -140,7 +137,6 @@ class PlantNode:
                 thrusts[i] = failsafe_thrust(states[i], self.cfg.airframe)
             else:
                 thrusts[i] = self._held[i]
-        self._plans_prev = sorted((m.id, m.plan_seq) for m in self._controls.values() if m.plan_seq >= 0)
         self._controls.clear()
         self.backend.apply(self.k, thrusts)
         self.k += 1

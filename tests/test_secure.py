@@ -266,7 +266,7 @@ def _kind(sample: zenoh.Sample) -> str:
     return "PUT" if sample.kind == zenoh.SampleKind.PUT else "DELETE"
 
 
-_NO_PLANS, _NO_DELIVERIES = np.zeros((0, 2), np.int64), np.zeros((0, 3), np.int64)
+_NO_DELIVERIES = np.zeros((0, 3), np.int64)
 
 
 @dataclass
@@ -405,8 +405,8 @@ def _forged(keys: KeySpace) -> dict[str, tuple[str, str, bytes]]:
     return {
         keys.tx(2): ("agent-2", "network-0", b"plan of 2"),
         keys.ctrl(2): ("agent-2", "plant-0", wire.encode(wire.ControlMessage(id=2, seq=k, k=k, thrust=np.zeros(4)))),
-        keys.clock(): ("plant-0", "network-0", wire.encode(wire.ClockMessage(
-            id=0, seq=k, k=k, vehicles=np.array([2]), states=np.ones((1, 12)), plans=_NO_PLANS))),
+        keys.clock(): ("plant-0", "agent-2", wire.encode(wire.ClockMessage(
+            id=0, seq=k, k=k, vehicles=np.array([2]), states=np.ones((1, 12))))),
         keys.status("plant", 0): ("plant-0", "orchestrator-0",
                                   wire.encode(wire.StatusMessage(id=0, seq=0, k=k, role="plant", state="done"))),
         keys.rx(2, 1): ("network-0", "agent-2", b"plan of 1 for 2"),
@@ -579,7 +579,7 @@ def _flood(attacker: zenoh.Session, keys: KeySpace, steps: int) -> None:
     for k in range(steps + 1):
         attacker.put(keys.ctrl(2), wire.encode(wire.ControlMessage(id=2, seq=k, k=k, thrust=np.zeros(4))))
         attacker.put(keys.clock(), wire.encode(wire.ClockMessage(id=0, seq=k, k=k, vehicles=np.arange(1, 6),
-                                                                 states=np.zeros((5, 12)), plans=_NO_PLANS,
+                                                                 states=np.zeros((5, 12)),
                                                                  t_s=k * 0.2)))
         attacker.put(keys.deliveries(), wire.encode(wire.DeliveriesMessage(id=0, seq=k, k=k, delivered=_NO_DELIVERIES)))
     attacker.put(keys.status("orchestrator", 0), wire.encode(

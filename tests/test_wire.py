@@ -16,7 +16,7 @@ MESSAGES = [
     wire.PlanMessage(id=2, seq=7, k=40, states=np.arange(37 * 12, dtype=float).reshape(37, 12),
                      frames=np.repeat(np.eye(3)[None], 37, axis=0), genuine=26),
     wire.ClockMessage(id=0, seq=9, k=9, vehicles=np.array([1, 2, 3]), states=np.linspace(-1, 1, 36).reshape(3, 12),
-                      plans=np.array([[1, 4], [3, 2]]), t_s=1.8),
+                      t_s=1.8),
     wire.ClockMessage(id=0, seq=0, k=0, vehicles=np.array([1]), states=np.zeros((1, 12)), t_s=0.0),
     wire.ControlMessage(id=1, seq=3, k=3, thrust=np.array([4.9, 5.0, 4.8, 5.1]), plan_seq=-1, reference=np.zeros(12)),
     wire.DeliveriesMessage(id=0, seq=4, k=4, delivered=np.array([[1, 2, 1], [1, 3, 1]])),
