@@ -394,12 +394,25 @@ class ZenohBus:
     ``inbox=True``, subscriber and liveliness callbacks are queued and run by :meth:`pump` on the caller's
     thread, so a process loop stays single-threaded; otherwise they run on Zenoh's threads. Queryable
     handlers (:meth:`serve`) always run on Zenoh's threads.
+
+    With ``poll_s`` (and ``inbox``), subscriptions are polled: samples wait in Zenoh's own channel and
+    :meth:`pump` runs their callbacks in batches, at most every ``poll_s`` s. That is for a process that
+    records: no Python runs per sample as it arrives, so the process takes no CPU from the run's critical path
+    at each message, and its loop wakes ``1 / poll_s`` times a second, not once per message.
     """
 
-    def __init__(self, session: zenoh.Session, *, inbox: bool = False, owns_session: bool = False) -> None:
+    POLLED_CAPACITY = 1 << 20  # samples a polled subscription holds before Zenoh's receive blocks
+
+    def __init__(self, session: zenoh.Session, *, inbox: bool = False, owns_session: bool = False,
+                 poll_s: float | None = None) -> None:
         """Wrap ``session``; with ``owns_session``, :meth:`close` closes it too."""
+        if poll_s is not None and not inbox:
+            raise ValueError("polled subscriptions need inbox=True")
         self.session = session
         self.inbox: queue.Queue[tuple[Callable[..., None], tuple]] | None = queue.Queue() if inbox else None
+        self._poll_s = poll_s
+        self._polled: list[tuple[Any, Callback]] = []
+        self._next_poll = 0.0
         self._owns_session = owns_session
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: list[Any] = []
@@ -433,6 +446,12 @@ class ZenohBus:
 
     def subscribe(self, key_expr: str, callback: Callback) -> None:
         """Call ``callback(key, payload)`` for every sample on a key matching ``key_expr``."""
+        if self._poll_s is not None:
+            subscriber = self.session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(self.POLLED_CAPACITY))
+            with self._lock:
+                self._polled.append((subscriber, callback))
+            self._declare(subscriber)
+            return
 
         def on_sample(sample: zenoh.Sample) -> None:
             self._dispatch(callback, str(sample.key_expr), sample.payload.to_bytes())
@@ -447,6 +466,28 @@ class ZenohBus:
         """
         if self.inbox is None:
             raise RuntimeError("pump() needs ZenohBus(..., inbox=True)")
+        ran = 0
+        if self._poll_s is not None:
+            # wait for the next poll (an inbox item, a liveliness change, ends the wait early), then drain
+            wait = min(self._next_poll - time.monotonic(), timeout_s)
+            ran += self._run_inbox(wait)
+            if time.monotonic() >= self._next_poll:
+                self._next_poll = time.monotonic() + self._poll_s
+                ran += self._drain_polled()
+            return ran + self._run_inbox(0.0)
+        return self._run_inbox(timeout_s)
+
+    def _drain_polled(self) -> int:
+        ran = 0
+        with self._lock:
+            polled = list(self._polled)
+        for subscriber, callback in polled:
+            while (sample := subscriber.try_recv()) is not None:
+                ran += 1
+                callback(str(sample.key_expr), sample.payload.to_bytes())
+        return ran
+
+    def _run_inbox(self, timeout_s: float) -> int:
         ran = 0
         try:
             item = self.inbox.get(timeout=timeout_s) if timeout_s > 0 else self.inbox.get_nowait()

@@ -45,7 +45,9 @@ class Journal:
     def __init__(self, path: Path, info: RunInfo, flush_interval_s: float = FLUSH_INTERVAL_S) -> None:
         """Start ``path`` afresh with the header; raises ConfigError if another run writes it."""
         self.path = Path(path)
-        self._fh = self.path.open("ab")  # not "wb": that would truncate another live run's journal before the lock
+        # not "wb": that would truncate another live run's journal before the lock; a large buffer, because
+        # flush() decides when the kernel gets the records, not every 8 kB of a busy run
+        self._fh = self.path.open("ab", buffering=1 << 20)
         try:
             fcntl.flock(self._fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

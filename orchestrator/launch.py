@@ -48,6 +48,9 @@ from plant.model import POS
 log = logging.getLogger(__name__)
 
 ORCHESTRATOR_LEASE_MS = 3000  # Zenoh's default is 10 s; keep-alives go every quarter of it
+# The recorder reads the run's messages in batches at this interval (ZenohBus poll_s): it takes the CPU of a
+# 2-core machine from the processes that step only 50 times a second, not at every message.
+RECORDER_POLL_S = 0.02
 
 
 @dataclass(frozen=True)
@@ -385,7 +388,8 @@ def run_processes(resolved: Resolved, opts: LaunchOptions,
             tls = tls_files(prepare_secure(resolved, opts, endpoint), secure.ORCHESTRATOR.name)
         if opts.connect is None:
             _start_routers(group, endpoints, opts)
-        with ZenohBus(open_session(_session_options(endpoint, tls)), inbox=True, owns_session=True) as bus:
+        with ZenohBus(open_session(_session_options(endpoint, tls)), inbox=True, owns_session=True,
+                      poll_s=RECORDER_POLL_S) as bus:
             slices = config_slices(resolved)
             payloads = {key: wire.encode_config(data) for key, data in slices.items()}  # a restart updates its own
             for role, pid_ in slices:
