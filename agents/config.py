@@ -62,6 +62,9 @@ class SolverConfig:
             without a working compiler the uncompiled one is used.
         fallback: ``ipopt``: a failed solve of another solver is retried by IPOPT from the same start
             (``status`` then reads ``<status> -> ipopt: <IPOPT's status>``); ``none``: reported as failed.
+        line_search: ``sqp-*`` only: ``sqpmethod``'s backtracking line search on its merit function; off, every
+            SQP step is taken whole (from the shifted warm start the Gauss–Newton step needs no shortening, and
+            each backtracking trial costs an evaluation of the NLP). A diverging solve still falls back.
     """
 
     name: SolverName = "ipopt"
@@ -72,6 +75,7 @@ class SolverConfig:
     warm_start: bool = True
     jit: bool = True
     fallback: Literal["ipopt", "none"] = "ipopt"
+    line_search: bool = True
 
     def __post_init__(self) -> None:
         check(self.max_iter >= 1, "max_iter", f"must be >= 1, got {self.max_iter}")

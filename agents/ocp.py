@@ -609,7 +609,7 @@ def solver_options(sc: SolverConfig, pb: StagedProblem,
         "print_iteration": False,
         "print_status": False,
     }
-    if sc.rti:
+    if sc.rti or not sc.line_search:
         opts["max_iter_ls"] = 0
     if jac_fg is not None:
         opts["jac_fg"] = jac_fg
