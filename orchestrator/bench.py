@@ -12,10 +12,14 @@ Sections (each can be skipped with ``--skip``):
   configured solver against the same runs with IPOPT;
 - ``run``: a full lockstep run each of EDMPC and DMPC through the real processes (``orchestrator.run``), and
   ``recording``: what writing the EDMPC run's ``run.mcap`` costs against it, and its size;
-  ``rtf`` is simulated seconds per wall second of the stepping phase;
-- ``scaling``: EDMPC runs of generated formations (``gen:SHAPE:N``) through the processes: wall time per
-  simulated second, peak RSS of the agent processes (VmHWM from ``/proc``), and the exponent of a power law
-  fitted to wall time against N;
+  ``rtf`` is simulated seconds per wall second of the stepping phase; ``overhead_ms_per_step`` the stepping
+  wall time not spent on the slowest solve of each step, per step (the bus, the network, the plant, the
+  recorder: ``transport_ms_per_step`` of ``metrics.json``);
+- ``scaling``: EDMPC runs of generated formations (``gen:SHAPE:N``) through the processes, each size with
+  every delay profile of ``--scaling-profiles`` (τ = 1 and the scenario's): wall time per simulated second,
+  peak RSS of the agent processes (VmHWM from ``/proc``), the memory of all the run's processes
+  (``memory_mb_total``: the largest sum of their PSS seen; the orchestrator is the bench's own process and not
+  counted), the distance error, and per profile the exponent of a power law fitted to wall time against N;
 - ``transport``: msgpack encode + decode of a plan message, and Zenoh publish → receive (half the measured
   round trip through a router on loopback);
 - ``startup_s``: time from ``up`` to the first step of the EDMPC run, with warm caches (the solver section,
@@ -30,7 +34,7 @@ Sections (each can be skipped with ``--skip``):
   (``--routers-repeats`` of each); ``wall_ratio`` is the two-router median wall time of the stepping phase over
   the one-router median, ``metrics_equal`` whether every run computed the same metrics (``timing`` aside).
 
-Targets (issue 5) are reported, never asserted: the exit code is 0 when every section ran, 3 when a run
+Targets (the speed and the scale issues) are reported, never asserted: the exit code is 0 when every section ran, 3 when a run
 failed, 2 on a bad option.
 """
 
@@ -59,6 +63,7 @@ from agents.ocp import LocalOcp, OcpInstance, recording_instances
 from common.config import ConfigError, check
 from network import wire
 from network.bus import ZenohOptions, transport_latency
+from network.profiles import parse_profile
 from network.runtime import EXIT_FAILED, EXIT_OK
 from orchestrator.scenario import DeploymentSection, Scenario, load_scenario, resolve, router_of
 
@@ -76,6 +81,8 @@ class BenchConfig:
         instance_duration_s: simulated seconds of the DMPC run whose solves are replayed.
         run_duration_s: simulated seconds of each full run (None: the scenario's).
         scaling: formation sizes N of the scaling runs.
+        scaling_profiles: the delay profiles every size runs with (empty: ``none``, τ = 1, and the scenario's
+            own, τ ∈ [1, 4] in ``paper``).
         scaling_shape: ``v`` or ``grid``.
         scaling_duration_s: simulated seconds of each scaling run.
         transport_messages: messages of each transport measurement.
@@ -90,7 +97,8 @@ class BenchConfig:
     overrides: tuple[str, ...] = ()
     instance_duration_s: float = 60.0
     run_duration_s: float | None = None
-    scaling: tuple[int, ...] = (5, 10, 20, 40)
+    scaling: tuple[int, ...] = (5, 10, 20, 40, 100)
+    scaling_profiles: tuple[str, ...] = ()
     scaling_shape: str = "v"
     scaling_duration_s: float = 60.0
     transport_messages: int = 1000
@@ -104,6 +112,8 @@ class BenchConfig:
         check(self.instance_duration_s > 0, "--instance-duration", "must be positive")
         check(all(n >= 1 for n in self.scaling), "--scaling", f"sizes must be >= 1, got {self.scaling}")
         check(self.scaling_duration_s > 0, "--scaling-duration", "must be positive")
+        for profile in self.scaling_profiles:
+            parse_profile(profile, "--scaling-profiles")
         check(self.transport_messages >= 10, "--transport-messages", "must be >= 10")
         check(self.secure_repeats >= 1, "--secure-repeats", "must be >= 1")
         check(self.routers_repeats >= 1, "--routers-repeats", "must be >= 1")
@@ -112,7 +122,7 @@ class BenchConfig:
 
 
 QUICK = {"instance_duration_s": 3.0, "run_duration_s": 10.0, "scaling": (5, 10), "scaling_duration_s": 6.0,
-         "transport_messages": 200, "routers_repeats": 1, "skip_extra": ("accuracy", "secure")}
+         "scaling_profiles": ("none",), "transport_messages": 200, "routers_repeats": 1, "skip_extra": ("accuracy", "secure")}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -121,12 +131,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="dotted.key=VALUE",
                         help="override a scenario field, e.g. ocp.solver.name=fatrop (repeatable)")
     parser.add_argument("--quick", action="store_true",
-                        help="a reduced bench for CI: 3 s of instances, 10 s runs, N = 5 and 10 for 6 s, "
-                             "no accuracy runs")
+                        help="a reduced bench for CI: 3 s of instances, 10 s runs, N = 5 and 10 for 6 s "
+                             "with τ = 1, no accuracy runs")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     parser.add_argument("--instance-duration", type=float, help="simulated s of replayed DMPC solves (60)")
     parser.add_argument("--duration", type=float, help="simulated s of each full run (the scenario's)")
-    parser.add_argument("--scaling", help="comma-separated formation sizes (5,10,20,40)")
+    parser.add_argument("--scaling", help="comma-separated formation sizes (5,10,20,40,100)")
+    parser.add_argument("--scaling-profiles", metavar="LAW[;LAW...]",
+                        help="semicolon-separated delay profiles of the scaling runs (none and the scenario's)")
     parser.add_argument("--shape", choices=("v", "grid"), default="v", help="formation of the scaling runs")
     parser.add_argument("--scaling-duration", type=float, help="simulated s of each scaling run (60)")
     parser.add_argument("--transport-messages", type=int, help="messages per transport measurement (1000)")
@@ -148,6 +160,8 @@ def config_from_args(ns: argparse.Namespace) -> BenchConfig:
                 "scaling_duration_s": ns.scaling_duration, "transport_messages": ns.transport_messages,
                 "secure_repeats": ns.secure_repeats, "routers_repeats": ns.routers_repeats}
     base.update({k: v for k, v in explicit.items() if v is not None})
+    if ns.scaling_profiles:
+        base["scaling_profiles"] = tuple(x.strip() for x in ns.scaling_profiles.split(";") if x.strip())
     if ns.scaling:
         try:
             base["scaling"] = tuple(int(x) for x in ns.scaling.split(",") if x.strip())
@@ -260,12 +274,16 @@ def bench_accuracy(sc: Scenario) -> dict[str, Any]:
 
 
 class RssSampler:
-    """Peak RSS (VmHWM) of the agent processes of one run, read from ``/proc`` while the run goes."""
+    """Memory of one run's processes, read from ``/proc`` while the run goes: the peak RSS (VmHWM) of each, and
+    the largest sum over all of them of the proportional set size (PSS: a shared page counts once, split
+    between the processes that map it), which is what the run takes of the machine."""
 
     def __init__(self, run_id: str, period_s: float = 0.25) -> None:
         self.needle = f"--run\0{run_id}\0".encode()
         self.period_s = period_s
-        self.peak_kb: dict[int, int] = {}
+        self.peak_kb: dict[int, int] = {}  # agent processes
+        self.peak_total_pss_kb = 0
+        self.processes_seen: set[int] = set()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, daemon=True)
 
@@ -282,26 +300,40 @@ class RssSampler:
             self.sample()
 
     def sample(self) -> None:
-        """Read VmHWM of every agent process of the run."""
+        """Read VmHWM of every agent process of the run, and the PSS of every process of the run."""
+        total = 0
         for entry in os.scandir("/proc"):
             if not entry.name.isdigit():
                 continue
             try:
                 cmdline = Path(entry.path, "cmdline").read_bytes()
-                if b"-m\0agents\0" not in cmdline or self.needle not in cmdline:
+                if self.needle not in cmdline:
                     continue
-                for line in Path(entry.path, "status").read_text().splitlines():
-                    if line.startswith("VmHWM:"):
-                        kb = int(line.split()[1])
-                        self.peak_kb[int(entry.name)] = max(kb, self.peak_kb.get(int(entry.name), 0))
+                total += _proc_kb(Path(entry.path, "smaps_rollup"), "Pss:")
+                self.processes_seen.add(int(entry.name))
+                if b"-m\0agents\0" in cmdline:
+                    kb = _proc_kb(Path(entry.path, "status"), "VmHWM:")
+                    self.peak_kb[int(entry.name)] = max(kb, self.peak_kb.get(int(entry.name), 0))
             except (OSError, ValueError):
                 continue  # the process ended between the listing and the read
+        self.peak_total_pss_kb = max(self.peak_total_pss_kb, total)
 
     def summary(self) -> dict[str, Any]:
-        """Peak RSS per agent: the largest and the mean (MB), and how many agent processes were seen."""
+        """Peak RSS per agent: the largest and the mean (MB), how many agent processes were seen, and the run's
+        total (MB, the largest sum of PSS; the orchestrator, this process, not counted)."""
         peaks = [kb / 1024 for kb in self.peak_kb.values()]
         return {"peak_rss_mb_per_agent": max(peaks) if peaks else None,
-                "mean_peak_rss_mb": float(np.mean(peaks)) if peaks else None, "agents_sampled": len(peaks)}
+                "mean_peak_rss_mb": float(np.mean(peaks)) if peaks else None, "agents_sampled": len(peaks),
+                "memory_mb_total": self.peak_total_pss_kb / 1024 if self.processes_seen else None,
+                "processes_sampled": len(self.processes_seen)}
+
+
+def _proc_kb(path: Path, field: str) -> int:
+    """A ``kB`` field of a ``/proc`` file (``VmHWM:`` of status, ``Pss:`` of smaps_rollup); 0 if absent."""
+    for line in path.read_text().splitlines():
+        if line.startswith(field):
+            return int(line.split()[1])
+    return 0
 
 
 def _execute(sc: Scenario, folder: Path, run_id: str, sample_rss: bool = False, secure: bool = False,
@@ -339,7 +371,11 @@ def bench_runs(sc: Scenario, duration_s: float | None, root: Path) -> dict[str, 
     e, d = runs["edmpc"], runs["dmpc"]
     return {"duration_s": e["duration_s"], "wall_s": time.perf_counter() - t0, "rtf_edmpc": e["rtf"],
             "rtf_dmpc": d["rtf"], "transport_ms_per_step": e["transport_ms_per_step"],
-            "transport_ms_per_step_dmpc": d["transport_ms_per_step"], "startup_s": e["startup_s"],
+            "transport_ms_per_step_dmpc": d["transport_ms_per_step"],
+            # the same figure under the name of the scale issue: the stepping wall time not spent on the
+            # slowest solve of each step, per step (orchestrator.harness.record_timing)
+            "overhead_ms_per_step": e["transport_ms_per_step"],
+            "overhead_ms_per_step_dmpc": d["transport_ms_per_step"], "startup_s": e["startup_s"],
             "edmpc": e, "dmpc": d}
 
 
@@ -353,23 +389,36 @@ def fit_exponent(n: Sequence[float], y: Sequence[float]) -> float | None:
 
 
 def bench_scaling(sc: Scenario, cfg: BenchConfig, root: Path) -> dict[str, Any]:
-    """EDMPC runs of generated formations of each size through the processes (``scaling`` rows, exponent)."""
+    """EDMPC runs of generated formations of each size and delay profile through the processes (``scaling``
+    rows; the exponent of wall time in N per profile, ``scaling_exponent`` the first profile's)."""
     from orchestrator.generate import FormationSpec, generate
 
+    profiles = cfg.scaling_profiles or ("none", sc.network.profile)
     rows = []
-    for n in cfg.scaling:
-        spec = FormationSpec(cfg.scaling_shape, n, base=cfg.scenario if "/" not in cfg.scenario else "paper")
-        run = generate(spec, cfg.overrides, controller="edmpc", duration_s=cfg.scaling_duration_s,
-                       clock="lockstep", plant="sim")
-        r = _execute(run, root / f"scaling-{n}", f"bench-n{n}-{os.getpid()}", sample_rss=True)
-        rows.append({"n": n, "scenario": run.name, "wall_s": r["wall_s"],
-                     "wall_per_sim_s": r["wall_s"] / run.duration_s if r["wall_s"] else None, "rtf": r["rtf"],
-                     "startup_s": r["startup_s"], "peak_rss_mb_per_agent": r.get("peak_rss_mb_per_agent"),
-                     "mean_peak_rss_mb": r.get("mean_peak_rss_mb"), "status": r["status"],
-                     "transport_ms_per_step": r["transport_ms_per_step"]})
-    exponent = fit_exponent([r["n"] for r in rows], [r["wall_per_sim_s"] for r in rows])
-    return {"scaling": rows, "scaling_exponent": exponent,
-            "scaling_settings": {"shape": cfg.scaling_shape, "duration_s": cfg.scaling_duration_s}}
+    for profile in profiles:
+        for n in cfg.scaling:
+            spec = FormationSpec(cfg.scaling_shape, n, base=cfg.scenario if "/" not in cfg.scenario else "paper")
+            run = generate(spec, cfg.overrides, controller="edmpc", duration_s=cfg.scaling_duration_s,
+                           clock="lockstep", plant="sim", delay_profile=profile)
+            tag = f"{n}-{len(rows)}"
+            r = _execute(run, root / f"scaling-{tag}", f"bench-n{tag}-{os.getpid()}", sample_rss=True,
+                         keep_metrics=True)
+            formation = (r.get("metrics") or {}).get("formation") or {}
+            rows.append({"n": n, "profile": profile, "scenario": run.name, "wall_s": r["wall_s"],
+                         "wall_per_sim_s": r["wall_s"] / run.duration_s if r["wall_s"] else None, "rtf": r["rtf"],
+                         "startup_s": r["startup_s"], "peak_rss_mb_per_agent": r.get("peak_rss_mb_per_agent"),
+                         "mean_peak_rss_mb": r.get("mean_peak_rss_mb"), "memory_mb_total": r.get("memory_mb_total"),
+                         "status": r["status"], "transport_ms_per_step": r["transport_ms_per_step"],
+                         "overhead_ms_per_step": r["transport_ms_per_step"],
+                         "distance_error_m": [formation.get("distance_error_min_m"),
+                                              formation.get("distance_error_max_m")]})
+    exponents = {p: fit_exponent([r["n"] for r in rows if r["profile"] == p],
+                                 [r["wall_per_sim_s"] for r in rows if r["profile"] == p]) for p in profiles}
+    totals = [r["memory_mb_total"] for r in rows if r["memory_mb_total"] is not None]
+    return {"scaling": rows, "scaling_exponent": exponents[profiles[0]], "scaling_exponents": exponents,
+            "memory_mb_total": max(totals) if totals else None,
+            "scaling_settings": {"shape": cfg.scaling_shape, "duration_s": cfg.scaling_duration_s,
+                                 "profiles": list(profiles)}}
 
 
 # ---------------------------------------------------------------------------------------------- transport
@@ -547,8 +596,8 @@ def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
     """The issue's targets against the measured values (those measured in this bench)."""
     out = []
     if "solver" in result:
-        out += [_target("solver median", result["solver"]["median_ms"], "<=", 5, " ms"),
-                _target("solver p95", result["solver"]["p95_ms"], "<=", 12, " ms"),
+        out += [_target("solver median", result["solver"]["median_ms"], "<=", 2, " ms"),
+                _target("solver p95", result["solver"]["p95_ms"], "<=", 6, " ms"),
                 _target("speedup over IPOPT", result["speedup"], ">=", 4, "x"),
                 _target("RTI median", result["rti"]["median_ms"], "<=", 3, " ms")]
     a = result.get("accuracy")
@@ -556,16 +605,22 @@ def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
         out.append(_target("closed-loop metrics vs IPOPT", a["max_abs_difference_m"], "<=", 0.01, " m"))
     r = result.get("run")
     if r:
-        out += [_target(f"RTF EDMPC ({r['duration_s']:g} s run)", r["rtf_edmpc"], ">=", 20, ""),
-                _target(f"RTF DMPC ({r['duration_s']:g} s run)", r["rtf_dmpc"], ">=", 8, ""),
+        out += [_target(f"RTF EDMPC ({r['duration_s']:g} s run)", r["rtf_edmpc"], ">=", 50, ""),
+                _target(f"RTF DMPC ({r['duration_s']:g} s run)", r["rtf_dmpc"], ">=", 20, ""),
+                _target("work outside the solver (EDMPC)", r["overhead_ms_per_step"], "<=", 2, " ms/step"),
                 _target("start-up (warm caches)", result.get("startup_s"), "<=", 5, " s")]
     rows = result.get("scaling")
     if rows:
+        first = result["scaling_settings"]["profiles"][0]
+        at_40 = [row for row in rows if row["n"] == 40 and row["profile"] == first]
         big = max(rows, key=lambda row: row["n"])
         peaks = [row["peak_rss_mb_per_agent"] for row in rows if row["peak_rss_mb_per_agent"] is not None]
-        out += [_target(f"RTF at N = {big['n']}", big["rtf"], ">=", 1, ""),
-                _target("wall-time exponent in N", result.get("scaling_exponent"), "<=", 1, ""),
-                _target("peak RSS per agent", max(peaks) if peaks else None, "<=", 250, " MB")]
+        out += [_target(f"RTF at N = 40 ({first})", at_40[0]["rtf"] if at_40 else None, ">=", 2, ""),
+                _target(f"wall-time exponent in N ({first})", result.get("scaling_exponent"), "<=", 1.2, ""),
+                _target(f"N = {big['n']} runs completed", float(all(row["status"] == "completed" for row in rows
+                                                                     if row["n"] == big["n"])), ">=", 1, ""),
+                _target("peak RSS per agent", max(peaks) if peaks else None, "<=", 250, " MB"),
+                _target("memory of the largest run (PSS)", result.get("memory_mb_total"), "<=", 24 * 1024, " MB")]
     t = result.get("transport")
     if t:
         out.append(_target("plan publish->receive median", t["zenoh"]["median_ms"], "<=", 1, " ms"))
@@ -633,14 +688,17 @@ def format_table(result: dict[str, Any]) -> str:
     if result.get("scaling"):
         settings = result["scaling_settings"]
         lines.append(f"scaling: EDMPC, {settings['shape']} formations, {settings['duration_s']:g} s runs")
-        lines.append(f"  {'N':>4s} {'status':9s} {'wall/sim s':>10s} {'RTF':>6s} {'start-up s':>10s} "
-                     f"{'transport ms':>12s} {'peak RSS MB/agent':>18s}")
+        lines.append(f"  {'N':>4s} {'profile':22s} {'status':9s} {'wall/sim s':>10s} {'RTF':>6s} {'start-up s':>10s} "
+                     f"{'overhead ms':>11s} {'RSS MB/agent':>12s} {'PSS MB all':>10s} {'distance error m':>17s}")
         for row in result["scaling"]:
-            lines.append(f"  {row['n']:4d} {row['status']:9s} {_f(row['wall_per_sim_s'], '10.3f')} "
-                         f"{_f(row['rtf'], '6.1f')} {_f(row['startup_s'], '10.2f')} "
-                         f"{_f(row['transport_ms_per_step'], '12.2f')} "
-                         f"{_f(row['peak_rss_mb_per_agent'], '18.0f')}")
-        lines += [f"  fitted exponent of wall time in N: {_f(result.get('scaling_exponent'))}", ""]
+            lo, hi = row["distance_error_m"]
+            lines.append(f"  {row['n']:4d} {row['profile']:22s} {row['status']:9s} "
+                         f"{_f(row['wall_per_sim_s'], '10.3f')} {_f(row['rtf'], '6.2f')} "
+                         f"{_f(row['startup_s'], '10.2f')} {_f(row['overhead_ms_per_step'], '11.2f')} "
+                         f"{_f(row['peak_rss_mb_per_agent'], '12.0f')} {_f(row['memory_mb_total'], '10.0f')} "
+                         f"  [{_f(lo, '+.2f')}, {_f(hi, '+.2f')}]")
+        lines += ["  fitted exponent of wall time in N: " + ", ".join(
+            f"{p} {_f(x)}" for p, x in result["scaling_exponents"].items()), ""]
     t = result.get("transport")
     if t:
         lines += [f"transport of a plan message ({t['bytes']} bytes)",
@@ -718,6 +776,7 @@ def bench(cfg: BenchConfig) -> dict[str, Any]:
         if "run" not in cfg.skip:
             result["run"] = bench_runs(sc, cfg.run_duration_s, root)
             result["startup_s"] = result["run"]["startup_s"]
+            result["overhead_ms_per_step"] = result["run"]["overhead_ms_per_step"]
             if result["run"]["edmpc"]["status"] == "completed":
                 result["recording"] = bench_recording(result["run"]["edmpc"], root / "run-edmpc")
         if "scaling" not in cfg.skip:
@@ -736,7 +795,8 @@ def bench(cfg: BenchConfig) -> dict[str, Any]:
 def _failed_runs(result: dict[str, Any]) -> list[str]:
     runs = result.get("run") or {}
     bad = [f"run {c}" for c in ("edmpc", "dmpc") if runs and runs[c]["status"] == "failed"]
-    bad += [f"scaling N = {row['n']}" for row in result.get("scaling") or [] if row["status"] == "failed"]
+    bad += [f"scaling N = {row['n']} ({row['profile']})" for row in result.get("scaling") or []
+            if row["status"] == "failed"]
     bad += ["secure runs"] if "failed" in (result.get("secure") or {}).get("status", []) else []
     bad += ["routers runs"] if "failed" in (result.get("routers") or {}).get("status", []) else []
     return bad

@@ -38,7 +38,9 @@ def test_quick_bench_json_has_every_key(cli: Callable[..., object]) -> None:
     for row in result["scaling"]:
         assert row["status"] == "completed"
         assert row["wall_per_sim_s"] > 0 and row["peak_rss_mb_per_agent"] > 0
-    assert result["scaling_exponent"] is not None
+    assert result["scaling_exponent"] is not None and result["memory_mb_total"] > 0
+    assert all(row["profile"] == "none" and row["memory_mb_total"] > 0 for row in result["scaling"])
+    assert result["overhead_ms_per_step"] == result["run"]["overhead_ms_per_step"] > 0
     for part in ("msgpack", "zenoh"):
         assert {"median_ms", "p99_ms"} <= set(result["transport"][part])
     assert result["startup_s"] > 0
@@ -61,7 +63,12 @@ def test_quick_settings_and_explicit_options() -> None:
     assert cfg.quick and cfg.scaling == (5, 8) and cfg.run_duration_s == 10.0
     assert set(cfg.skip) == {"transport", "accuracy", "secure"} and cfg.routers_repeats == 1
     full = bench.config_from_args(_ns())
-    assert full.scaling == (5, 10, 20, 40) and full.skip == () and full.run_duration_s is None
+    assert full.scaling == (5, 10, 20, 40, 100) and full.skip == () and full.run_duration_s is None
+    assert full.scaling_profiles == () and cfg.scaling_profiles == ("none",)
+    both = bench.config_from_args(_ns("--scaling-profiles", "none; uniform:min=1,max=8"))
+    assert both.scaling_profiles == ("none", "uniform:min=1,max=8")
+    with pytest.raises(ConfigError, match="--scaling-profiles"):
+        bench.config_from_args(_ns("--scaling-profiles", "teleport:p=1"))
     assert full.routers_repeats == 3 and bench.config_from_args(_ns("--skip", "routers")).skip == ("routers",)
 
 
@@ -84,12 +91,19 @@ def test_fit_exponent() -> None:
 @pytest.mark.unit
 def test_targets_are_reported_met_or_missed() -> None:
     stats = dict.fromkeys(STATS, 1.0)
-    result = {"solver": {**stats, "median_ms": 4.0, "p95_ms": 20.0}, "reference": stats, "speedup": 5.0,
+    result = {"solver": {**stats, "median_ms": 1.9, "p95_ms": 7.0}, "reference": stats, "speedup": 5.0,
               "rti": {**stats, "median_ms": 2.0}, "transport": {"zenoh": {"median_ms": 0.2}},
               "routers": {"wall_ratio": 1.2}}
     marks = {t["name"]: t["met"] for t in bench.targets(result)}
     assert marks == {"solver median": True, "solver p95": False, "speedup over IPOPT": True,
                      "RTI median": True, "plan publish->receive median": True, "two-router wall ratio": False}
+    row = {"profile": "none", "peak_rss_mb_per_agent": 80.0, "status": "completed"}
+    scaled = {"scaling": [{**row, "n": 40, "rtf": 2.5}, {**row, "n": 100, "rtf": 0.4, "status": "failed"}],
+              "scaling_settings": {"profiles": ["none"]}, "scaling_exponent": 1.5, "memory_mb_total": 7000.0}
+    marks = {t["name"]: t["met"] for t in bench.targets(scaled)}
+    assert marks == {"RTF at N = 40 (none)": True, "wall-time exponent in N (none)": False,
+                     "N = 100 runs completed": False, "peak RSS per agent": True,
+                     "memory of the largest run (PSS)": True}
 
 
 @pytest.mark.unit
