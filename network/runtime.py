@@ -65,7 +65,9 @@ class ProcessOptions:
         id: the vehicle id for agents, 0 otherwise.
         run_id: the run's id: its keys live under ``edmpc/<run_id>/``.
         zenoh: how to join Zenoh.
-        config_timeout_s: how long to wait for the orchestrator to serve the config slice (s).
+        config_timeout_s: how long to wait for the orchestrator to serve the config slice (s): as long as
+            ``up``'s ``--ready-timeout``, since a hundred processes starting together on 2 cores take most of a
+            minute to import and join, and their orchestrator answers them all in that time.
         orphan_grace_s: how long the process outlives the orchestrator's liveliness token (s).
         log_level: logging level name.
         tls_dir: secure mode: the folder of the run's CA certificate and of this process's certificate and key
@@ -76,7 +78,7 @@ class ProcessOptions:
     id: int
     run_id: str
     zenoh: ZenohOptions
-    config_timeout_s: float = 30.0
+    config_timeout_s: float = 120.0
     orphan_grace_s: float = 2.0
     log_level: str = "INFO"
     tls_dir: str | None = None
@@ -104,7 +106,8 @@ def process_parser(role: str, description: str, with_id: bool) -> argparse.Argum
     parser.add_argument("--run", required=True, metavar="RUN_ID", help="the run to join (its key prefix)")
     if with_id:
         parser.add_argument("--id", type=int, required=True, help="vehicle id (1 = leader)")
-    parser.add_argument("--config-timeout", type=float, default=30.0, help="seconds to wait for the config (30)")
+    parser.add_argument("--config-timeout", type=float, default=120.0,
+                        help="seconds to wait for the config (120)")
     parser.add_argument("--orphan-grace", type=float, default=2.0,
                         help="seconds to outlive the orchestrator's liveliness token (2)")
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
