@@ -1,5 +1,6 @@
-"""The agent node: Algorithm 1 over a bus. It waits, in lockstep, for its state and the network's deliveries
-of the step (SPEC section 4), then steps the :class:`Agent` and publishes its plan, control and telemetry."""
+"""The agent node: Algorithm 1 over a bus. It waits, in lockstep, for its state (in the plant's clock message)
+and the network's deliveries of the step (SPEC section 4), then steps the :class:`Agent` and publishes its plan
+and its control, which carries the agent's account of the step."""
 
 from __future__ import annotations
 
