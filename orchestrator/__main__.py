@@ -11,7 +11,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from common.config import ConfigError, build
+from common.config import ConfigError, build, check
 from network.runtime import EXIT_CONFIG, EXIT_FAILED, EXIT_OK
 from orchestrator.scenario import CONTROLLERS, Scenario, load_scenario
 
@@ -57,7 +57,7 @@ def _parser() -> argparse.ArgumentParser:
     up = sub.add_parser("up", help="run a scenario through the processes and write its run folder")
     _scenario_args(up)
     _run_args(up)
-    up.add_argument("--controller", choices=CONTROLLERS, help="controller (default: the scenario's, edmpc)")
+    up.add_argument("--controller", help="a controller preset of the scenario (default: the scenario's, edmpc)")
     up.add_argument("--out", type=Path, help="run folder (default: runs/<UTC time>-<scenario>-<controller>)")
     up.add_argument("--from", dest="from_run", type=Path, metavar="RUN_DIR", help="re-run a run folder's manifest")
     up.add_argument("--run-id", help="run id, the key prefix edmpc/<run id> (default: the run folder's name)")
@@ -157,10 +157,13 @@ def cmd_compare(ns: argparse.Namespace) -> int:
     from orchestrator.compare import compare
 
     controllers = tuple(c.strip() for c in ns.controllers.split(",") if c.strip())
-    for c in controllers:
-        if c not in CONTROLLERS:
-            raise ConfigError("--controllers", f"{c!r} is not one of {', '.join(CONTROLLERS)}")
-    scenarios = {c: _load(ns, c) for c in controllers}
+    check(bool(controllers), "--controllers", "needs at least one controller")
+    scenarios = {}
+    for c in controllers:  # each must be a preset of the scenario
+        try:
+            scenarios[c] = _load(ns, c)
+        except ConfigError as exc:
+            raise ConfigError("--controllers", str(exc)) from None
     for sc in scenarios.values():
         _check_plant(sc)
     return compare(scenarios, ns.out, quiet=ns.quiet, listen=ns.listen, connect=ns.connect,

@@ -14,7 +14,7 @@ from typing import Any
 
 from common.config import ConfigError, check
 from network import profiles as laws
-from orchestrator.scenario import CONTROLLERS, Scenario, load_scenario, parse_override, resolve
+from orchestrator.scenario import Scenario, load_scenario, parse_override, resolve
 
 DEFAULT_PROFILES = "uniform"
 DEFAULT_MAX_DELAYS = "1,2,4,6,8,12"
@@ -233,8 +233,6 @@ def config_from_args(ns: argparse.Namespace) -> StressConfig:
         ConfigError: naming the option.
     """
     controllers = tuple(c.strip() for c in ns.controllers.split(",") if c.strip())
-    for c in controllers:
-        check(c in CONTROLLERS, "--controllers", f"{c!r} is not one of {', '.join(CONTROLLERS)}")
     for assignment in ns.overrides:
         key = parse_override(assignment)[0]
         dotted = ".".join(key)
