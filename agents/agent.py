@@ -28,7 +28,7 @@ from agents.reference import (
 )
 from agents.trigger import EventTrigger, Reason
 from network import wire
-from plant.model import NU, POS, VEL
+from plant.model import NU, POS, VEL, rk4_step
 
 log = logging.getLogger(__name__)
 
@@ -96,6 +96,8 @@ class Agent:
         self.offset = np.array(cfg.offset_m)
         self._offsets = {n.id: np.array(n.offset_m) for n in cfg.in_neighbours}
         self._plan: _StoredPlan | None = None
+        self._plan_seqs: tuple[int, ...] = ()  # seqs of the in-neighbour plans the stored plan's reference used
+        self._applied: tuple[np.ndarray, np.ndarray] | None = None  # ξ̄(k−1) and F(k−1): the one-step error
         self._last_broadcast: Plan | None = None
         self._frame = np.eye(3)
         self._seq = first_seq - 1
@@ -126,6 +128,29 @@ class Agent:
         return formation_reference(
             plans, self.offset, steps, cfg.dt_s, rc.frame, pf, rc.frame_min_speed_mps, self._frame  # type: ignore[arg-type]
         )
+
+    def _one_step_error(self, state: np.ndarray) -> np.ndarray | None:
+        """ξ̄(k) − f(ξ̄(k−1), F(k−1)) with the nominal model: what the disturbance did over the last step (None
+        at the first step)."""
+        if self._applied is None:
+            return None
+        prev, thrust = self._applied
+        cfg = self.cfg
+        return state - rk4_step(prev, thrust, cfg.airframe, cfg.dt_s, cfg.rk4_substeps)
+
+    def _neighbour_seqs(self) -> tuple[int, ...]:
+        return tuple(self.store.get(n.id).seq for n in self.cfg.in_neighbours)  # type: ignore[union-attr]
+
+    def _reference_shift(self, k: int, plan: _StoredPlan | None) -> float:
+        """How far (m) the in-neighbour plans now held move the stored plan's reference on the steps it still
+        covers (0 when none is newer than those it was built from)."""
+        if plan is None or not self.uses_broadcasts or self._neighbour_seqs() == self._plan_seqs:
+            return 0.0
+        old = plan.reference[k - plan.k:]
+        if not len(old):
+            return 0.0
+        new = self._reference(np.arange(k, k + len(old))).states
+        return float(np.max(np.linalg.norm(new[:, list(POS)] - old[:, list(POS)], axis=1)))
 
     def _consistency(self, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions of the own previous broadcast on the horizon, and where (10) applies."""
@@ -174,8 +199,13 @@ class Agent:
             # Start-up rule: hold the start state until every in-neighbour's first plan has arrived.
             return self._output(k, state, None, None, 0.0, None, None)
         first: Reason = "first_plan" if self.uses_broadcasts else "initial"
+        measured = cfg.trigger.measured
+        seen = self._one_step_error(state) if measured is not None else None
+        if seen is not None:
+            self.trigger.observe(float(np.linalg.norm(seen)))
+        shift = self._reference_shift(k, plan) if measured is not None and measured.neighbour else 0.0
         decision = self.trigger.decide(
-            k, state, plan.k if plan else None, plan.predicted(k) if plan else None, first
+            k, state, plan.k if plan else None, plan.predicted(k) if plan else None, first, shift
         )
         if decision.reason is None:
             return self._output(k, state, None, None, decision.deviation, None, None)
@@ -183,10 +213,12 @@ class Agent:
         ref = self._reference(steps)
         prev_pos, mask = self._consistency(steps)
         guess = plan.shifted(k) if plan is not None else None
-        sol = self.ocp.solve(state, ref.states, prev_pos, mask, guess)
+        disturbance = self.trigger.disturbance(seen) if seen is not None and cfg.ocp.disturbance_steps else None
+        sol = self.ocp.solve(state, ref.states, prev_pos, mask, guess, disturbance)
         broadcast = None
         if sol.success:
             self._plan = _StoredPlan(k, sol.states, sol.thrusts, ref.states)
+            self._plan_seqs = self._neighbour_seqs() if self.uses_broadcasts else ()
             self._last_broadcast = self._broadcast(k, sol, ref)
             broadcast = self._last_broadcast if cfg.broadcast.enabled and cfg.out_neighbours else None
         else:
@@ -207,6 +239,7 @@ class Agent:
     ) -> AgentOutput:
         plan = self._plan
         control = plan.thrust(k, self.hover) if plan is not None else self.hover
+        self._applied = (state, control)
         reference = plan.ref(k) if plan is not None else np.asarray(self.cfg.initial_state, dtype=float)
         msg = None
         if broadcast is not None:

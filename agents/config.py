@@ -97,6 +97,8 @@ class OcpConfig:
         consistency_window: ``overlap`` (only where the previous broadcast is a genuine prediction) or ``full``.
         consistency_penalty: exact-penalty weight of the slack that relaxes (10) when it is infeasible.
         slack_tolerance: a slack above this counts as used.
+        disturbance_steps: beyond the paper: the first this many steps of the nominal model carry the one-step
+            prediction error last seen (0: the paper's model; the NLP is then unchanged).
         solver: the NLP solver.
     """
 
@@ -111,6 +113,7 @@ class OcpConfig:
     consistency_window: ConsistencyWindow = "overlap"
     consistency_penalty: float = 1.0e4
     slack_tolerance: float = 1.0e-4
+    disturbance_steps: int = 0
     solver: SolverConfig = field(default_factory=SolverConfig)
 
     def __post_init__(self) -> None:
@@ -119,10 +122,43 @@ class OcpConfig:
         check(all(q >= 0 for q in self.q_diag), "q_diag", "entries must be >= 0")
         check(len(self.p_diag) == 4, "p_diag", f"needs 4 entries, got {len(self.p_diag)}")
         check(all(p > 0 for p in self.p_diag), "p_diag", "entries must be > 0")
+        check(0 <= self.disturbance_steps <= self.horizon_steps, "disturbance_steps",
+              f"must lie in [0, horizon_steps = {self.horizon_steps}], got {self.disturbance_steps}")
         check(self.terminal_set_eps > 0, "terminal_set_eps", f"must be positive, got {self.terminal_set_eps}")
         check(self.consistency_bound_m > 0, "consistency_bound_m", f"must be positive, got {self.consistency_bound_m}")
         for name in ("terminal_set_penalty", "decay_bound_penalty", "consistency_penalty"):
             check(getattr(self, name) >= 0, name, f"must be >= 0, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class MeasuredLevelConfig:
+    """A trigger level calibrated to the disturbance actually seen, in place of the paper's O of (7).
+
+    The one-step prediction error δ(k) = ‖ξ̄(k) − f(ξ̄(k−1), F(k−1))‖ (the measured state against the nominal
+    model's step from the previous measured state and the thrust applied) is what ω did over one step; its
+    median over a window is the calm level, which a gust of a few steps does not move. The level is
+    O_i(k) = gain × that median: (7) fires when the deviation from the stored plan leaves what calm flight
+    accumulates over H_max steps.
+
+    Attributes:
+        gain: O_i(k) / median δ (dimensionless).
+        window_steps: how many of the latest δ(k) the median is taken over (steps).
+        neighbour: also solve (reason ``neighbour``) when a newer in-neighbour plan moves the reference (6)
+            of the stored plan by more than O_i(k) in position: the follower reacts to what its neighbour
+            met, not only to what it met itself.
+        disturbance_gain: a one-step error above this × median δ is a disturbance, not calm-flight noise: with
+            ``ocp.disturbance_steps`` the OCP's model carries it (below, the model carries none).
+    """
+
+    gain: float = 40.0
+    window_steps: int = 50
+    neighbour: bool = False
+    disturbance_gain: float = 5.0
+
+    def __post_init__(self) -> None:
+        check(self.gain > 0, "gain", f"must be positive, got {self.gain}")
+        check(self.disturbance_gain > 0, "disturbance_gain", f"must be positive, got {self.disturbance_gain}")
+        check(self.window_steps >= 1, "window_steps", f"must be >= 1, got {self.window_steps}")
 
 
 @dataclass(frozen=True)
@@ -136,6 +172,7 @@ class TriggerConfig:
         disturbance_bound: ω̄, the bound of ‖ω‖ assumed by the trigger.
         min_interval_steps: the paper's "minimum interval time" between two solves (steps).
         max_interval_steps: H_max, the longest open-loop run on a stored plan (steps); at most N.
+        measured: the level calibrated to the disturbance seen (None: the paper's O of (7)).
     """
 
     kind: TriggerKind = "event"
@@ -144,6 +181,7 @@ class TriggerConfig:
     disturbance_bound: float = 0.015
     min_interval_steps: int = 1
     max_interval_steps: int = 7
+    measured: MeasuredLevelConfig | None = None
 
     def __post_init__(self) -> None:
         check(0 < self.zeta < 1, "zeta", f"must lie in (0, 1), got {self.zeta}")
@@ -263,6 +301,8 @@ class AgentConfig:
             "trigger.max_interval_steps",
             f"must be <= ocp.horizon_steps = {self.ocp.horizon_steps}, got {self.trigger.max_interval_steps}",
         )
+        check(not self.ocp.disturbance_steps or self.trigger.measured is not None, "ocp.disturbance_steps",
+              "needs the measured trigger level (it tells a disturbance from calm-flight noise)")
 
     @property
     def is_leader(self) -> bool:

@@ -10,7 +10,11 @@ structure-exploiting solvers (fatrop, hpipm) want them, and IPOPT solves the ver
 - the consistency constraint (10) ‖p(s|t_k) − p^b(s|t_(k−1))‖ ≤ Δ_i on the positions of the agent's own
   previous broadcast, where a mask enables it; hard unless infeasible: an exact L1 penalty on one slack σ;
 - the terminal set Ω_ε and the decaying bound ‖e(s)‖ ≤ εT/(s − t_k) of (10) as soft constraints on the
-  tracking error e = ξ − ξ_r, with exact penalties; violations are reported.
+  tracking error e = ξ − ξ_r, with exact penalties; violations are reported;
+- with ``disturbance_steps`` > 0 (beyond the paper) the nominal step of the first ``disturbance_steps`` stages
+  carries the one-step prediction error last seen, δ̂, as an additive term: x_(k+1) = f(x_k, F_k) + δ̂. The plan
+  then predicts the motion under the disturbance met, and fights it from the first step. Without it the NLP is
+  the paper's, unchanged.
 
 Stage layout (k = 0 … N), as fatrop and hpipm want it; IPOPT does not mind:
 
@@ -82,7 +86,8 @@ class OcpInstance:
 
     Attributes:
         owner: which :class:`LocalOcp` solved it (one per agent), to keep each agent's warm-start chain.
-        x0, reference, previous_positions, consistency_mask, guess: the arguments of :meth:`LocalOcp.solve`.
+        x0, reference, previous_positions, consistency_mask, guess, disturbance: the arguments of
+            :meth:`LocalOcp.solve`.
     """
 
     owner: int
@@ -91,6 +96,7 @@ class OcpInstance:
     previous_positions: np.ndarray
     consistency_mask: np.ndarray
     guess: tuple[np.ndarray, np.ndarray] | None
+    disturbance: np.ndarray | None = None
 
 
 _RECORDERS: list[list[OcpInstance]] = []
@@ -152,7 +158,7 @@ class LocalOcp:
     def replay(self, instance: OcpInstance) -> OcpSolution:
         """Solve a recorded instance."""
         i = instance
-        return self.solve(i.x0, i.reference, i.previous_positions, i.consistency_mask, i.guess)
+        return self.solve(i.x0, i.reference, i.previous_positions, i.consistency_mask, i.guess, i.disturbance)
 
     def initial_guess(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A cold-start guess: the state held, hover thrust."""
@@ -164,11 +170,13 @@ class LocalOcp:
         reference: np.ndarray,
         previous_positions: np.ndarray,
         consistency_mask: np.ndarray,
+        disturbance: np.ndarray | None = None,
     ) -> np.ndarray:
         """The parameter vector of one instance (see :func:`solve` for the arguments)."""
-        return np.concatenate(
-            [x0, reference.T.ravel(order="F"), previous_positions.T.ravel(order="F"), consistency_mask]
-        )
+        parts = [x0, reference.T.ravel(order="F"), previous_positions.T.ravel(order="F"), consistency_mask]
+        if self.cfg.disturbance_steps:
+            parts.append(np.zeros(NX) if disturbance is None else disturbance)
+        return np.concatenate(parts)
 
     def solve(
         self,
@@ -177,6 +185,7 @@ class LocalOcp:
         previous_positions: np.ndarray,
         consistency_mask: np.ndarray,
         guess: tuple[np.ndarray, np.ndarray] | None,
+        disturbance: np.ndarray | None = None,
     ) -> OcpSolution:
         """Solve K_i(t_k) from the measured state.
 
@@ -186,15 +195,18 @@ class LocalOcp:
             previous_positions: (N+1, 3) positions of the own previous broadcast at the same absolute steps.
             consistency_mask: (N+1,) 1 where (10) applies, 0 elsewhere.
             guess: (states, thrusts) warm start (the shifted previous solution), or None for a cold start.
+            disturbance: δ̂ (12), the one-step prediction error added to the first ``disturbance_steps`` steps
+                (None: zero; ignored without ``disturbance_steps``).
         """
         for recorder in _RECORDERS:
             recorder.append(OcpInstance(id(self), x0.copy(), reference.copy(), previous_positions.copy(),
                                         consistency_mask.copy(), None if guess is None else
-                                        (guess[0].copy(), guess[1].copy())))
+                                        (guess[0].copy(), guess[1].copy()),
+                                        None if disturbance is None else disturbance.copy()))
         pb = self.problem
         states0, thrusts0 = guess if guess is not None else self.initial_guess(x0)
         w0 = pb.pack(states0, thrusts0)
-        p = self.parameters(x0, reference, previous_positions, consistency_mask)
+        p = self.parameters(x0, reference, previous_positions, consistency_mask, disturbance)
         warm = guess is not None and self.cfg.solver.warm_start and self._lam_x is not None
         lam = (self._lam_x, self._lam_g) if warm else None
         t0 = time.perf_counter()
@@ -278,6 +290,7 @@ def _build(cfg: OcpConfig, airframe: Airframe, dt_s: float, rk4_substeps: int,
     ref = ca.SX.sym("ref", NX, n + 1)
     prev = ca.SX.sym("prev_pos", 3, n + 1)
     mask = ca.SX.sym("mask", n + 1)
+    seen = ca.SX.sym("disturbance", NX) if cfg.disturbance_steps else None  # δ̂, the one-step error seen
 
     w: list[ca.SX] = []
     lbw: list[float] = []
@@ -322,7 +335,8 @@ def _build(cfg: OcpConfig, airframe: Airframe, dt_s: float, rk4_substeps: int,
             cost += ca.bilin(q, e, e) + ca.bilin(p, du, du)
             x_next = var(f"x{k + 1}", NX, -inf, inf, "states")
             sig_next = var(f"sigma{k + 1}", 1, 0.0, inf, "sigma")
-            gap = [x_next - step(x, u), sig_next - sig]
+            nominal = step(x, u) if seen is None or k >= cfg.disturbance_steps else step(x, u) + seen
+            gap = [x_next - nominal, sig_next - sig]
             if k == n - 1:
                 s_last = var(f"s_decay{n}", 1, 0.0, inf, "decay")
                 s_term = var("s_terminal", 1, 0.0, inf, "terminal")
@@ -350,7 +364,7 @@ def _build(cfg: OcpConfig, airframe: Airframe, dt_s: float, rk4_substeps: int,
             x, sig = x_next, sig_next
 
     wv = ca.vertcat(*w)
-    params = ca.vertcat(x_init, ca.vec(ref), ca.vec(prev), mask)
+    params = ca.vertcat(x_init, ca.vec(ref), ca.vec(prev), mask, *([] if seen is None else [seen]))
     return StagedProblem(
         nlp={"x": wv, "p": params, "f": cost, "g": ca.vertcat(*g)},
         lbw=np.array(lbw),

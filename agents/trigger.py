@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
@@ -9,8 +10,8 @@ import numpy as np
 
 from agents.config import TriggerConfig
 
-Reason = Literal["initial", "first_plan", "deviation", "max_interval", "periodic"]
-REASONS: tuple[Reason, ...] = ("initial", "first_plan", "deviation", "max_interval", "periodic")
+Reason = Literal["initial", "first_plan", "deviation", "neighbour", "max_interval", "periodic"]
+REASONS: tuple[Reason, ...] = ("initial", "first_plan", "deviation", "neighbour", "max_interval", "periodic")
 
 
 @dataclass(frozen=True)
@@ -32,11 +33,33 @@ class EventTrigger:
     ``event`` (7)-(8): solve when the measured state leaves the stored prediction by more than
     O = ω̄ ζ T e^(L_p ζ T), but not before ``min_interval_steps``, and at the latest after ``max_interval_steps``
     (the horizon bound t_k + T of (8) is the largest allowed value). ``periodic``: solve at every step.
+    With ``measured`` the level is gain × the median one-step prediction error seen (:meth:`observe`) instead
+    of O, and a reference shift beyond it (a newer in-neighbour plan) fires too (reason ``neighbour``).
     """
 
     def __init__(self, cfg: TriggerConfig, horizon_s: float) -> None:
         self.cfg = cfg
         self.threshold = cfg.threshold(horizon_s)
+        self._errors: deque[float] = deque(maxlen=cfg.measured.window_steps if cfg.measured else 1)
+
+    def observe(self, one_step_error: float) -> None:
+        """Record δ(k) = ‖ξ̄(k) − f(ξ̄(k−1), F(k−1))‖, the disturbance seen over the last step."""
+        self._errors.append(one_step_error)
+
+    def disturbance(self, one_step_error: np.ndarray) -> np.ndarray:
+        """The one-step error if it stands out of calm flight (above ``disturbance_gain`` × median δ), else 0."""
+        m = self.cfg.measured
+        calm = float(np.median(self._errors)) if self._errors else 0.0
+        big = m is not None and float(np.linalg.norm(one_step_error)) > m.disturbance_gain * calm
+        return one_step_error if big else np.zeros_like(one_step_error)
+
+    @property
+    def level(self) -> float:
+        """The trigger level in force: O of (7), or gain × median δ once one has been observed."""
+        m = self.cfg.measured
+        if m is None or not self._errors:
+            return self.threshold
+        return m.gain * float(np.median(self._errors))
 
     def decide(
         self,
@@ -45,6 +68,7 @@ class EventTrigger:
         last_solve_k: int | None,
         predicted: np.ndarray | None,
         first: Reason = "initial",
+        reference_shift: float = 0.0,
     ) -> TriggerDecision:
         """Decide at step k.
 
@@ -55,6 +79,8 @@ class EventTrigger:
             predicted: ξ*(k|t_k) of the stored plan (None if the plan does not reach k).
             first: reason to report for the first solve (``initial``, or ``first_plan`` for a follower that
                 waited for its in-neighbours' first plans).
+            reference_shift: how far (m) newer in-neighbour plans move the stored plan's reference (6) (0 if
+                none came since t_k; used with ``measured.neighbour``).
         """
         if last_solve_k is None:
             return TriggerDecision(first, 0.0)
@@ -64,6 +90,11 @@ class EventTrigger:
         elapsed = k - last_solve_k
         if elapsed >= self.cfg.max_interval_steps or predicted is None:
             return TriggerDecision("max_interval", deviation)
-        if elapsed >= self.cfg.min_interval_steps and deviation > self.threshold:  # (7)
+        if elapsed < self.cfg.min_interval_steps:
+            return TriggerDecision(None, deviation)
+        level = self.level
+        if deviation > level:  # (7)
             return TriggerDecision("deviation", deviation)
+        if self.cfg.measured is not None and self.cfg.measured.neighbour and reference_shift > level:
+            return TriggerDecision("neighbour", deviation)
         return TriggerDecision(None, deviation)

@@ -34,10 +34,10 @@ from typing import Any
 import numpy as np
 
 from agents.reference import MODES, path_frames
+from agents.trigger import REASONS
 from orchestrator.record import Recording
 from plant.model import POS
 
-REASONS = ("initial", "first_plan", "deviation", "max_interval", "periodic")
 COUNTS = ("solves", "broadcasts", "bytes_sent", "solver_failures", "deadline_misses", "failsafe_steps",
           "consistency_slack_used", "terminal_violations", "rejected", "discarded", "stale_solves")
 _EPS = 1e-9

@@ -9,6 +9,7 @@ and every parameter of Section 5; ``extends = "NAME"`` inherits another scenario
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import re
 from collections.abc import Callable
@@ -21,6 +22,7 @@ from agents.config import (
     AgentConfig,
     BroadcastConfig,
     LeaderPath,
+    MeasuredLevelConfig,
     NeighbourSpec,
     OcpConfig,
     Padding,
@@ -36,7 +38,7 @@ from orchestrator.record import RunInfo
 from plant.config import Backend, Clock, DisturbanceConfig, PlantConfig, Px4Config, VehicleSpec
 from plant.model import NX, load_airframe
 
-CONTROLLERS = ("edmpc", "dmpc", "decoupled")
+CONTROLLERS = ("edmpc", "dmpc", "decoupled", "edmpc-measured")  # compare's default; a scenario may name more presets
 T = TypeVar("T")
 
 
@@ -158,17 +160,29 @@ class DeploymentSection:
 
 @dataclass(frozen=True)
 class ControllerPreset:
-    """What makes EDMPC, DMPC or the decoupled control (one agent, different settings).
+    """What makes EDMPC, DMPC, the decoupled control or a preset beyond the paper (one agent, different settings).
 
     Attributes:
         trigger: ``event`` (7)-(8) or ``periodic``. consistency: impose (10).
         reference: ``broadcast`` (6) or ``path`` (no communication). broadcast: send plans.
+        padding: the broadcast's padding past t_k + T for this preset (None: the scenario's ``broadcast.padding``).
+        measured_level: the trigger level calibrated to the disturbance seen (None: the paper's O of (7)).
+        bridged_losses: how many lost broadcasts in a row the padding bridges: a plan covers
+            [t_k, t_k + (1 + bridged_losses) H_max + τ̄] (0: up to the next broadcast's arrival, SPEC 2).
+        disturbance_steps: the OCP's ``disturbance_steps`` for this preset (None: the scenario's ``ocp``).
     """
 
     trigger: TriggerKind
     consistency: bool
     reference: ReferenceSource
     broadcast: bool
+    padding: Padding | None = None
+    measured_level: MeasuredLevelConfig | None = None
+    bridged_losses: int = 0
+    disturbance_steps: int | None = None
+
+    def __post_init__(self) -> None:
+        check(self.bridged_losses >= 0, "bridged_losses", f"must be >= 0, got {self.bridged_losses}")
 
 
 @dataclass(frozen=True)
@@ -406,10 +420,13 @@ def resolve(sc: Scenario) -> Resolved:
     overrides = {(o.src, o.dst): o.profile for o in sc.network.links}
     links = tuple(LinkSpec(src, dst, overrides.get((src, dst), sc.network.profile)) for src, dst in sc.topology.edges)
     tau_max = max((parse_profile(link.profile).bounds()[1] for link in links), default=1)
-    trigger = _within("trigger", lambda: TriggerConfig(kind=preset.trigger, **to_mapping(sc.trigger)))
-    broadcast = BroadcastConfig(enabled=preset.broadcast, padding=sc.broadcast.padding,
-                                pad_steps=trigger.max_interval_steps + tau_max)
+    trigger = _within("trigger", lambda: TriggerConfig(kind=preset.trigger, measured=preset.measured_level,
+                                                       **to_mapping(sc.trigger)))
+    broadcast = BroadcastConfig(enabled=preset.broadcast, padding=preset.padding or sc.broadcast.padding,
+                                pad_steps=(1 + preset.bridged_losses) * trigger.max_interval_steps + tau_max)
     reference = ReferenceConfig(source=preset.reference, **to_mapping(sc.reference))
+    ocp = sc.ocp if preset.disturbance_steps is None else _within(
+        "ocp", lambda: dataclasses.replace(sc.ocp, disturbance_steps=preset.disturbance_steps))
     offsets = {v.id: v.offset_m for v in sc.vehicles}
     agents = []
     for v in sorted(sc.vehicles, key=lambda v: v.id):
@@ -426,7 +443,7 @@ def resolve(sc: Scenario) -> Resolved:
                 in_neighbours=tuple(NeighbourSpec(src, offsets[src]) for src, dst in sc.topology.edges if dst == v.id),
                 out_neighbours=tuple(dst for src, dst in sc.topology.edges if src == v.id),
                 leader_path=sc.leader_path,
-                ocp=sc.ocp,
+                ocp=ocp,
                 trigger=trigger,
                 consistency=preset.consistency,
                 broadcast=broadcast,

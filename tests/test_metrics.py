@@ -171,7 +171,7 @@ def test_per_agent_triggers_ages_and_padding() -> None:
     m = compute_metrics(rec)
     a = m["per_agent"]["2"]
     assert a["solves"] == 4 and a["broadcasts"] == 4 and a["bytes_sent"] == 400
-    reasons = {"initial": 1, "first_plan": 0, "deviation": 1, "max_interval": 2, "periodic": 0}
+    reasons = {"initial": 1, "first_plan": 0, "deviation": 1, "neighbour": 0, "max_interval": 2, "periodic": 0}
     assert a["trigger_reasons"] == reasons
     assert a["inter_event_steps"] == {"min": 3, "median": 7.0, "max": 7}
     assert a["plan_age_steps"] == {"mean": pytest.approx(1.5), "max": 3}
