@@ -203,7 +203,7 @@ class Agent:
         seen = self._one_step_error(state) if measured is not None else None
         if seen is not None:
             self.trigger.observe(float(np.linalg.norm(seen)))
-        shift = self._reference_shift(k, plan) if measured is not None and measured.neighbour else 0.0
+        shift = self._reference_shift(k, plan) if measured is not None and measured.neighbour_gain else 0.0
         decision = self.trigger.decide(
             k, state, plan.k if plan else None, plan.predicted(k) if plan else None, first, shift
         )

@@ -143,20 +143,22 @@ class MeasuredLevelConfig:
     Attributes:
         gain: O_i(k) / median δ (dimensionless).
         window_steps: how many of the latest δ(k) the median is taken over (steps).
-        neighbour: also solve (reason ``neighbour``) when a newer in-neighbour plan moves the reference (6)
-            of the stored plan by more than O_i(k) in position: the follower reacts to what its neighbour
-            met, not only to what it met itself.
+        neighbour_gain: also solve (reason ``neighbour``) when a newer in-neighbour plan moves the reference
+            (6) of the stored plan by more than this × median δ in position (m): the follower reacts to what
+            its neighbour met, not only to what it met itself (None: no such trigger).
         disturbance_gain: a one-step error above this × median δ is a disturbance, not calm-flight noise: with
             ``ocp.disturbance_steps`` the OCP's model carries it (below, the model carries none).
     """
 
     gain: float = 40.0
     window_steps: int = 50
-    neighbour: bool = False
+    neighbour_gain: float | None = None
     disturbance_gain: float = 5.0
 
     def __post_init__(self) -> None:
         check(self.gain > 0, "gain", f"must be positive, got {self.gain}")
+        check(self.neighbour_gain is None or self.neighbour_gain > 0, "neighbour_gain",
+              f"must be positive, got {self.neighbour_gain}")
         check(self.disturbance_gain > 0, "disturbance_gain", f"must be positive, got {self.disturbance_gain}")
         check(self.window_steps >= 1, "window_steps", f"must be >= 1, got {self.window_steps}")
 

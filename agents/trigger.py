@@ -34,7 +34,8 @@ class EventTrigger:
     O = ω̄ ζ T e^(L_p ζ T), but not before ``min_interval_steps``, and at the latest after ``max_interval_steps``
     (the horizon bound t_k + T of (8) is the largest allowed value). ``periodic``: solve at every step.
     With ``measured`` the level is gain × the median one-step prediction error seen (:meth:`observe`) instead
-    of O, and a reference shift beyond it (a newer in-neighbour plan) fires too (reason ``neighbour``).
+    of O, and a reference shift (a newer in-neighbour plan) beyond ``neighbour_gain`` × that median fires too
+    (reason ``neighbour``).
     """
 
     def __init__(self, cfg: TriggerConfig, horizon_s: float) -> None:
@@ -46,11 +47,15 @@ class EventTrigger:
         """Record δ(k) = ‖ξ̄(k) − f(ξ̄(k−1), F(k−1))‖, the disturbance seen over the last step."""
         self._errors.append(one_step_error)
 
+    @property
+    def calm(self) -> float:
+        """The median one-step error δ observed in the window (0 before the first)."""
+        return float(np.median(self._errors)) if self._errors else 0.0
+
     def disturbance(self, one_step_error: np.ndarray) -> np.ndarray:
         """The one-step error if it stands out of calm flight (above ``disturbance_gain`` × median δ), else 0."""
         m = self.cfg.measured
-        calm = float(np.median(self._errors)) if self._errors else 0.0
-        big = m is not None and float(np.linalg.norm(one_step_error)) > m.disturbance_gain * calm
+        big = m is not None and float(np.linalg.norm(one_step_error)) > m.disturbance_gain * self.calm
         return one_step_error if big else np.zeros_like(one_step_error)
 
     @property
@@ -59,7 +64,7 @@ class EventTrigger:
         m = self.cfg.measured
         if m is None or not self._errors:
             return self.threshold
-        return m.gain * float(np.median(self._errors))
+        return m.gain * self.calm
 
     def decide(
         self,
@@ -80,7 +85,7 @@ class EventTrigger:
             first: reason to report for the first solve (``initial``, or ``first_plan`` for a follower that
                 waited for its in-neighbours' first plans).
             reference_shift: how far (m) newer in-neighbour plans move the stored plan's reference (6) (0 if
-                none came since t_k; used with ``measured.neighbour``).
+                none came since t_k; used with ``measured.neighbour_gain``).
         """
         if last_solve_k is None:
             return TriggerDecision(first, 0.0)
@@ -92,9 +97,9 @@ class EventTrigger:
             return TriggerDecision("max_interval", deviation)
         if elapsed < self.cfg.min_interval_steps:
             return TriggerDecision(None, deviation)
-        level = self.level
-        if deviation > level:  # (7)
+        if deviation > self.level:  # (7)
             return TriggerDecision("deviation", deviation)
-        if self.cfg.measured is not None and self.cfg.measured.neighbour and reference_shift > level:
+        m = self.cfg.measured
+        if m is not None and m.neighbour_gain is not None and reference_shift > m.neighbour_gain * self.calm > 0:
             return TriggerDecision("neighbour", deviation)
         return TriggerDecision(None, deviation)
