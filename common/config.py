@@ -56,6 +56,9 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
         args = get_args(tp)
         if value is None and type(None) in args:
             return None
+        present = [a for a in args if a is not type(None)]
+        if len(present) == 1:  # an optional value: its own error names the field inside it
+            return _convert(present[0], value, path)
         errors = []
         for arg in args:
             if arg is type(None):
