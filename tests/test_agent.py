@@ -16,7 +16,8 @@ pytestmark = pytest.mark.unit
 
 @pytest.fixture(scope="module")
 def configs():  # noqa: ANN201
-    return {c: resolve(load_scenario("paper", controller=c)).agents for c in ("edmpc", "dmpc", "decoupled")}
+    return {c: resolve(load_scenario("paper", controller=c)).agents
+            for c in ("edmpc", "dmpc", "decoupled", "edmpc-measured")}
 
 
 def test_follower_holds_until_the_first_plan_then_triggers(configs) -> None:  # noqa: ANN001
@@ -81,3 +82,43 @@ def test_dmpc_has_no_consistency_constraint(configs) -> None:  # noqa: ANN001
     _, mask = edmpc._consistency(np.arange(1, 27))
     # overlap: the plan of step 0 is genuine up to step 25; step 26 is its held padding
     assert mask[0] == 0 and mask[1:25].all() and mask[25] == 0
+
+
+def _calm(agent: Agent) -> None:
+    """Ten seconds of calm flight as the measured level sees them: one-step errors of 1.6 mm."""
+    for _ in range(50):
+        agent.trigger.observe(0.0016)
+
+
+def test_measured_agent_fires_on_a_push_and_plans_against_it(configs) -> None:  # noqa: ANN001
+    leader = Agent(configs["edmpc-measured"][0])
+    leader.step(0, np.array(leader.cfg.initial_state))
+    stored = leader._plan
+    assert stored is not None
+    _calm(leader)
+    on_plan = leader.step(1, stored.states[1])  # the nominal model's step: no one-step error, no trigger
+    assert not on_plan.control.triggered
+    pushed = stored.states[2].copy()
+    pushed[1] += 0.6  # one step of 3 m/s² along x
+    out = leader.step(2, pushed)
+    assert out.control.reason == "deviation" and out.plan is not None
+    # the plan carries the push it met over ocp.disturbance_steps: it predicts moving on with it
+    assert leader._plan.states[1, 1] > pushed[1] + 0.3  # type: ignore[union-attr]
+
+
+def test_follower_reacts_to_a_neighbour_plan_that_moves_its_reference(configs) -> None:  # noqa: ANN001
+    leader, follower = Agent(configs["edmpc-measured"][0]), Agent(configs["edmpc-measured"][1])
+    lead = leader.step(0, np.array(leader.cfg.initial_state))
+    assert lead.plan is not None
+    follower.receive(plan_from_message(lead.plan))
+    follower.step(1, np.array(follower.cfg.initial_state))
+    stored = follower._plan
+    assert stored is not None
+    _calm(follower)
+    same = plan_from_message(dataclasses.replace(lead.plan, seq=lead.plan.seq + 1))
+    follower.receive(same)  # newer, but it moves nothing
+    assert not follower.step(2, stored.states[1]).control.triggered
+    moved = lead.plan.states.copy()
+    moved[:, 0] += 0.5  # the leader's new plan is half a metre further along x
+    follower.receive(plan_from_message(dataclasses.replace(lead.plan, seq=lead.plan.seq + 2, states=moved)))
+    assert follower.step(3, stored.states[2]).control.reason == "neighbour"

@@ -75,6 +75,30 @@ def test_paper_gust_loses_the_formation_for_every_controller(controller: str) ->
     assert m["totals"]["trigger_reasons"]["deviation"] >= (1 if controller != "dmpc" else 0)
 
 
+def test_edmpc_measured_keeps_the_formation_on_a_quarter_of_dmpcs_broadcasts() -> None:
+    m, _ = _run("paper", "edmpc-measured")
+    d, _ = _run("paper", "dmpc")
+    c, _ = _run("paper", "decoupled")
+    lo, hi = _band(m)
+    assert -0.05 <= lo and hi <= 0.05, (lo, hi)
+    shape = m["formation"]["shape_error_max_m"]
+    assert shape <= 0.07 and shape <= c["formation"]["shape_error_max_m"]
+    assert m["totals"]["broadcasts"] <= 0.25 * d["totals"]["broadcasts"]
+    assert m["near_misses"] == 0 and m["nan_count"] == 0 and m["totals"]["solver_failures"] == 0
+    assert m["totals"]["trigger_reasons"]["neighbour"] == 0  # calm flight moves no reference that far
+
+
+def test_edmpc_measured_halves_the_gusts_error_and_its_followers_react() -> None:
+    m, rec = _run("paper-gust", "edmpc-measured")
+    c, _ = _run("paper-gust", "decoupled")
+    assert m["formation"]["distance_error_max_m"] <= 0.5 * c["formation"]["distance_error_max_m"]
+    assert m["nan_count"] == 0 and m["totals"]["solver_failures"] == 0
+    gust = slice(150, 160)  # 30 s .. 32 s
+    assert "deviation" in set(rec.reasons[gust, rec.index(1)])
+    reacted = [f for f in rec.info.followers if "neighbour" in set(rec.reasons[gust, rec.index(f)])]
+    assert len(reacted) >= 3, reacted
+
+
 def test_paper_literal_runs_to_the_end_and_shows_why_it_loses_the_formation() -> None:
     m, rec = _run("paper-literal", "edmpc")
     assert rec.steps_recorded == 300 and m["nan_count"] == 0

@@ -81,3 +81,22 @@ def test_a_failed_solve_is_reported_not_raised() -> None:
     sol = LocalOcp(cfg, AF, 0.2, 2).solve(np.zeros(12), _hover_ref(), np.zeros((N + 1, 3)), np.zeros(N + 1), None)
     assert not sol.success
     assert sol.status
+
+
+def test_disturbance_model_predicts_the_push_it_met_and_fights_it(ocp: LocalOcp) -> None:
+    # hovering on the reference, one step of a 3 m/s² push along x seen (the gust of paper-gust)
+    seen = np.zeros(12)
+    seen[1] = 0.6
+    carried = LocalOcp(dataclasses.replace(OcpConfig(), disturbance_steps=5), AF, 0.2, 2)
+    x0, ref, prev, mask = _hover_ref()[0], _hover_ref(), np.zeros((N + 1, 3)), np.zeros(N + 1)
+    nominal = ocp.solve(x0, ref, prev, mask, None)
+    pushed = carried.solve(x0, ref, prev, mask, None, seen)
+    assert pushed.success
+    # the plan predicts the push over the first steps: the next state moves with it
+    assert pushed.states[1, 1] > 0.5 and abs(nominal.states[1, 1]) < 1e-6
+    # and fights it: the first thrusts tilt the vehicle toward −x (unequal motors), where hover needs none
+    assert np.ptp(pushed.thrusts[0]) > 0.01 and np.ptp(nominal.thrusts[0]) < 1e-4
+    # without a disturbance seen, the model carries none: the plan is the nominal one
+    np.testing.assert_allclose(carried.solve(x0, ref, prev, mask, None).states, nominal.states, atol=1e-6)
+    # and the paper's NLP is unchanged: no parameter for it
+    assert carried.problem.nlp["p"].numel() == ocp.problem.nlp["p"].numel() + 12

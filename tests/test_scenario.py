@@ -116,3 +116,35 @@ def test_a_bad_airframe_file_is_a_config_error(tmp_path: Path) -> None:
     path.write_text("arm_m = = 0.2")  # its TOMLDecodeError escaped the loader once
     with pytest.raises(ConfigError, match="^airframe: .* is not valid TOML"):
         resolve(load_scenario("paper", (f'airframe="{path}"',)))
+
+
+def test_the_measured_preset_resolves_its_own_settings_and_leaves_edmpc_the_papers() -> None:
+    edmpc = resolve(load_scenario("paper", controller="edmpc")).agents[1]
+    assert edmpc.trigger.measured is None and edmpc.ocp.disturbance_steps == 0
+    assert edmpc.broadcast.padding == "hold" and edmpc.broadcast.pad_steps == 7 + 4
+    measured = resolve(load_scenario("paper", controller="edmpc-measured")).agents[1]
+    assert measured.trigger.kind == "event" and measured.consistency
+    assert measured.trigger.measured is not None and measured.trigger.measured.neighbour_gain is not None
+    assert measured.broadcast.padding == "path"
+    assert measured.broadcast.pad_steps == (1 + 3) * 7 + 4  # bridges three lost broadcasts
+    assert measured.ocp.disturbance_steps == 5
+    rungs = load_scenario("paper-ablation").controllers
+    assert {"edmpc", "path-padding", "measured-level", "neighbour-trigger", "bridged-losses",
+            "edmpc-measured"} <= set(rungs)
+
+
+@pytest.mark.parametrize("assignment, field", [
+    ("controllers.edmpc-measured.measured_level.gain=0", "controllers.edmpc-measured.measured_level.gain"),
+    ("controllers.edmpc-measured.bridged_losses=-1", "controllers.edmpc-measured.bridged_losses"),
+    ("controllers.edmpc-measured.disturbance_steps=30", "ocp.disturbance_steps"),
+])
+def test_bad_preset_values_fail_naming_the_field(assignment: str, field: str) -> None:
+    with pytest.raises(ConfigError) as exc:
+        resolve(load_scenario("paper", (assignment,), controller="edmpc-measured"))
+    assert exc.value.field == field
+
+
+def test_the_disturbance_model_needs_the_measured_level() -> None:
+    with pytest.raises(ConfigError) as exc:
+        resolve(load_scenario("paper", ("ocp.disturbance_steps=5",), controller="edmpc"))
+    assert exc.value.field == "ocp.disturbance_steps"
