@@ -48,7 +48,11 @@ def attach_recorder(bus: Bus, keys: KeySpace, recording: Recording,
         if kept and on_kept is not None:
             on_kept(payload)
 
-    for key_expr in (keys.clock(), keys.ctrl("*"), keys.tx("*"), keys.link_records(), keys.status("*", "*")):
+    # In this order: a polled bus (the orchestrator's) drains its subscriptions in order, and a plan and a link
+    # record reach the recorder before the control that follows them (the agent's plan goes out before its
+    # control, the network's records before the deliveries that let the agents step), so the journal never
+    # holds a complete step without the plans and records of the steps before it
+    for key_expr in (keys.tx("*"), keys.link_records(), keys.status("*", "*"), keys.ctrl("*"), keys.clock()):
         bus.subscribe(key_expr, on_message)
 
 

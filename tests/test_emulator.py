@@ -1,5 +1,5 @@
-"""The network node in lockstep: it closes step k from the senders' controls of step k − 1 and the plans they
-name (SPEC section 4), on an in-memory bus."""
+"""The network node in lockstep: it closes step k from the controls of step k − 1 of every agent on a link and the
+plans they name (SPEC section 4), on an in-memory bus."""
 
 from __future__ import annotations
 
@@ -33,17 +33,18 @@ def net() -> tuple[InMemoryBus, KeySpace, NetworkNode, list[wire.DeliveriesMessa
     return bus, keys, node, closed
 
 
-def test_a_step_closes_once_every_sender_and_every_named_plan_is_in(net) -> None:
+def test_a_step_closes_once_every_agent_on_a_link_and_every_named_plan_is_in(net) -> None:
     bus, keys, node, closed = net
-    assert node.senders == [1, 2, 3]  # the paper's tree: 4 and 5 send to nobody
+    assert node.senders == [1, 2, 3] and node.stepping == [1, 2, 3, 4, 5]  # the paper's tree: 4, 5 only receive
     bus.publish(keys.ctrl(1), _control(1, 0, plan_seq=1))  # 1 broadcast plan 1 at step 0 ...
-    bus.publish(keys.ctrl(2), _control(2, 0))
-    bus.publish(keys.ctrl(4), _control(4, 0))  # not a sender: not waited for, not even read
+    for agent in (2, 3, 4):
+        bus.publish(keys.ctrl(agent), _control(agent, 0))
     bus.pump()
-    assert closed == []  # 3's control of step 0 is missing
-    bus.publish(keys.ctrl(3), _control(3, 0))
+    # 5 has not stepped 0: a plan due at step 1 must not reach a receiver that could still use it at step 0
+    assert closed == []
+    bus.publish(keys.ctrl(5), _control(5, 0))
     bus.pump()
-    assert closed == []  # ... and its plan has not come yet: the control overtook it
+    assert closed == []  # ... and 1's plan has not come yet: its control overtook it
     bus.publish(keys.tx(1), _plan(1, 1, 0))
     bus.pump()
     assert [m.k for m in closed] == [1]  # nothing is due at step 0: the first deliveries close step 1
@@ -55,11 +56,11 @@ def test_repeated_and_last_step_controls_are_ignored(net) -> None:
     bus, keys, node, closed = net
     steps = node.cfg.steps
     for k in range(steps):
-        for src in node.senders:
-            bus.publish(keys.ctrl(src), _control(src, k))
+        for agent in node.stepping:
+            bus.publish(keys.ctrl(agent), _control(agent, k))
         bus.pump()
     assert [m.k for m in closed] == list(range(1, steps))  # the last step's controls close nothing
-    for src in node.senders:  # a restarted agent's repeat of an old step
-        bus.publish(keys.ctrl(src), _control(src, 3))
+    for agent in node.stepping:  # a restarted agent's repeat of an old step
+        bus.publish(keys.ctrl(agent), _control(agent, 3))
     bus.pump()
     assert len(closed) == steps - 1 and node.status().counters["rejected"] == 0

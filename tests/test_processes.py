@@ -184,10 +184,11 @@ def test_junk_traffic_is_rejected_and_changes_nothing(cli, tmp_path: Path) -> No
                 bus.publish(key, payload)
         assert run.wait(300) == 0, run.output()
     m, clean = _metrics(run_dir), harness_run("paper", "edmpc")[0]
-    # who counts what: the network (tx, clock), agents 2 and 4 (their rx keys), every agent (the clock and the
-    # deliveries keys), the plant (ctrl); the recorder drops junk without a count in metrics.json
+    # who counts what: the network (tx, and the ctrl of every agent on a link), agents 2 and 4 (their rx
+    # keys), every agent (the clock and the deliveries keys), the plant (ctrl); the recorder drops junk without a
+    # count in metrics.json
     by_agents = sum({"rx": 1, "clock": 5, "deliveries": 5}.get(key.split("/")[2], 0) for key, _ in junk)
-    by_others = sum({"tx": 1, "clock": 1, "ctrl": 1}.get(key.split("/")[2], 0) for key, _ in junk)
+    by_others = sum({"tx": 1, "ctrl": 2}.get(key.split("/")[2], 0) for key, _ in junk)
     # network.rejected: the agents' counts and the network's and the plant's
     assert m["network"]["rejected"] == 3 * (by_agents + by_others), {i: a["rejected"] for i, a in m["per_agent"].items()}
     assert m["totals"]["rejected"] == 3 * by_agents
