@@ -79,6 +79,11 @@ def test_a_paced_live_run_gives_the_unpaced_result(cli, tmp_path: Path) -> None:
     plain = cli("up", "--duration", "8", "--quiet", out=tmp_path / "plain")
     assert paced.wait(300) == 0 and plain.wait(300) == 0
     a, b = (json.loads((tmp_path / d / "metrics.json").read_text()) for d in ("paced", "plain"))
-    assert a.pop("timing")["wall_s"] >= 8 / 4 * 0.95  # it was held back
+    # It was held back: the plant integrates the last of the 80 steps no earlier than 80 Δt / 4 = 2 s after the
+    # start, which falls between the orchestrator's t_up and t_end, so startup_s + wall_s bounds it exactly.
+    # wall_s alone starts at the orchestrator's first sight of step 0, which its polling can delay (1.88 s once).
+    timing = a.pop("timing")
+    assert timing["startup_s"] + timing["wall_s"] >= 8 / 4
+    assert timing["wall_s"] >= 8 / 4 - 0.5  # an unpaced 8 s run takes about 0.3 s
     b.pop("timing")
     assert a == b
