@@ -40,7 +40,10 @@ class AgentNode:
         self._states: dict[int, np.ndarray] = {}  # step -> ξ_i(k), from the plant's step messages
         # step -> the plans the network delivered for it; nothing is due at step 0 (τ ≥ 1, SPEC section 4)
         self._named: dict[int, set[tuple[int, int]]] = {0: set()} if lockstep else {}
-        self._received: set[tuple[int, int]] = set()
+        # lockstep: (sender, seq) -> a delivered plan, in arrival order, held until the step that names it: the
+        # network closes step k from its senders' controls of k − 1, so a receiver still at k − 1 can be handed
+        # a plan due at k, and must not use it a step early
+        self._held: dict[tuple[int, int], wire.PlanMessage] = {}
         self._k = 0
         bus.subscribe(keys.clock(), self._on_state)
         for n in agent.cfg.in_neighbours:
@@ -67,7 +70,7 @@ class AgentNode:
         if self._rejoining and self.lockstep:
             self._rejoining = False
             self._k = msg.k
-            self._named[msg.k] = set()
+            self._named[msg.k] = set(self._held)  # too late for the account of this step: what came, counts
         if msg.k >= self._k:
             self._states[msg.k] = state
             if self.lockstep:
@@ -81,10 +84,11 @@ class AgentNode:
         except wire.WireError as exc:
             self._reject(key, exc)
             return
-        self._received.add((msg.id, msg.seq))
-        self.agent.receive(plan_from_message(msg))
-        if self.lockstep:  # realtime steps from poll() only: a backlog of plans must not step on stale states
-            self._advance()
+        if not self.lockstep:  # realtime: a plan counts from its arrival (the delay is the wall clock's)
+            self.agent.receive(plan_from_message(msg))
+            return  # and steps from poll() only: a backlog of plans must not step on stale states
+        self._held[(msg.id, msg.seq)] = msg
+        self._advance()
 
     def _on_deliveries(self, key: str, payload: bytes) -> None:
         try:
@@ -110,9 +114,11 @@ class AgentNode:
             return
         while self._k in self._states:
             named = self._named.get(self._k)
-            if named is None or not named <= self._received:
+            if named is None or not named <= self._held.keys():
                 return
             self._named.pop(self._k)
+            for key in [key for key in self._held if key in named]:  # in the order they came
+                self.agent.receive(plan_from_message(self._held.pop(key)))
             self._step(self._k, self._states.pop(self._k))
             self._k += 1
 
@@ -143,7 +149,8 @@ class AgentNode:
             counters={"rejected": self.agent.rejected, "discarded": self.agent.store.discarded,
                       "solver_failures": self.agent.solver_failures,
                       "stale_states_skipped": self.stale_states_skipped,
-                      "states_queued": len(self._states), "deliveries_held": len(self._named)},
+                      "states_queued": len(self._states), "deliveries_held": len(self._named),
+                      "plans_held": len(self._held)},
         )
 
     def close(self) -> None:

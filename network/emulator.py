@@ -1,7 +1,7 @@
 """The network-emulation node: sits on every inter-agent link and delivers each plan after its delay.
 
-In ``lockstep`` the agents' controls of step k − 1 name the plans they broadcast then (or none); once the node
-holds the control of every agent on a link and exactly the plans named, it hands them to the :class:`DelayScheduler`, forwards
+In ``lockstep`` the senders' controls of step k − 1 name the plans they broadcast then (or none); once the node
+holds every sender's control and exactly the plans named, it hands them to the :class:`DelayScheduler`, forwards
 the deliveries due at k on ``rx/<dst>/<src>`` and closes step k with a deliveries message naming them (SPEC
 section 4). It learns this from the controls, not from the plant's next step message, so step k's deliveries go
 out while the plant integrates, not one hop after it. In ``realtime``
@@ -73,10 +73,9 @@ class NetworkNode:
         self.scheduler = DelayScheduler(
             [(link.src, link.dst, parse_profile(link.profile)) for link in cfg.links], cfg.seed, cfg.dt_s
         )
+        # lockstep: only the senders are waited for; a receiver that is still at k − 1 when step k's deliveries
+        # reach it holds them until it steps k (agents.node), so a late receiver delays nobody
         self.senders = sorted({link.src for link in cfg.links})
-        # lockstep: every agent on a link must have stepped k − 1 before step k's deliveries reach it, or a plan
-        # due at k could be used at k − 1 by a receiver that is late (a receiver need not be a sender)
-        self.stepping = sorted({link.src for link in cfg.links} | {link.dst for link in cfg.links})
         self.rejected = 0
         self._plans: dict[tuple[int, int], bytes] = {}  # (src, seq) -> encoded plan, until delivered or dropped
         self._outstanding: dict[tuple[int, int], int] = {}  # (src, seq) -> deliveries still scheduled
@@ -87,8 +86,8 @@ class NetworkNode:
         for src in self.senders:
             bus.subscribe(keys.tx(src), self._on_plan)
         if cfg.clock == "lockstep":
-            for agent in self.stepping:
-                bus.subscribe(keys.ctrl(agent), self._on_control)
+            for src in self.senders:
+                bus.subscribe(keys.ctrl(src), self._on_control)
             self._step = 1  # nothing is due at step 0 (τ ≥ 1): the agents do not wait for its deliveries
 
     def _on_plan(self, key: str, payload: bytes) -> None:
@@ -117,10 +116,9 @@ class NetworkNode:
         self._advance()
 
     def _advance(self) -> None:
-        """Close every step whose agents' controls and named plans are all in hand, in order."""
-        while len(tick := self._ticks.get(self._step, {})) == len(self.stepping):
-            # plans of agents without out-links have nowhere to go
-            named = sorted((src, seq) for src, seq in tick.items() if seq >= 0 and src in self.senders)
+        """Close every step whose senders' controls and named plans are all in hand, in order."""
+        while len(tick := self._ticks.get(self._step, {})) == len(self.senders):
+            named = sorted((src, seq) for src, seq in tick.items() if seq >= 0)
             if any(p not in self._plans for p in named):
                 return
             del self._ticks[self._step]

@@ -1,11 +1,14 @@
-"""The network node in lockstep: it closes step k from the controls of step k − 1 of every agent on a link and the
-plans they name (SPEC section 4), on an in-memory bus."""
+"""The lockstep deliveries, on an in-memory bus: the network node closes step k from the senders' controls of
+step k − 1 and the plans they name (SPEC section 4), and a receiver holds what it is handed for step k until it
+steps k."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+from agents.agent import Agent
+from agents.node import AgentNode
 from network import wire
 from network.bus import InMemoryBus, KeySpace
 from network.emulator import NetworkNode
@@ -33,16 +36,15 @@ def net() -> tuple[InMemoryBus, KeySpace, NetworkNode, list[wire.DeliveriesMessa
     return bus, keys, node, closed
 
 
-def test_a_step_closes_once_every_agent_on_a_link_and_every_named_plan_is_in(net) -> None:
+def test_a_step_closes_once_every_sender_and_every_named_plan_is_in(net) -> None:
     bus, keys, node, closed = net
-    assert node.senders == [1, 2, 3] and node.stepping == [1, 2, 3, 4, 5]  # the paper's tree: 4, 5 only receive
+    assert node.senders == [1, 2, 3]  # the paper's tree: 4 and 5 send to nobody
     bus.publish(keys.ctrl(1), _control(1, 0, plan_seq=1))  # 1 broadcast plan 1 at step 0 ...
-    for agent in (2, 3, 4):
-        bus.publish(keys.ctrl(agent), _control(agent, 0))
+    bus.publish(keys.ctrl(2), _control(2, 0))
+    bus.publish(keys.ctrl(4), _control(4, 0))  # not a sender: not waited for, not even read
     bus.pump()
-    # 5 has not stepped 0: a plan due at step 1 must not reach a receiver that could still use it at step 0
-    assert closed == []
-    bus.publish(keys.ctrl(5), _control(5, 0))
+    assert closed == []  # 3's control of step 0 is missing
+    bus.publish(keys.ctrl(3), _control(3, 0))
     bus.pump()
     assert closed == []  # ... and 1's plan has not come yet: its control overtook it
     bus.publish(keys.tx(1), _plan(1, 1, 0))
@@ -56,11 +58,46 @@ def test_repeated_and_last_step_controls_are_ignored(net) -> None:
     bus, keys, node, closed = net
     steps = node.cfg.steps
     for k in range(steps):
-        for agent in node.stepping:
-            bus.publish(keys.ctrl(agent), _control(agent, k))
+        for src in node.senders:
+            bus.publish(keys.ctrl(src), _control(src, k))
         bus.pump()
     assert [m.k for m in closed] == list(range(1, steps))  # the last step's controls close nothing
-    for agent in node.stepping:  # a restarted agent's repeat of an old step
-        bus.publish(keys.ctrl(agent), _control(agent, 3))
+    for src in node.senders:  # a restarted agent's repeat of an old step
+        bus.publish(keys.ctrl(src), _control(src, 3))
     bus.pump()
     assert len(closed) == steps - 1 and node.status().counters["rejected"] == 0
+
+
+def test_a_late_receiver_holds_a_plan_due_at_k_until_it_steps_k() -> None:
+    """The network closes step 1 from the senders' controls of step 0; a leaf still at step 0 (its state of step 0
+    late) is handed step 1's deliveries first, and must step 0 as if they had not come."""
+    resolved = resolve(load_scenario("paper", delay_profile="none", duration_s=2.0))
+    leaf = next(cfg for cfg in resolved.agents if cfg.id == 4)  # 4 receives from 2, sends to nobody
+    states = {cfg.id: np.asarray(cfg.initial_state, dtype=float) for cfg in resolved.agents}
+
+    def controls_of_step(early_plan: bool) -> list[wire.ControlMessage]:
+        bus, keys = InMemoryBus(), KeySpace("late")
+        AgentNode(Agent(leaf), bus, keys)
+        sent: list[wire.ControlMessage] = []
+        bus.subscribe(keys.ctrl(4), lambda _k, p: sent.append(wire.decode(p, wire.ControlMessage)))
+        plan = wire.decode(_plan(2, 1, 0), wire.PlanMessage)  # all at the origin: used early, it would show
+        clock = [wire.ClockMessage(id=0, seq=k, k=k, vehicles=np.array([4]), states=states[4][None], t_s=0.1 * k)
+                 for k in (0, 1)]
+        if early_plan:  # step 1's deliveries overtake the leaf's state of step 0
+            bus.publish(keys.rx(4, 2), wire.encode(plan))
+            bus.publish(keys.deliveries(), wire.encode(wire.DeliveriesMessage(
+                id=0, seq=1, k=1, delivered=np.array([[2, 4, 1]], dtype=np.int64))))
+        bus.publish(keys.clock(), wire.encode(clock[0]))
+        bus.pump()
+        if not early_plan:
+            bus.publish(keys.rx(4, 2), wire.encode(plan))
+            bus.publish(keys.deliveries(), wire.encode(wire.DeliveriesMessage(
+                id=0, seq=1, k=1, delivered=np.array([[2, 4, 1]], dtype=np.int64))))
+        bus.publish(keys.clock(), wire.encode(clock[1]))
+        bus.pump()
+        return sent
+
+    early, in_order = controls_of_step(True), controls_of_step(False)
+    assert [c.k for c in early] == [c.k for c in in_order] == [0, 1]
+    for a, b in zip(early, in_order):
+        assert np.array_equal(a.thrust, b.thrust) and a.reason == b.reason

@@ -84,8 +84,8 @@ def test_run_rights_give_each_process_exactly_its_keys() -> None:
     network = rights[Identity("network", 0)]
     assert set(network.puts) == {keys.rx(2, 1), keys.rx(3, 1), keys.rx(4, 2), keys.rx(5, 3), keys.deliveries(),
                                  keys.link_records(), keys.status("network", 0)}
-    # lockstep: the controls of every agent on a link (they name the plans broadcast; the network waits for them)
-    assert set(network.subscribes) == {*(keys.tx(i) for i in (1, 2, 3)), *(keys.ctrl(i) for i in range(1, 6)),
+    # lockstep: the senders' controls (they name the plans broadcast; the network waits for them)
+    assert set(network.subscribes) == {*(keys.tx(i) for i in (1, 2, 3)), *(keys.ctrl(i) for i in (1, 2, 3)),
                                        keys.stop()}
     orch = rights[ORCHESTRATOR]
     assert set(orch.serves) == {keys.config(r, i) for r, i in config_slices(_resolved())}
