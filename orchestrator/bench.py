@@ -34,8 +34,8 @@ Sections (each can be skipped with ``--skip``):
   (``--routers-repeats`` of each); ``wall_ratio`` is the two-router median wall time of the stepping phase over
   the one-router median, ``metrics_equal`` whether every run computed the same metrics (``timing`` aside).
 
-Targets (the speed and the scale issues) are reported, never asserted: the exit code is 0 when every section ran, 3 when a run
-failed, 2 on a bad option.
+Targets (the speed and the scale issues) are reported, never asserted: the exit code is 0 when every section ran,
+3 when a run failed, 2 on a bad option.
 """
 
 from __future__ import annotations
@@ -122,7 +122,8 @@ class BenchConfig:
 
 
 QUICK = {"instance_duration_s": 3.0, "run_duration_s": 10.0, "scaling": (5, 10), "scaling_duration_s": 6.0,
-         "scaling_profiles": ("none",), "transport_messages": 200, "routers_repeats": 1, "skip_extra": ("accuracy", "secure")}
+         "scaling_profiles": ("none",), "transport_messages": 200, "routers_repeats": 1,
+         "skip_extra": ("accuracy", "secure")}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

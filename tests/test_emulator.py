@@ -99,5 +99,5 @@ def test_a_late_receiver_holds_a_plan_due_at_k_until_it_steps_k() -> None:
 
     early, in_order = controls_of_step(True), controls_of_step(False)
     assert [c.k for c in early] == [c.k for c in in_order] == [0, 1]
-    for a, b in zip(early, in_order):
+    for a, b in zip(early, in_order, strict=True):
         assert np.array_equal(a.thrust, b.thrust) and a.reason == b.reason

@@ -190,7 +190,8 @@ def test_junk_traffic_is_rejected_and_changes_nothing(cli, tmp_path: Path) -> No
     by_agents = sum({"rx": 1, "clock": 5, "deliveries": 5}.get(key.split("/")[2], 0) for key, _ in junk)
     by_others = sum({"tx": 1, "ctrl": 2}.get(key.split("/")[2], 0) for key, _ in junk)
     # network.rejected: the agents' counts and the network's and the plant's
-    assert m["network"]["rejected"] == 3 * (by_agents + by_others), {i: a["rejected"] for i, a in m["per_agent"].items()}
+    per_agent = {i: a["rejected"] for i, a in m["per_agent"].items()}
+    assert m["network"]["rejected"] == 3 * (by_agents + by_others), per_agent
     assert m["totals"]["rejected"] == 3 * by_agents
     assert m["formation"] == clean["formation"]
     for key in ("solves", "broadcasts", "bytes_sent"):
