@@ -6,16 +6,35 @@
 #
 # EDMPC_BASE_IMAGE replaces the image's base (python:3.11-slim), e.g. one made by docker/base-image.sh.
 # Scenario options go on the orchestrator's command (--scenario, --duration, --seed, --set ...).
+
+# What every service shares (YAML anchors, merged with <<: one block per kind of process, not per process).
+# Every process runs from the one image.
+x-image: &image
+  build:
+    context: ..
+    dockerfile: docker/Dockerfile
+    args:
+      BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
+  image: edmpc-sil:latest
+
+# A process of the run: it joins the router once the router answers, and asks the orchestrator for its slice.
+x-process: &process
+  <<: *image
+  depends_on:
+    router:
+      condition: service_healthy
+
+# An agent: the agents share the compiled MPC Jacobians (the jit-cache volume).
+x-agent: &agent
+  <<: *process
+  volumes:
+    - jit-cache:/root/.cache/edmpc-sil
+
 services:
   # The run's Zenoh router: eclipse-zenoh in router mode, the same build as every client; it ends by
   # itself a moment after the orchestrator has left.
   router:
-    build:
-      context: ..
-      dockerfile: docker/Dockerfile
-      args:
-        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
-    image: edmpc-sil:latest
+    <<: *image
     command: ["orchestrator.router", "--listen", "tcp/0.0.0.0:7447", "--run", "sil"]
     healthcheck:
       test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 1).close()"]
@@ -26,16 +45,8 @@ services:
   # Serves every process its slice of the scenario, waits for all of them, records, stops, reports.
   # Run folders: runs/<UTC time>-paper-edmpc/ in the repository (the ../runs volume).
   orchestrator:
-    build:
-      context: ..
-      dockerfile: docker/Dockerfile
-      args:
-        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
-    image: edmpc-sil:latest
+    <<: *process
     command: ["orchestrator", "up", "--plant", "sim", "--clock", "lockstep", "--connect", "tcp/router:7447", "--run-id", "sil", "--external", "agent:1,agent:2,agent:3,agent:4,agent:5,network:0,plant:0"]
-    depends_on:
-      router:
-        condition: service_healthy
     volumes:
       - ${EDMPC_RUNS:-../runs}:/app/runs
     # --exit-code-from stops every container once one has ended: the orchestrator defers that SIGTERM
@@ -43,99 +54,32 @@ services:
     stop_grace_period: 60s
 
   network:
-    build:
-      context: ..
-      dockerfile: docker/Dockerfile
-      args:
-        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
-    image: edmpc-sil:latest
+    <<: *process
     command: ["network", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120"]
-    depends_on:
-      router:
-        condition: service_healthy
 
   plant:
-    build:
-      context: ..
-      dockerfile: docker/Dockerfile
-      args:
-        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
-    image: edmpc-sil:latest
+    <<: *process
     command: ["plant", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120"]
-    depends_on:
-      router:
-        condition: service_healthy
 
   agent-1:
-    build:
-      context: ..
-      dockerfile: docker/Dockerfile
-      args:
-        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
-    image: edmpc-sil:latest
+    <<: *agent
     command: ["agents", "--id", "1", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120"]
-    depends_on:
-      router:
-        condition: service_healthy
-    volumes:
-      - jit-cache:/root/.cache/edmpc-sil
 
   agent-2:
-    build:
-      context: ..
-      dockerfile: docker/Dockerfile
-      args:
-        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
-    image: edmpc-sil:latest
+    <<: *agent
     command: ["agents", "--id", "2", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120"]
-    depends_on:
-      router:
-        condition: service_healthy
-    volumes:
-      - jit-cache:/root/.cache/edmpc-sil
 
   agent-3:
-    build:
-      context: ..
-      dockerfile: docker/Dockerfile
-      args:
-        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
-    image: edmpc-sil:latest
+    <<: *agent
     command: ["agents", "--id", "3", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120"]
-    depends_on:
-      router:
-        condition: service_healthy
-    volumes:
-      - jit-cache:/root/.cache/edmpc-sil
 
   agent-4:
-    build:
-      context: ..
-      dockerfile: docker/Dockerfile
-      args:
-        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
-    image: edmpc-sil:latest
+    <<: *agent
     command: ["agents", "--id", "4", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120"]
-    depends_on:
-      router:
-        condition: service_healthy
-    volumes:
-      - jit-cache:/root/.cache/edmpc-sil
 
   agent-5:
-    build:
-      context: ..
-      dockerfile: docker/Dockerfile
-      args:
-        BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
-    image: edmpc-sil:latest
+    <<: *agent
     command: ["agents", "--id", "5", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120"]
-    depends_on:
-      router:
-        condition: service_healthy
-    volumes:
-      - jit-cache:/root/.cache/edmpc-sil
 
-# The agents share the compiled MPC Jacobians: the first compiles, the others wait on its lock.
 volumes:
   jit-cache:

@@ -1,10 +1,9 @@
 """docker/ without Docker: the compose files and the Dockerfile checked, the sim compose's command lines run.
 
-There is no Docker engine on the test machines. The unit tests parse both compose files (with the small YAML
-subset parser below: the files are written in that subset so that no YAML library is needed) and check every
-command of ours with the real argument parser of its module, the wiring between the services, and the
-Dockerfile against pyproject. The integration test runs the command lines of ``compose.sim.yaml`` as
-processes on the loopback, the router's address translated from ``router`` to 127.0.0.1.
+The unit tests need no Docker engine. They parse both compose files (PyYAML, which merges the files' anchors
+as Compose does) and check every command of ours with the real argument parser of its module, the wiring
+between the services, and the Dockerfile against pyproject. The integration test runs the command lines of
+``compose.sim.yaml`` as processes on the loopback, the router's address translated from ``router`` to 127.0.0.1.
 """
 
 from __future__ import annotations
@@ -12,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -21,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import yaml
 
 from network.bus import free_tcp_port
 from network.runtime import process_parser
@@ -38,123 +37,14 @@ BUILD = {"context": "..", "dockerfile": "docker/Dockerfile",
          "args": {"BASE_IMAGE": "${EDMPC_BASE_IMAGE:-python:3.11-slim}"}}
 
 
-# ---------------------------------------------------------------------------------------------------------
-# The YAML subset the compose files are written in
-
-
-class YamlSubsetError(ValueError):
-    """A line outside the subset (so a file cannot drift past what these tests understand)."""
-
-
-_KEY = re.compile(r"^[A-Za-z0-9_.-]+$")
-
-
-def _scalar(text: str, where: str) -> Any:
-    if text.startswith(("[", '"')):
-        try:
-            value = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise YamlSubsetError(f"{where}: not a JSON flow value: {text!r} ({exc})") from None
-        if isinstance(value, list) and not all(isinstance(v, str) for v in value):
-            raise YamlSubsetError(f"{where}: flow lists hold strings only: {text!r}")
-        return value
-    if re.fullmatch(r"-?[0-9]+", text):
-        return int(text)
-    if text[0] in "{&*|>'!%@`-?" or " #" in text or ": " in text or text.endswith(":"):
-        raise YamlSubsetError(f"{where}: outside the subset: {text!r}")
-    if text in ("true", "false"):
-        return text == "true"
-    return text
-
-
-def load_yaml_subset(text: str) -> Any:
-    """Parse block mappings, block sequences of scalars, JSON flow lists and strings, plain scalars.
-
-    Comments only on lines of their own; two-space indentation steps are not required but must nest.
-
-    Raises:
-        YamlSubsetError: naming the line.
-    """
-    lines = []
-    for n, raw in enumerate(text.splitlines(), 1):
-        if "\t" in raw:
-            raise YamlSubsetError(f"line {n}: tab")
-        stripped = raw.strip()
-        if stripped and not stripped.startswith("#"):
-            lines.append((n, len(raw) - len(raw.lstrip(" ")), stripped))
-
-    def block(i: int, indent: int) -> tuple[Any, int]:
-        if lines[i][2].startswith("- "):
-            items = []
-            while i < len(lines) and lines[i][1] == indent and lines[i][2].startswith("- "):
-                items.append(_scalar(lines[i][2][2:].strip(), f"line {lines[i][0]}"))
-                i += 1
-            if i < len(lines) and lines[i][1] > indent:
-                raise YamlSubsetError(f"line {lines[i][0]}: sequences hold scalars only")
-            return items, i
-        mapping: dict[str, Any] = {}
-        while i < len(lines) and lines[i][1] == indent:
-            n, _, content = lines[i]
-            key, sep, rest = content.partition(":")
-            if not sep or not _KEY.match(key) or (rest and not rest.startswith(" ")):
-                raise YamlSubsetError(f"line {n}: not KEY: VALUE: {content!r}")
-            if key in mapping:
-                raise YamlSubsetError(f"line {n}: duplicate key {key!r}")
-            rest = rest.strip()
-            if rest:
-                mapping[key], i = _scalar(rest, f"line {n}"), i + 1
-            elif i + 1 < len(lines) and lines[i + 1][1] > indent:
-                mapping[key], i = block(i + 1, lines[i + 1][1])
-            else:
-                mapping[key], i = None, i + 1
-        if i < len(lines) and lines[i][1] > indent:
-            raise YamlSubsetError(f"line {lines[i][0]}: unexpected indentation")
-        return mapping, i
-
-    if not lines:
-        return None
-    value, i = block(0, lines[0][1])
-    if i != len(lines):
-        raise YamlSubsetError(f"line {lines[i][0]}: indentation does not match any open block")
-    return value
-
-
 def compose(name: str) -> dict[str, Any]:
-    data = load_yaml_subset((DOCKER / name).read_text())
+    data = yaml.safe_load((DOCKER / name).read_text())  # merges the anchors' <<: as Compose does
     assert isinstance(data, dict) and isinstance(data.get("services"), dict), name
     return data
 
 
 def ours(data: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return {name: svc for name, svc in data["services"].items() if svc.get("image") == OUR_IMAGE}
-
-
-@pytest.mark.unit
-def test_yaml_subset_parser() -> None:
-    text = """
-# a comment
-name: x
-services:
-  a:
-    command: ["python", "-m", "x"]
-    retries: 3
-    flag: true
-    empty:
-    list:
-      - one
-      - "two"
-  b:
-    image: img:1.0
-"""
-    assert load_yaml_subset(text) == {
-        "name": "x",
-        "services": {"a": {"command": ["python", "-m", "x"], "retries": 3, "flag": True, "empty": None,
-                           "list": ["one", "two"]}, "b": {"image": "img:1.0"}},
-    }
-    for bad in ("a: &anchor 1", "a: {b: 1}", "a: 1 # inline", "a:\n  - b: 1", "a: 1\na: 2",
-                "a:\n    b: 1\n  c: 2", "a: |", "- a\nb: 1", "a: [1, 2]", "a:\n  - - b"):
-        with pytest.raises(YamlSubsetError):
-            load_yaml_subset(bad)
 
 
 # ---------------------------------------------------------------------------------------------------------
