@@ -4,6 +4,8 @@
 #
 #   EDMPC_PX4_SITL=/path/to/px4-sitl docker compose -f docker/compose.yaml up --build --exit-code-from orchestrator
 #
+# EDMPC_REALTIME_FACTOR (default 1.0) is the run's realtime.factor: 0.5 on a 2-core machine.
+#
 # Vehicle i <-> service px4-i <-> PX4 instance i-1 (MAV_SYS_ID i) <-> MAVLink UDP 14540+i-1 on the plant
 # (udpin://0.0.0.0:14540+i-1, the scenario's plant.px4.system_address_base plus i-1). See docker/README.md.
 
@@ -57,7 +59,9 @@ services:
   # Run folders: runs/<UTC time>-paper-edmpc/ in the repository (the ../runs volume).
   orchestrator:
     <<: *process
-    command: ["orchestrator", "up", "--plant", "px4", "--clock", "realtime", "--connect", "tcp/router:7447", "--run-id", "sil", "--external", "agent:1,agent:2,agent:3,agent:4,agent:5,network:0,plant:0"]
+    # EDMPC_REALTIME_FACTOR below 1 flies slower than the wall clock (PX4_SIM_SPEED_FACTOR too), for a machine
+    # that cannot keep real time with five autopilots (2 cores: 0.5, see README)
+    command: ["orchestrator", "up", "--plant", "px4", "--clock", "realtime", "--set", "realtime.factor=${EDMPC_REALTIME_FACTOR:-1.0}", "--connect", "tcp/router:7447", "--run-id", "sil", "--external", "agent:1,agent:2,agent:3,agent:4,agent:5,network:0,plant:0"]
     volumes:
       - ${EDMPC_RUNS:-../runs}:/app/runs
     # --exit-code-from stops every container once one has ended: the orchestrator defers that SIGTERM

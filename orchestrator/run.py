@@ -312,6 +312,9 @@ def execute(req: RunRequest) -> RunOutcome:
     return RunOutcome(code, run_dir, status, metrics, result.recording, result.failure)
 
 
+MISSED_DEADLINES_HINT = 0.05  # realtime: beyond this share of missed deadlines the summary names the way out
+
+
 def summary(outcome: RunOutcome) -> str:
     """A few lines for the terminal."""
     m = outcome.metrics
@@ -329,6 +332,11 @@ def summary(outcome: RunOutcome) -> str:
         timing = m["timing"]
         lines.append(f"  wall {timing.get('wall_s') or 0:.1f} s, start-up {timing.get('startup_s') or 0:.1f} s; "
                      f"report: {outcome.run_dir / 'report.md'}")
+        deadlines = m.get("steps", 0) * len(outcome.recording.info.vehicle_ids)
+        if outcome.recording.info.clock == "realtime" and t["deadline_misses"] > MISSED_DEADLINES_HINT * deadlines:
+            # the usual cause on a small machine (five PX4 SIH instances take a core of two): say the way out
+            lines.append(f"  {t['deadline_misses']} of {deadlines} deadlines missed: this machine did not keep real "
+                         "time; a lower realtime.factor (--set realtime.factor=0.5) gives every step more wall time")
     return "\n".join(lines)
 
 

@@ -16,6 +16,15 @@ from typing import Any
 
 import pytest
 
+# The realtime factor of the five-vehicle PX4 flights (realtime.factor, PX4_SIM_SPEED_FACTOR). Five PX4 SIH
+# instances take about 21 % of a core each on the 2-core test machines (two thirds of it kernel time, their timers:
+# `python -m orchestrator up --plant px4 ...` under psutil; 7 % when the build was made), and the run's own processes
+# about one core more at 1x: the flight cannot keep real time there. Measured at 1x on 2 cores: 420-727 of 750
+# deadlines missed and the formation diverged in 6 of 6 runs, on main and on the commit whose CI flew it the day
+# before. At half speed every step has twice its wall time (16 of 750 missed, within [-0.44, +0.77] m). With 4
+# cores or more, the flights are made at 1x.
+PX4_FIVE_REALTIME_FACTOR = 1.0 if len(os.sched_getaffinity(0)) >= 4 else 0.5
+
 
 def pid_alive(pid: int) -> bool:
     """Whether a process with this pid exists (and is not a zombie)."""

@@ -174,8 +174,12 @@ def test_the_two_runs_differ_only_in_plant_and_clock() -> None:
     for name in sim:
         a, b = px4[name], sim[name]
         if name == "orchestrator":
+            # and the PX4 run's realtime factor, which a machine that cannot keep real time lowers
+            factor = a["command"].index("realtime.factor=${EDMPC_REALTIME_FACTOR:-1.0}")
+            assert a["command"][factor - 1] == "--set"
+            a_command = a["command"][:factor - 1] + a["command"][factor + 1:]
             strip = {"px4", "sim", "realtime", "lockstep"}
-            assert [x for x in a["command"] if x not in strip] == [x for x in b["command"] if x not in strip]
+            assert [x for x in a_command if x not in strip] == [x for x in b["command"] if x not in strip]
         else:
             assert a == b, name
 

@@ -28,6 +28,7 @@ from typing import Any
 import pytest
 
 from orchestrator.px4_sitl import default_build
+from tests.conftest import PX4_FIVE_REALTIME_FACTOR
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
@@ -168,7 +169,7 @@ def test_sim_compose_run_equals_the_plain_run(project, cli, tmp_path: Path) -> N
 @pytest.mark.skipif(PX4_BUILD is None, reason="no PX4 SITL build at ../shared/px4-sitl or $EDMPC_PX4_SITL")
 def test_px4_compose_flies_the_formation_on_five_autopilot_containers(project, tmp_path: Path) -> None:
     """docker/compose.yaml: five PX4 SITL containers from the mounted build, the px4 plant on the wall clock."""
-    px4 = project("compose.yaml", EDMPC_PX4_SITL=str(PX4_BUILD))
+    px4 = project("compose.yaml", EDMPC_PX4_SITL=str(PX4_BUILD), EDMPC_REALTIME_FACTOR=str(PX4_FIVE_REALTIME_FACTOR))
     up = px4.compose("up", "--build", "--exit-code-from", "orchestrator", timeout_s=1800)
     if up.returncode != 0 and "Preflight Fail: No valid data from Baro" in up.stdout and "not reached" in up.stdout:
         # Seen once in four runs here: one SIH instance that never published sensor data (PX4's own pre-flight

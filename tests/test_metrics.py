@@ -299,3 +299,22 @@ def test_plots_and_reports(tmp_path: Path) -> None:
     for name in COMPARISON_FIGURES:
         assert f"]({name})" in comparison and (tmp_path / "cmp" / name).stat().st_size > 1000
     assert len(overlay_plots({"a": rec}, tmp_path / "one")) == 3
+
+
+@pytest.mark.parametrize(("clock", "misses", "hinted"), [("realtime", 76, True), ("realtime", 75, False),
+                                                         ("lockstep", 500, False)])
+def test_the_summary_names_the_way_out_when_a_realtime_run_misses_its_deadlines(clock: str, misses: int,
+                                                                               hinted: bool) -> None:
+    """Beyond 5 % of its deadlines missed, a realtime run did not keep real time: the summary says so, and how."""
+    from orchestrator.run import RunOutcome, summary
+    from orchestrator.scenario import load_scenario, resolve
+
+    info = resolve(load_scenario("paper", clock=clock, duration_s=60.0)).info
+    keep = {"distance_error_min_m": 0.0, "distance_error_max_m": 0.1, "distance_error_rms_m": 0.05,
+            "shape_error_max_m": 0.1}
+    metrics = {"steps": info.steps, "formation": keep, "min_separation_m": 1.0, "timing": {},
+               "totals": {"solves": 1, "broadcasts": 1, "bytes_sent": 1, "solver_failures": 0,
+                          "deadline_misses": misses}}
+    text = summary(RunOutcome(0, Path("run"), "completed", metrics, Recording(info), None))
+    assert info.steps * 5 == 1500 and ("deadlines missed" in text) is hinted, text
+    assert ("--set realtime.factor=0.5" in text) is hinted

@@ -23,7 +23,7 @@ from orchestrator.px4_sitl import autopilots, default_build
 from plant.config import PlantConfig, Px4Config, VehicleSpec
 from plant.model import load_airframe
 from plant.px4 import Px4Error, Px4Plant
-from tests.conftest import pid_alive, wait_for
+from tests.conftest import PX4_FIVE_REALTIME_FACTOR, pid_alive, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 BUILD = default_build(ROOT)
@@ -151,7 +151,8 @@ def test_paper_scenario_flies_on_five_px4_autopilots_started_by_up(cli, tmp_path
     first = free_instances(5)
     run_dir = tmp_path / "px4run"
     up = cli("up", "--plant", "px4", "--px4-sitl", str(BUILD), "--duration", "30", "--quiet",
-             "--set", f'px4.system_address_base="udpin://0.0.0.0:{14540 + first}"', out=run_dir)
+             "--set", f'px4.system_address_base="udpin://0.0.0.0:{14540 + first}"',
+             "--set", f"realtime.factor={PX4_FIVE_REALTIME_FACTOR}", out=run_dir)
     code = up.wait(600)
     out = up.output()
     assert code == 0, out
