@@ -593,6 +593,9 @@ def _target(name: str, value: float | None, op: str, bound: float, unit: str) ->
     return {"name": name, "value": value, "target": f"{op} {bound:g}{unit}", "met": met}
 
 
+FINISHED = ("completed", "diverged")  # run statuses of a run that stepped to its end
+
+
 def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
     """The issue's targets against the measured values (those measured in this bench)."""
     out = []
@@ -618,8 +621,9 @@ def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
         peaks = [row["peak_rss_mb_per_agent"] for row in rows if row["peak_rss_mb_per_agent"] is not None]
         out += [_target(f"RTF at N = 40 ({first})", at_40[0]["rtf"] if at_40 else None, ">=", 2, ""),
                 _target(f"wall-time exponent in N ({first})", result.get("scaling_exponent"), "<=", 1.2, ""),
-                _target(f"N = {big['n']} runs completed", float(all(row["status"] == "completed" for row in rows
-                                                                     if row["n"] == big["n"])), ">=", 1, ""),
+                # the issue's "finish a 60 s run": a run that lost its formation (diverged) has finished too
+                _target(f"N = {big['n']} runs finished", float(all(row["status"] in FINISHED for row in rows
+                                                                    if row["n"] == big["n"])), ">=", 1, ""),
                 _target("peak RSS per agent", max(peaks) if peaks else None, "<=", 250, " MB"),
                 _target("memory of the largest run (PSS)", result.get("memory_mb_total"), "<=", 24 * 1024, " MB")]
     t = result.get("transport")

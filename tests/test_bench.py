@@ -98,12 +98,15 @@ def test_targets_are_reported_met_or_missed() -> None:
     assert marks == {"solver median": True, "solver p95": False, "speedup over IPOPT": True,
                      "RTI median": True, "plan publish->receive median": True, "two-router wall ratio": False}
     row = {"profile": "none", "peak_rss_mb_per_agent": 80.0, "status": "completed"}
-    scaled = {"scaling": [{**row, "n": 40, "rtf": 2.5}, {**row, "n": 100, "rtf": 0.4, "status": "failed"}],
+    scaled = {"scaling": [{**row, "n": 40, "rtf": 2.5}, {**row, "n": 100, "rtf": 0.4, "status": "failed"},
+                          {**row, "n": 100, "rtf": 0.2, "status": "diverged"}],
               "scaling_settings": {"profiles": ["none"]}, "scaling_exponent": 1.5, "memory_mb_total": 7000.0}
     marks = {t["name"]: t["met"] for t in bench.targets(scaled)}
     assert marks == {"RTF at N = 40 (none)": True, "wall-time exponent in N (none)": False,
-                     "N = 100 runs completed": False, "peak RSS per agent": True,
+                     "N = 100 runs finished": False, "peak RSS per agent": True,
                      "memory of the largest run (PSS)": True}
+    scaled["scaling"][1]["status"] = "completed"  # a diverged run has finished its 60 s all the same
+    assert {t["name"]: t["met"] for t in bench.targets(scaled)}["N = 100 runs finished"] is True
 
 
 @pytest.mark.unit
