@@ -42,15 +42,17 @@ class EventTrigger:
         self.cfg = cfg
         self.threshold = cfg.threshold(horizon_s)
         self._errors: deque[float] = deque(maxlen=cfg.measured.window_steps if cfg.measured else 1)
+        self._calm = 0.0
 
     def observe(self, one_step_error: float) -> None:
         """Record δ(k) = ‖ξ̄(k) − f(ξ̄(k−1), F(k−1))‖, the disturbance seen over the last step."""
         self._errors.append(one_step_error)
+        self._calm = float(np.median(self._errors))  # once a step: the level, the neighbour test and δ̂ read it
 
     @property
     def calm(self) -> float:
         """The median one-step error δ observed in the window (0 before the first)."""
-        return float(np.median(self._errors)) if self._errors else 0.0
+        return self._calm
 
     def disturbance(self, one_step_error: np.ndarray) -> np.ndarray:
         """The one-step error if it stands out of calm flight (above ``disturbance_gain`` × median δ), else 0."""
