@@ -23,7 +23,9 @@ import pytest
 # deadlines missed and the formation diverged in 6 of 6 runs, on main and on the commit whose CI flew it the day
 # before. At half speed every step has twice its wall time (16 of 750 missed, within [-0.44, +0.77] m). With 4
 # cores or more, the flights are made at 1x.
-PX4_FIVE_REALTIME_FACTOR = 1.0 if len(os.sched_getaffinity(0)) >= 4 else 0.5
+# (the cores this process may use; macOS has no sched_getaffinity, so there all of them)
+_CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+PX4_FIVE_REALTIME_FACTOR = 1.0 if _CORES >= 4 else 0.5
 
 
 def pid_alive(pid: int) -> bool:
