@@ -16,9 +16,9 @@ from typing import Any, ClassVar, get_type_hints
 import msgpack
 import numpy as np
 
-VERSION = 4  # 2: the control message carries the plan's prediction; 3: telemetry carries the agent's mode;
+VERSION = 5  # 2: the control message carries the plan's prediction; 3: telemetry carries the agent's mode;
 # 4: one message a step each way: the clock carries every state, the control the step's telemetry, and the
-# network learns the plans broadcast from the controls
+# network learns the plans broadcast from the controls; 5: the clock carries the measured states beside the true ones
 MAX_MESSAGE_BYTES = 1 << 20  # 1 MiB: a plan of 5 vehicles is about 7 kB
 MAX_ARRAY_ELEMENTS = 1 << 16
 MAX_STRING = 4096
@@ -86,23 +86,30 @@ class ClockMessage(Message):
 
     Attributes:
         vehicles: (n,) the vehicle ids, in the plant's order.
-        states: (n, 12) their states ξ_i(k), row by row.
+        states: (n, 12) their true states ξ_i(k), row by row (what the metrics score).
+        measured: (n, 12) what each vehicle's agent measures where that is not the truth (PX4's estimate in the
+            ``hil`` plant), or no rows: the agents measure ``states``.
         t_s: simulated time of step k (s).
     """
 
     TYPE: ClassVar[str] = "clock"
     vehicles: np.ndarray = _array((None,), "<i8")
     states: np.ndarray = _array((None, 12))
+    measured: np.ndarray = _array((None, 12), empty=True)
     t_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.states.shape[0] != self.vehicles.shape[0]:
             raise WireError(f"clock: {self.states.shape[0]} states for {self.vehicles.shape[0]} vehicles")
+        if self.measured.shape[0] not in (0, self.vehicles.shape[0]):
+            raise WireError(f"clock: {self.measured.shape[0]} measured states for {self.vehicles.shape[0]} vehicles")
 
     def state_of(self, vehicle: int) -> np.ndarray | None:
-        """ξ_i(k) of ``vehicle``, or None if the message has no row for it."""
+        """ξ_i(k) of ``vehicle`` as its agent measures it, or None if the message has no row for it."""
         rows = np.flatnonzero(self.vehicles == vehicle)
-        return self.states[rows[0]] if rows.size else None
+        if not rows.size:
+            return None
+        return self.measured[rows[0]] if self.measured.shape[0] else self.states[rows[0]]
 
 
 @dataclass(frozen=True, kw_only=True)

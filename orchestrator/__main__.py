@@ -22,10 +22,13 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="paper", help="scenario name or TOML path (default: paper)")
     p.add_argument("--plant", choices=["sim", "px4"], help="plant backend (default: the scenario's, sim)")
     p.add_argument("--clock", choices=["lockstep", "realtime"],
-                   help="clock (default: the scenario's, lockstep; realtime with --plant px4)")
+                   help="clock (default: the scenario's, lockstep; realtime with --px4-simulator sih)")
     p.add_argument("--px4-sitl", metavar="DIR", type=Path,
                    help="with --plant px4: start one PX4 SITL per vehicle from this build folder (bin/px4, etc/); "
                         "without it, connect to autopilots that run already")
+    p.add_argument("--px4-simulator", choices=["hil", "sih"],
+                   help="with --plant px4: hil (default: the testbed is PX4's simulator, lockstep, the paper's "
+                        "airframe) or sih (PX4's own SIH physics and vehicle, on the wall clock)")
     p.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's, 60)")
     p.add_argument("--seed", type=int, help="seed (default: the scenario's, 0)")
     p.add_argument("--delay-profile", metavar="LAW[+LOSS]", help="replaces network.profile, e.g. uniform:min=1,max=4")
@@ -111,17 +114,26 @@ def _load(ns: argparse.Namespace, controller: str | None) -> Scenario:
         overrides += (f"deployment.routers={ns.routers}",)
     if ns.px4_sitl is not None:
         overrides += (f"px4.sitl_dir={json.dumps(str(ns.px4_sitl))}",)  # a TOML string literal
-    clock = ns.clock or ("realtime" if ns.plant == "px4" else None)  # PX4 SITL runs on the wall clock
-    return load_scenario(ns.scenario, overrides, ns.delay_profile, controller=controller,
-                         seed=ns.seed, duration_s=ns.duration, plant=ns.plant, clock=clock)
+    if getattr(ns, "px4_simulator", None) is not None:
+        overrides += (f"px4.simulator={json.dumps(ns.px4_simulator)}",)
+
+    def load(clock: str | None) -> Scenario:
+        return load_scenario(ns.scenario, overrides, ns.delay_profile, controller=controller,
+                             seed=ns.seed, duration_s=ns.duration, plant=ns.plant, clock=clock)
+
+    sc = load(ns.clock)
+    if ns.clock is None and sc.plant == "px4" and sc.px4.simulator == "sih":
+        sc = load("realtime")  # PX4's SIH physics runs on the wall clock
+    return sc
 
 
 def _check_plant(sc: Scenario) -> None:
     """What can be said of the plant before anything starts (exit 2 naming the option)."""
     from orchestrator.px4_sitl import check_build
 
-    if sc.plant == "px4" and sc.clock == "lockstep":
-        raise ConfigError("clock", "the px4 plant needs --clock realtime (PX4 SITL runs on the wall clock)")
+    if sc.plant == "px4" and sc.px4.simulator == "sih" and sc.clock == "lockstep":
+        raise ConfigError("clock", "--px4-simulator sih needs --clock realtime (PX4's SIH physics runs on the wall "
+                                   "clock)")
     if sc.px4.sitl_dir:
         if sc.plant != "px4":
             raise ConfigError("--px4-sitl", "starts PX4 autopilots: it needs --plant px4")

@@ -41,12 +41,14 @@ from network.runtime import (
     process_parser,
 )
 from plant.config import PlantConfig
-from plant.px4 import autopilot_parameters, instance_of, validate
+from plant.px4.params import autopilot_parameters, instance_of, validate
 
 log = logging.getLogger(__name__)
 
 MAX_INSTANCE = 9  # px4-rc.mavlink: instances above 9 share the offboard port 14549
-SIM_MODEL = "sihsim_quadx"  # airframe 10040: the quadrotor X of PX4's built-in SIH simulator
+SIH_MODEL = "sihsim_quadx"  # airframe 10040: the quadrotor X of PX4's built-in SIH simulator
+HIL_MODEL = "none_iris"  # airframe 10016, no physics of its own: PX4 starts simulator_mavlink (plant.px4.hil);
+# the geometry and gains of the airframe the MPC plans with come in PX4_PARAM_* (plant.px4.params)
 
 
 @dataclass(frozen=True)
@@ -105,10 +107,13 @@ def autopilots(folder: Path, run_dir: Path, plant: PlantConfig) -> list[Autopilo
     """
     folder = check_build(folder)
     bin_dir = link_binaries(folder, run_dir / "px4")
-    env = {"PX4_SIM_MODEL": SIM_MODEL, "PX4_SIMULATOR": "sihsim"}
-    # the testbed's parameters from the start: some (the IMU rate) take effect only at boot
+    hil = plant.px4.simulator == "hil"
+    env = {"PX4_SIM_MODEL": HIL_MODEL} if hil else {"PX4_SIM_MODEL": SIH_MODEL, "PX4_SIMULATOR": "sihsim"}
+    if hil and plant.px4.simulator_host not in ("127.0.0.1", "0.0.0.0", "localhost"):
+        env["PX4_SIM_HOSTNAME"] = plant.px4.simulator_host  # the plant on another host (a container)
+    # the testbed's parameters from the start: some (the IMU rate, the rotor geometry) take effect only at boot
     env.update({f"PX4_PARAM_{name}": f"{value}" for name, value in autopilot_parameters(plant).items()})
-    if plant.realtime_factor != 1.0:
+    if plant.realtime_factor != 1.0 and not (hil and plant.clock == "lockstep"):
         # rcS scales PX4's own loss timeouts with it too (COM_OF_LOSS_T, COM_DL_LOSS_T)
         env["PX4_SIM_SPEED_FACTOR"] = f"{plant.realtime_factor:g}"
     out = []

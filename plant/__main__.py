@@ -15,10 +15,14 @@ from plant.sim import PlantBackend, SimPlant
 
 def make_backend(cfg: PlantConfig) -> PlantBackend:
     """The backend named by the config."""
-    if cfg.backend == "px4":
-        from plant.px4 import Px4Plant  # MAVSDK is imported only when PX4 is used
+    if cfg.backend == "px4":  # MAVSDK and pymavlink are imported only when PX4 is used
+        if cfg.px4.simulator == "hil":
+            from plant.px4.hil import HilPlant
 
-        return Px4Plant(cfg)
+            return HilPlant(cfg)
+        from plant.px4.sih import SihPlant
+
+        return SihPlant(cfg)
     return SimPlant(cfg)
 
 

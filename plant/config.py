@@ -7,6 +7,7 @@ from typing import Literal
 
 from common.config import check
 from plant.model import NX, Airframe
+from plant.px4.sensors import SensorConfig
 
 Clock = Literal["lockstep", "realtime"]
 Backend = Literal["sim", "px4"]
@@ -66,6 +67,7 @@ class VehicleSpec:
 
 
 Setpoint = Literal["position", "position-velocity", "attitude"]
+Simulator = Literal["hil", "sih"]
 
 
 @dataclass(frozen=True)
@@ -73,6 +75,15 @@ class Px4Config:
     """PX4 SITL backend settings (one PX4 instance per vehicle).
 
     Attributes:
+        simulator: whose physics PX4 flies: ``hil`` (the testbed is PX4's simulator over ``simulator_mavlink``:
+            PX4 flies the airframe the MPC plans with, on the lockstep clock, ``plant.px4.hil``) or ``sih`` (PX4's
+            own SIH physics and vehicle, on the wall clock, ``plant.px4.sih``).
+        sensors: ``hil``: the sensors PX4 is served (``plant/px4/sensors.toml`` presets, EKF2 told the same).
+        simulator_host: ``hil``: the address the plant listens on for PX4's simulator links.
+        simulator_port_offset: ``hil``: PX4 instance n connects to TCP port 4560 + n + this offset (PX4's own
+            start-up script sets 4560 + n; an offset needs a PX4 started with its port moved).
+        autopilot_timeout_s: ``hil``: wall-clock time a PX4 may take to answer its sensors or send its estimate
+            before the run fails naming it (s).
         system_address_base: MAVSDK address of vehicle 1; vehicle i uses port base + i − 1, which PX4 SITL
             instance ``port − 14540`` sends to (``up --px4-sitl`` starts those instances).
         takeoff_altitude_m: altitude reached by PX4's own takeoff before offboard control starts (m).
@@ -104,9 +115,15 @@ class Px4Config:
     telemetry_timeout_s: float = 2.0
     parameters: dict[str, int | float] = field(default_factory=dict)
     sitl_dir: str = ""
+    simulator: Simulator = "hil"
+    sensors: SensorConfig = field(default_factory=SensorConfig)
+    simulator_host: str = "127.0.0.1"
+    simulator_port_offset: int = 0
+    autopilot_timeout_s: float = 10.0
 
     def __post_init__(self) -> None:
-        for name in ("takeoff_altitude_m", "connect_timeout_s", "setpoint_rate_hz", "telemetry_timeout_s"):
+        for name in ("takeoff_altitude_m", "connect_timeout_s", "setpoint_rate_hz", "telemetry_timeout_s",
+                     "autopilot_timeout_s"):
             value = getattr(self, name)
             check(value > 0, name, f"must be positive, got {value}")
         check(self.setpoint_lead_s >= 0, "setpoint_lead_s", f"must be >= 0, got {self.setpoint_lead_s}")
@@ -161,4 +178,9 @@ class PlantConfig:
         check(self.lockstep_pace >= 0, "lockstep_pace", f"must be >= 0, got {self.lockstep_pace}")
         check(self.failsafe_after_steps >= 0, "failsafe_after_steps", f"must be >= 0, got {self.failsafe_after_steps}")
         check(len(self.vehicles) >= 1, "vehicles", "needs at least one vehicle")
-        check(not (self.backend == "px4" and self.clock == "lockstep"), "clock", "the px4 backend needs realtime")
+        check(not (self.backend == "px4" and self.px4.simulator == "sih" and self.clock == "lockstep"), "clock",
+              "PX4's SIH physics runs on the wall clock: px4.simulator = \"sih\" needs clock = \"realtime\"")
+        if self.backend == "px4" and self.px4.simulator == "hil":
+            periods = self.dt_s * self.px4.sensors.imu_rate_hz
+            check(abs(periods - round(periods)) < 1e-9 and round(periods) >= 1, "px4.sensors.imu_rate_hz",
+                  f"dt_s = {self.dt_s} s must be a whole number of sensor periods, got {periods:g}")

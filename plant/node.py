@@ -65,12 +65,19 @@ class PlantNode:
             self.start()
 
     def _on_agent_token(self, key: str, alive: bool) -> None:
-        """Lockstep: an agent back during the run is handed the state of the step the plant waits on."""
-        if not alive or self.started_at is None or self.done or self.cfg.clock != "lockstep":
+        """Lockstep: an agent back during the run is handed the state of the step the plant waits on. An agent
+        gone during the run is the backend's to know (PX4: its vehicle gets no setpoints any more)."""
+        if self.started_at is None or self.done:
             return
         try:
             i = self.keys.id_from_key(key, -1)
         except wire.WireError:
+            return
+        if not alive:
+            if i in self.ids:
+                self.backend.agent_lost(i)
+            return
+        if self.cfg.clock != "lockstep":
             return
         if i in self.ids and i not in self._controls:
             self._publish_states()  # the others have moved past step k and ignore it
@@ -95,9 +102,11 @@ class PlantNode:
     def _publish_states(self) -> None:
         """Step k in one message, every state (SPEC section 4). The final state (k = steps) is published too, for
         the recording; nobody steps on it."""
-        states = self.backend.states()
+        states, measured = self.backend.states(), self.backend.measured()
         clock = wire.ClockMessage(id=0, seq=self.k, k=self.k, vehicles=np.array(self.ids, dtype=np.int64),
-                                  states=np.stack([states[i] for i in self.ids]), t_s=self.k * self.cfg.dt_s)
+                                  states=np.stack([states[i] for i in self.ids]),
+                                  measured=np.stack([measured[i] for i in self.ids]) if measured else np.zeros((0, 12)),
+                                  t_s=self.k * self.cfg.dt_s)
         self.bus.publish(self.keys.clock(), wire.encode(clock))
 
     def _on_control(self, key: str, payload: bytes) -> None:
@@ -110,11 +119,9 @@ class PlantNode:
         if self.done or msg.k != self.k or msg.id in self._controls:
             return  # a late control (realtime) or a repeat: the step has moved on
         self._controls[msg.id] = msg
-        if self.cfg.clock == "lockstep":
-            if len(self._controls) == len(self.ids) and self._pace_wait() <= 0:
-                self._integrate()  # else poll() integrates once the pace allows
-        else:
-            self.backend.command(msg.id, msg.k, self._clip(msg.thrust), msg.prediction, self._step_read_at)
+        self.backend.command(msg.id, msg.k, self._clip(msg.thrust), msg.prediction, self._step_read_at)
+        if self.cfg.clock == "lockstep" and len(self._controls) == len(self.ids) and self._pace_wait() <= 0:
+            self._integrate()  # else poll() integrates once the pace allows
 
     def _clip(self, thrust: np.ndarray) -> np.ndarray:
         return np.clip(thrust, self.cfg.airframe.thrust_min_n, self.cfg.airframe.thrust_max_n)

@@ -6,7 +6,7 @@ from typing import Protocol
 
 import numpy as np
 
-from plant.config import PlantConfig
+from plant.config import DisturbanceConfig, PlantConfig
 from plant.model import NX, VEL, rk4_step
 
 
@@ -18,8 +18,8 @@ class PlantBackend(Protocol):
         ...
 
     def command(self, vehicle: int, k: int, thrust: np.ndarray, prediction: np.ndarray, t0: float) -> None:
-        """Realtime: vehicle's control for step k has just arrived; a backend that flies on the wall clock
-        (PX4) acts on it at once, never blocking.
+        """Vehicle's control for step k has just arrived (both clocks); a backend that flies on the wall clock
+        (PX4 SIH) acts on it at once, never blocking; the PX4 simulator keeps the plan for the step.
 
         Args:
             vehicle: the vehicle id.
@@ -32,6 +32,14 @@ class PlantBackend(Protocol):
 
     def apply(self, k: int, thrusts: dict[int, np.ndarray]) -> None:
         """Apply each vehicle's motor thrusts over [k, k+1) and advance to step k + 1 (never blocks in realtime)."""
+        ...
+
+    def measured(self) -> dict[int, np.ndarray] | None:
+        """What each vehicle's agent measures, where it is not the true state (PX4's estimate); None: the truth."""
+        ...
+
+    def agent_lost(self, vehicle: int) -> None:
+        """The vehicle's agent is gone (its liveliness token left during the run)."""
         ...
 
     def counters(self) -> dict[str, int]:
@@ -57,6 +65,15 @@ class Disturbance:
         return direction * self._rng.uniform(0.0, self.bound)
 
 
+def gust_acceleration(disturbance: DisturbanceConfig, vehicle: int, t_s: float) -> np.ndarray:
+    """The gusts' part of ξ̇ for ``vehicle`` at time ``t_s`` (held over the step that starts then)."""
+    w = np.zeros(NX)
+    for g in disturbance.gusts:
+        if g.vehicle == vehicle and g.t0_s <= t_s < g.t0_s + g.duration_s:
+            w[list(VEL)] += g.accel_mps2
+    return w
+
+
 class SimPlant:
     """All vehicles of a run, integrated with RK4 and zero-order-hold thrust and disturbance.
 
@@ -74,22 +91,23 @@ class SimPlant:
         """The current state of every vehicle."""
         return {i: x.copy() for i, x in zip(self.ids, self._x, strict=True)}
 
-    def _gust(self, vehicle: int, t_s: float) -> np.ndarray:
-        w = np.zeros(NX)
-        for g in self.cfg.disturbance.gusts:
-            if g.vehicle == vehicle and g.t0_s <= t_s < g.t0_s + g.duration_s:
-                w[list(VEL)] += g.accel_mps2
-        return w
-
     def command(self, vehicle: int, k: int, thrust: np.ndarray, prediction: np.ndarray, t0: float) -> None:
         """Nothing at once: the thrusts are integrated over the step by :meth:`apply`."""
 
     def apply(self, k: int, thrusts: dict[int, np.ndarray]) -> None:
         """Integrate every vehicle over [k, k+1)."""
         cfg = self.cfg
-        w = np.array([d.draw() + self._gust(i, k * cfg.dt_s) for i, d in zip(self.ids, self._dist, strict=True)])
+        w = np.array([d.draw() + gust_acceleration(cfg.disturbance, i, k * cfg.dt_s)
+                      for i, d in zip(self.ids, self._dist, strict=True)])
         f = np.array([np.asarray(thrusts[i], dtype=float) for i in self.ids])
         self._x = rk4_step(self._x.T, f.T, cfg.airframe, cfg.dt_s, cfg.rk4_substeps, disturbance=w.T).T.copy()
+
+    def measured(self) -> None:
+        """The agents measure the truth."""
+        return None
+
+    def agent_lost(self, vehicle: int) -> None:
+        """Nothing: the vehicle holds its last control (the node's failsafe acts in realtime)."""
 
     def counters(self) -> dict[str, int]:
         """None."""

@@ -22,27 +22,24 @@ import pytest
 from common.config import ConfigError
 from plant.config import PlantConfig, Px4Config, VehicleSpec
 from plant.model import dynamics, load_airframe
-from plant.px4 import (
-    Px4Error,
-    Px4Plant,
+from plant.px4.frames import (
     attitude_setpoint,
-    autopilot_parameters,
     body_to_euler_rates,
     enu_state_to_ned,
     euler_to_body_rates,
     model_hover_fraction,
     ned_to_enu_state,
-    origin_offsets,
     position_setpoint,
     rotation_zyx,
     sample_prediction,
-    sih_parameters,
     thrust_fraction,
     unwrap_angle,
-    validate,
-    vehicle_addresses,
     wrap_angle,
 )
+from plant.px4.link import Px4Error
+from plant.px4.params import autopilot_parameters, origin_offsets, sih_parameters, validate, vehicle_addresses
+from plant.px4.sensors import SensorConfig
+from plant.px4.sih import SihPlant as Px4Plant
 
 pytestmark = pytest.mark.unit
 
@@ -79,7 +76,7 @@ def plant_config(n: int = 2, **px4: object) -> PlantConfig:
     vehicles = tuple(VehicleSpec(i, (float(i), 0, -2.0 * i, 0, 0.5, 0, 0, 0, 0, 0, 0.1 * i, 0))
                      for i in range(1, n + 1))
     return PlantConfig(backend="px4", clock="realtime", dt_s=0.2, steps=10, rk4_substeps=2, airframe=AF,
-                       vehicles=vehicles, px4=Px4Config(**px4))  # type: ignore[arg-type]
+                       vehicles=vehicles, px4=Px4Config(**{"simulator": "sih", **px4}))  # type: ignore[arg-type]
 
 
 # ---------------------------------------------------------------------------------------------- angles
@@ -245,7 +242,8 @@ def test_autopilot_parameters_file_then_scenario() -> None:
     params = autopilot_parameters(cfg)
     assert params["COM_OBL_RC_ACT"] == 4 and isinstance(params["COM_OBL_RC_ACT"], int)
     assert params["SIH_KDV"] == 0.0 and isinstance(params["SIH_KDV"], float)
-    over = autopilot_parameters(dataclasses.replace(cfg, px4=Px4Config(parameters={"SIH_KDV": 0.5, "MY_P": 2})))
+    over = autopilot_parameters(dataclasses.replace(cfg, px4=Px4Config(simulator="sih",
+                                                                       parameters={"SIH_KDV": 0.5, "MY_P": 2})))
     assert over["SIH_KDV"] == 0.5 and over["MY_P"] == 2
     sih = sih_parameters(AF)
     assert sih["SIH_MASS"] == AF.mass_kg and sih["SIH_T_MAX"] == AF.thrust_max_n
@@ -271,9 +269,15 @@ def test_vehicle_addresses() -> None:
 
 def test_validate() -> None:
     assert validate(plant_config(3)) == ("udpin://0.0.0.0:14540", "udpin://0.0.0.0:14541", "udpin://0.0.0.0:14542")
-    with pytest.raises(ConfigError, match="clock"):  # PlantConfig itself refuses px4 with lockstep
+    with pytest.raises(ConfigError, match="clock"):  # PlantConfig itself refuses PX4's SIH with lockstep
         PlantConfig(backend="px4", clock="lockstep", dt_s=0.2, steps=1, rk4_substeps=1, airframe=AF,
-                    vehicles=(VehicleSpec(1, (0.0,) * 12),))
+                    vehicles=(VehicleSpec(1, (0.0,) * 12),), px4=Px4Config(simulator="sih"))
+    # the PX4 simulator (hil) runs in lockstep; a step must be a whole number of sensor periods
+    PlantConfig(backend="px4", clock="lockstep", dt_s=0.2, steps=1, rk4_substeps=1, airframe=AF,
+                vehicles=(VehicleSpec(1, (0.0,) * 12),))
+    with pytest.raises(ConfigError, match="px4.sensors.imu_rate_hz"):
+        PlantConfig(backend="px4", clock="lockstep", dt_s=0.2, steps=1, rk4_substeps=1, airframe=AF,
+                    vehicles=(VehicleSpec(1, (0.0,) * 12),), px4=Px4Config(sensors=SensorConfig(imu_rate_hz=240.5)))
     cfg = plant_config(2)
     for bad, field in (
         ({"px4": Px4Config(system_address_base="udpin://0.0.0.0:14000")}, "px4.system_address_base"),
@@ -304,7 +308,7 @@ def test_origin_offsets_are_the_initial_positions() -> None:
 
 
 def test_mavsdk_is_imported_lazily() -> None:
-    code = ("import sys, plant.px4, plant.__main__; "
+    code = ("import sys, plant.px4.hil, plant.px4.sih, plant.__main__; "
             "sys.exit(1 if any(m == 'mavsdk' or m.startswith('mavsdk.') for m in sys.modules) else 0)")
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr

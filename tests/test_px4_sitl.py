@@ -22,7 +22,8 @@ import pytest
 from orchestrator.px4_sitl import autopilots, default_build
 from plant.config import PlantConfig, Px4Config, VehicleSpec
 from plant.model import load_airframe
-from plant.px4 import Px4Error, Px4Plant
+from plant.px4.link import Px4Error
+from plant.px4.sih import SihPlant
 from tests.conftest import PX4_FIVE_REALTIME_FACTOR, pid_alive, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,7 +55,7 @@ def free_instances(n: int) -> int:
 def one_vehicle(first: int, **px4: object) -> PlantConfig:
     return PlantConfig(backend="px4", clock="realtime", dt_s=0.2, steps=100, rk4_substeps=2, airframe=AF,
                        vehicles=(VehicleSpec(1, (0.0,) * 12),),
-                       px4=Px4Config(system_address_base=f"udpin://0.0.0.0:{14540 + first}", **px4))  # type: ignore[arg-type]
+                       px4=Px4Config(system_address_base=f"udpin://0.0.0.0:{14540 + first}", simulator="sih", **px4))  # type: ignore[arg-type]
 
 
 @pytest.fixture
@@ -85,7 +86,7 @@ def test_one_vehicle_takes_off_flies_a_setpoint_survives_a_freeze_and_lands(sitl
     first = free_instances(1)
     cfg = one_vehicle(first, takeoff_altitude_m=2.0, telemetry_timeout_s=1.0, connect_timeout_s=60.0)
     (log,) = start_px4(cfg, tmp_path, sitl)
-    plant = Px4Plant(cfg)  # discovery, health, parameters, arm, take-off, offboard hold: all waited on
+    plant = SihPlant(cfg)  # discovery, health, parameters, arm, take-off, offboard hold: all waited on
     try:
         x0 = plant.states()[1]
         assert x0[4] == pytest.approx(2.0, abs=0.3)  # hovering at the take-off altitude (ENU z up)
@@ -139,7 +140,7 @@ def test_an_autopilot_that_never_becomes_healthy_is_named_within_the_timeout(sit
     t0 = time.monotonic()
     with pytest.raises(Px4Error, match=rf"vehicle 1 \(udpin://0\.0\.0\.0:{14540 + first}, PX4 SITL instance "
                                        rf"{first}\): not armable with a valid local position within 15\.0 s"):
-        Px4Plant(cfg)
+        SihPlant(cfg)
     assert time.monotonic() - t0 < 15.0 + 10.0
 
 
