@@ -254,6 +254,28 @@ def nan_count(rec: Recording) -> int:
     return int(sum(np.sum(~np.isfinite(a)) for a in arrays))
 
 
+def estimation_metrics(rec: Recording) -> dict[str, Any] | None:
+    """How far what the agents measured was from the truth (the PX4 plant: PX4's EKF against the plant's state),
+    per vehicle and over all: position error ‖p̂ − p‖ (rms, max), velocity error (rms), |ψ̂ − ψ| (max, deg);
+    None where the agents measured the truth."""
+    n = rec.steps_recorded
+    est, true = rec.measured[:n + 1], rec.states[:n + 1]
+    seen = np.isfinite(est).all(axis=2) & np.isfinite(true).all(axis=2)
+    if not seen.any():
+        return None
+
+    def one(mask: np.ndarray) -> dict[str, float]:
+        dp = np.linalg.norm(est[..., [0, 2, 4]] - true[..., [0, 2, 4]], axis=2)[mask]
+        dv = np.linalg.norm(est[..., [1, 3, 5]] - true[..., [1, 3, 5]], axis=2)[mask]
+        dyaw = np.degrees(np.abs(est[..., 10] - true[..., 10]))[mask]
+        return {"position_error_rms_m": float(np.sqrt(np.mean(dp ** 2))), "position_error_max_m": float(dp.max()),
+                "velocity_error_rms_mps": float(np.sqrt(np.mean(dv ** 2))), "yaw_error_max_deg": float(dyaw.max())}
+
+    per = {str(vid): one(seen & (np.arange(seen.shape[1]) == j)) for j, vid in enumerate(rec.info.vehicle_ids)
+           if seen[:, j].any()}
+    return {**one(seen), "per_vehicle": per}
+
+
 def compute_metrics(rec: Recording) -> dict[str, Any]:
     """The ``metrics.json`` object of SPEC section 3 (see the module docstring for the conventions)."""
     info, n = rec.info, rec.steps_recorded
@@ -281,7 +303,7 @@ def compute_metrics(rec: Recording) -> dict[str, Any]:
         "faults": {"restarts": [{**r, "recovered_after_steps": recovery_steps(fe, r["died_step"], info)}
                                 for r in rec.restarts]},
         "timing": timing_metrics(rec),
-    }
+    } | ({"estimation": est} if (est := estimation_metrics(rec)) is not None else {})
 
 
 RECOVERY_HOLD_S = 2.0  # how long the formation must stay in the band to count as recovered

@@ -152,7 +152,9 @@ class Recording:
 
     Attributes:
         info: the run's description.
-        states: (K+1, V, 12) plant states, NaN where missing.
+        states: (K+1, V, 12) plant states (the truth), NaN where missing.
+        measured: (K+1, V, 12) what the agents measured where the plant said it differs from the truth (PX4's
+            estimate in the ``hil`` plant), NaN elsewhere.
         thrust: (K, V, 4) applied thrusts, NaN where missing.
         reference: (K, V, 12) references ξ_i,r(k), NaN where missing.
         triggered: (K, V) whether the agent solved at step k.
@@ -173,6 +175,7 @@ class Recording:
         k, v = info.steps, len(info.vehicle_ids)
         self._index = {vid: i for i, vid in enumerate(info.vehicle_ids)}
         self.states = np.full((k + 1, v, NX), np.nan)
+        self.measured = np.full((k + 1, v, NX), np.nan)
         self.thrust = np.full((k, v, NU), np.nan)
         self.reference = np.full((k, v, NX), np.nan)
         self.triggered = np.zeros((k, v), dtype=bool)
@@ -207,6 +210,9 @@ class Recording:
         if isinstance(msg, ClockMessage) and 0 <= msg.k <= self.info.steps:
             kept = [self.add_state(int(vid), msg.k, state) for vid, state in zip(msg.vehicles, msg.states,
                                                                                  strict=True)]
+            for vid, state in zip(msg.vehicles, msg.measured, strict=False):  # no rows: the agents measure the truth
+                if int(vid) in self._index:
+                    self.measured[msg.k, self._index[int(vid)]] = state
             return any(kept)
         if v is not None and isinstance(msg, ControlMessage) and 0 <= msg.k < self.info.steps:
             self._add_telemetry(msg, v)

@@ -47,7 +47,12 @@ from plant.sim import Disturbance, gust_acceleration
 
 log = logging.getLogger(__name__)
 
-ODOMETRY_RATE_HZ = 50.0  # PX4's estimate is streamed every 20 ms of simulated time; step k takes the last one
+ODOMETRY_RATE_HZ = 100.0  # PX4's estimate is streamed every 10 ms of simulated time; step k takes the newest one
+# PX4 sends a stream when its interval has passed on its own loop, so stamps come 10-12 ms apart, and the sample of
+# the last period before t_k may leave only after PX4's next sensor: step k takes the newest sample that is at most
+# ESTIMATE_WINDOWS periods old, waiting ESTIMATE_SETTLE_S of wall time for a sample of the last period
+ESTIMATE_WINDOWS = 3
+ESTIMATE_SETTLE_S = 0.002
 LAND_SIM_S = 30.0  # at the end: simulated time the vehicles may take to land and disarm
 LAND_WALL_S = 7.0  # ... and wall time (within the orchestrator's 10 s stop timeout)
 _SETUP_POLL_TICKS = 5  # start-up: sensor periods between two looks at a condition
@@ -185,7 +190,6 @@ class HilPlant:
             self._server.send_vision(t, {i: self._models[self._vehicles[i].index].vision(
                 self._x[:, self._vehicles[i].index]) for i in live})
         answers = self._server.actuators(self.cfg.px4.autopilot_timeout_s, live)
-        self._server.drain()
         fmax = self.cfg.airframe.thrust_max_n
         for i, a in answers.items():
             n = self._vehicles[i].index
@@ -282,6 +286,14 @@ class HilPlant:
         self._in_background({v.id: v.offboard.start for v in vs}, "offboard start")
         self._run_until(lambda: [f"{self._where(v.id)} (mode {v.flight_mode or 'unknown'})" for v in vs
                                  if v.flight_mode != "OFFBOARD" or not v.armed], "armed in offboard mode not reported")
+        window = int(1e6 / ODOMETRY_RATE_HZ)
+
+        def no_estimate() -> list[str]:
+            with self._lock:
+                return [self._where(v.id) for v in vs if v.odometry is None
+                        or v.odometry.time_usec <= self.time_usec - ESTIMATE_WINDOWS * window]
+
+        self._run_until(no_estimate, f"no estimate (ODOMETRY at {ODOMETRY_RATE_HZ:g} Hz)")
         self._t0_tick = self._tick
         self._wait_estimates()
         log.info("px4 hil: %d vehicles armed in offboard on the ground after %.1f s of simulated time; %d sensor "
@@ -354,13 +366,18 @@ class HilPlant:
         now = self.time_usec
         window = int(1e6 / ODOMETRY_RATE_HZ)
         deadline = time.monotonic() + self.cfg.px4.autopilot_timeout_s
+        settle_until: float | None = None
         while True:
             with self._lock:
                 odo = {i: v.odometry for i, v in self._vehicles.items()}
-            late = [i for i, o in odo.items() if o is None or o.time_usec <= now - window]
+            late = [i for i, o in odo.items() if o is None or o.time_usec <= now - ESTIMATE_WINDOWS * window]
             if not late:
-                break
-            if time.monotonic() > deadline:
+                if all(o.time_usec > now - window for o in odo.values()):
+                    break
+                settle_until = settle_until or time.monotonic() + ESTIMATE_SETTLE_S
+                if time.monotonic() > settle_until:
+                    break
+            elif time.monotonic() > deadline:
                 raise Px4Error(f"{', '.join(self._where(i) for i in late)}: no estimate (ODOMETRY) of t = "
                                f"{now / 1e6:.3f} s within {self.cfg.px4.autopilot_timeout_s:.1f} s "
                                f"(px4.autopilot_timeout_s): the autopilot stopped answering")

@@ -109,20 +109,22 @@ class SimulatorServer:
 
     def accept(self, wait_s: float) -> set[int]:
         """Accept the PX4 instances that connect within ``wait_s``; returns the vehicles still missing."""
-        waiting = [v for v in self._listeners if v not in self._links]
-        if waiting:
-            sel = selectors.DefaultSelector()
-            for v in waiting:
+        deadline = time.monotonic() + wait_s
+        sel = selectors.DefaultSelector()
+        for v in self._listeners:
+            if v not in self._links:
                 sel.register(self._listeners[v], selectors.EVENT_READ, v)
-            for key, _ in sel.select(wait_s):
+        while len(self._links) < len(self._listeners) and (remaining := deadline - time.monotonic()) > 0:
+            for key, _ in sel.select(remaining):
                 conn, _addr = key.fileobj.accept()  # type: ignore[union-attr]
                 conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
                 conn.setblocking(False)
                 link = _Connection(key.data, conn)
                 self._links[key.data] = link
                 self._selector.register(conn, selectors.EVENT_READ, link)
+                sel.unregister(key.fileobj)
                 log.info("simulator: vehicle %d's PX4 connected on port %d", key.data, self.ports[key.data])
-            sel.close()
+        sel.close()
         return {v for v in self._listeners if v not in self._links}
 
     def send_sensors(self, time_usec: int, samples: dict[int, ImuSample]) -> None:
@@ -180,6 +182,7 @@ class SimulatorServer:
         """
         chosen = list(self._links) if vehicles is None else list(vehicles)
         deadline = time.monotonic() + timeout_s
+        self.drain()  # the answer to the first sensor message may be in already: from then on each one is waited for
         while True:
             waiting = [v for v in chosen if self._links[v].pending > 0]
             if not waiting:
@@ -197,7 +200,7 @@ class SimulatorServer:
         return {v: self._links[v].latest for v in chosen}
 
     def drain(self) -> None:
-        """Read whatever has arrived, without waiting (the steps before PX4 answers)."""
+        """Read whatever has arrived, without waiting."""
         for key, _ in self._selector.select(0):
             link: _Connection = key.data
             if not link.read():
