@@ -1,4 +1,6 @@
-"""The PX4 backend against real PX4 SITL (SIH): start-up, setpoints, a frozen autopilot, landing, the paper run.
+"""Both PX4 plants against real PX4 SITL: the hil plant (PX4 as the testbed's simulator, lockstep) through take-off,
+hold and landing, an autopilot that never becomes healthy, the paper run and a killed agent; the sih plant (PX4's
+own physics, wall clock) through start-up, setpoints, a frozen autopilot, landing and the paper run.
 
 The PX4 build is found at ``../shared/px4-sitl`` beside the project (or ``$EDMPC_PX4_SITL``); the tests skip only
 where there is none, saying so. Every PX4 instance runs in a process group of its test and is ended through it;
@@ -22,6 +24,7 @@ import pytest
 from orchestrator.px4_sitl import autopilots, default_build
 from plant.config import PlantConfig, Px4Config, VehicleSpec
 from plant.model import load_airframe
+from plant.px4.hil import HilPlant
 from plant.px4.link import Px4Error
 from plant.px4.sih import SihPlant
 from tests.conftest import PX4_FIVE_REALTIME_FACTOR, pid_alive, wait_for
@@ -148,10 +151,10 @@ def _metrics(run_dir: Path) -> dict:
     return json.loads((run_dir / "metrics.json").read_text())
 
 
-def test_paper_scenario_flies_on_five_px4_autopilots_started_by_up(cli, tmp_path: Path) -> None:
+def test_sih_paper_scenario_flies_on_five_px4_autopilots_started_by_up(cli, tmp_path: Path) -> None:
     first = free_instances(5)
     run_dir = tmp_path / "px4run"
-    up = cli("up", "--plant", "px4", "--px4-sitl", str(BUILD), "--duration", "30", "--quiet",
+    up = cli("up", "--plant", "px4", "--px4-simulator", "sih", "--px4-sitl", str(BUILD), "--duration", "30", "--quiet",
              "--set", f'px4.system_address_base="udpin://0.0.0.0:{14540 + first}"',
              "--set", f"realtime.factor={PX4_FIVE_REALTIME_FACTOR}", out=run_dir)
     code = up.wait(600)
@@ -174,14 +177,84 @@ def test_paper_scenario_flies_on_five_px4_autopilots_started_by_up(cli, tmp_path
     assert -1.0 <= f["distance_error_min_m"] and f["distance_error_max_m"] <= 1.0, f  # t in [20, 30] s
 
 
+def hil_one_vehicle(first: int, **px4: object) -> PlantConfig:
+    return PlantConfig(backend="px4", clock="lockstep", dt_s=0.2, steps=75, rk4_substeps=2, airframe=AF,
+                       vehicles=(VehicleSpec(1, (0.0,) * 12),),
+                       px4=Px4Config(system_address_base=f"udpin://0.0.0.0:{14540 + first}", **px4))  # type: ignore[arg-type]
+
+
+def test_hil_one_vehicle_takes_off_holds_and_lands_in_lockstep(sitl, tmp_path: Path) -> None:
+    first = free_instances(1)
+    cfg = hil_one_vehicle(first, connect_timeout_s=60.0)
+    start_px4(cfg, tmp_path, sitl)
+    plant = HilPlant(cfg)  # connect, health, parameters, arm, offboard on the ground: all in simulated time
+    try:
+        x0, est0 = plant.states()[1], plant.measured()[1]
+        assert x0[4] == 0.0  # on the ground, where the scenario starts it
+        assert np.linalg.norm(est0[[0, 2, 4]] - x0[[0, 2, 4]]) < 0.2  # PX4's EKF knows where it is
+        target = np.zeros(12)
+        target[[0, 4]] = [1.0, 2.0]  # a plan that holds a point 1 m east, 2 m up
+        errors = []
+        t_us = plant.time_usec
+        for k in range(75):  # 15 s of simulated time
+            plant.command(1, k, np.full(4, AF.hover_thrust_n), target[None, :], 0.0)
+            plant.apply(k, {})
+            if k >= 50:  # after 10 s: holding
+                errors.append(np.linalg.norm(plant.states()[1][[0, 2, 4]] - target[[0, 2, 4]]))
+        # PX4's clock is the testbed's: exactly 75 steps of 50 sensor periods of 4 ms
+        assert plant.time_usec - t_us == 75 * 50 * 4000
+        assert max(errors) < 0.15, max(errors)  # the true state, as the plant integrates it
+        est = plant.measured()[1]
+        assert np.linalg.norm(est[[0, 2, 4]] - plant.states()[1][[0, 2, 4]]) < 0.2
+        assert plant.counters()["setpoint_errors/1"] == 0
+    finally:
+        plant.close()  # lands in simulated time
+    assert plant.states()[1][4] == 0.0 and not plant.motors_armed[1]  # down and disarmed
+
+
+def test_hil_an_autopilot_that_never_becomes_healthy_is_named_within_the_timeout(sitl, tmp_path: Path) -> None:
+    first = free_instances(1)
+    # no position aiding (GPS fusion off and no vision): PX4 runs and answers, but never has a local position
+    cfg = hil_one_vehicle(first, connect_timeout_s=15.0, parameters={"EKF2_GPS_CTRL": 0})
+    start_px4(cfg, tmp_path, sitl)
+    t0 = time.monotonic()
+    with pytest.raises(Px4Error, match=rf"vehicle 1 \(udpin://0\.0\.0\.0:{14540 + first}, PX4 SITL instance "
+                                       rf"{first}\).*not armable with a valid local position within 15\.0 s"):
+        HilPlant(cfg)
+    assert time.monotonic() - t0 < 15.0 + 15.0
+
+
+def test_hil_paper_scenario_flies_on_five_px4_autopilots_in_lockstep(cli, tmp_path: Path) -> None:
+    """The issue's five-vehicle flight, 60 s, seed 0, typical sensors: lockstep, so no deadline can be missed on
+    any machine. The bounds are what the method reaches here (README, docs/px4.md), with a margin for the spread
+    between runs; the issue's targets (±0.30 m, 0.3 m separation) are reported against them, not assumed."""
+    first = free_instances(5)
+    run_dir = tmp_path / "hil"
+    up = cli("up", "--plant", "px4", "--px4-sitl", str(BUILD), "--quiet",
+             "--set", f'px4.system_address_base="udpin://0.0.0.0:{14540 + first}"', out=run_dir)
+    code = up.wait(900)
+    out = up.output()
+    assert code == 0, out
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    assert manifest["clock"] == "lockstep"
+    assert sorted(p["id"] for p in manifest["processes"] if p["role"] == "px4") == [1, 2, 3, 4, 5]
+    m = _metrics(run_dir)
+    assert m["steps"] == 300 and not m["diverged"]
+    assert m["totals"]["solver_failures"] == 0 and m["totals"]["deadline_misses"] == 0
+    f = m["formation"]
+    assert -1.0 <= f["distance_error_min_m"] and f["distance_error_max_m"] <= 2.0, f
+    est = m["estimation"]  # PX4's EKF against the plant's truth, recorded and scored apart
+    assert est["position_error_rms_m"] < 0.2, est
+
+
 def test_an_agent_killed_in_a_px4_run_stops_it_and_every_autopilot(cli, tmp_path: Path) -> None:
     first = free_instances(5)
     run_dir = tmp_path / "kill"
     up = cli("up", "--plant", "px4", "--px4-sitl", str(BUILD), "--duration", "60", "--quiet",
              "--set", f'px4.system_address_base="udpin://0.0.0.0:{14540 + first}"', out=run_dir)
     plant_log = run_dir / "logs" / "plant-0.log"
-    wait_for(lambda: plant_log.exists() and "ready in run" in plant_log.read_text(errors="replace"), 180,
-             "the plant flying (every vehicle in offboard hold)")
+    wait_for(lambda: plant_log.exists() and "10.0 s simulated" in plant_log.read_text(errors="replace"), 300,
+             "the formation 10 s into its flight (the plant's progress line)")
     agent3 = next(p["pid"] for p in up.manifest()["processes"] if p["role"] == "agent" and p["id"] == 3)
     os.kill(agent3, signal.SIGKILL)
     assert up.wait(120) == 3
@@ -189,3 +262,8 @@ def test_an_agent_killed_in_a_px4_run_stops_it_and_every_autopilot(cli, tmp_path
     assert "agent 3" in manifest["failure"], manifest["failure"]
     pids = [p["pid"] for p in manifest["processes"] if p["role"] == "px4"]
     assert len(pids) == 5 and not [pid for pid in pids if pid_alive(pid)]
+    text = plant_log.read_text(errors="replace")
+    # vehicle 3 lost its onboard computer: no setpoints, so PX4's own offboard-loss failsafe (COM_OBL_RC_ACT = 4,
+    # land) took it down in simulated time; the others were commanded to land
+    assert "vehicle 3's agent is gone" in text, text[-3000:]
+    assert "vehicle 3 landed and disarmed by PX4's offboard-loss failsafe" in text, text[-3000:]

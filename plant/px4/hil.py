@@ -55,6 +55,7 @@ ESTIMATE_WINDOWS = 3
 ESTIMATE_SETTLE_S = 0.002
 LAND_SIM_S = 30.0  # at the end: simulated time the vehicles may take to land and disarm
 LAND_WALL_S = 7.0  # ... and wall time (within the orchestrator's 10 s stop timeout)
+PROGRESS_EVERY_S = 10.0  # the plant logs its simulated and wall time this often (simulated s)
 _SETUP_POLL_TICKS = 5  # start-up: sensor periods between two looks at a condition
 
 
@@ -149,9 +150,11 @@ class HilPlant:
         self._t0_tick = 0  # the tick of step 0
         self._lock = threading.Lock()
         self._estimates: dict[int, np.ndarray] = {}
+        self.motors_armed: dict[int, bool] = {i: False for i in self.ids}
         self._yaw: dict[int, float] = {}
         self.estimate_age_us: dict[int, int] = {}
         self._closed = False
+        self._started_at = time.monotonic()
         route_mavsdk_log()
         ports = {v.id: SIMULATOR_PORT_0 + px4.simulator_port_offset + instance_of(v.address)
                  for v in self._vehicles.values()}
@@ -194,6 +197,7 @@ class HilPlant:
         for i, a in answers.items():
             n = self._vehicles[i].index
             self._thrust[:, n] = np.clip(a.motors, 0.0, 1.0) * fmax if a is not None and a.armed else 0.0
+            self.motors_armed[i] = a is not None and a.armed  # what PX4 says on its simulator link
 
     def _advance(self) -> None:
         """Integrate one sensor period under PX4's motor commands, then serve the sensors of the new instant."""
@@ -296,6 +300,7 @@ class HilPlant:
         self._run_until(no_estimate, f"no estimate (ODOMETRY at {ODOMETRY_RATE_HZ:g} Hz)")
         self._t0_tick = self._tick
         self._wait_estimates()
+        self._started_at = time.monotonic()
         log.info("px4 hil: %d vehicles armed in offboard on the ground after %.1f s of simulated time; %d sensor "
                  "periods a step", len(self.ids), self._tick * self.h, self.ticks_per_step)
 
@@ -425,6 +430,9 @@ class HilPlant:
             raise Px4Error(str(exc)) from None
         self._k = k + 1
         self._check_modes()
+        if self._k % max(1, round(PROGRESS_EVERY_S / self.cfg.dt_s)) == 0:
+            log.info("px4 hil: %.1f s simulated, %.1f s of wall time since step 0", self._k * self.cfg.dt_s,
+                     time.monotonic() - self._started_at)
 
     def agent_lost(self, vehicle: int) -> None:
         """The vehicle's onboard computer is gone: no more setpoints reach PX4 (its offboard-loss failsafe acts)."""
@@ -452,7 +460,7 @@ class HilPlant:
             return
         self._closed = True
         try:
-            if self._server.connected and any(v.armed for v in self._vehicles.values()):
+            if self._server.connected and any(self.motors_armed.values()):
                 self._land()
         except Exception as exc:  # closing must not mask why the run ended
             log.warning("px4 hil: landing incomplete: %s", exc)
@@ -473,14 +481,13 @@ class HilPlant:
         for th in threads:
             th.start()
         t_end, wall_end = self._tick + int(LAND_SIM_S / self.h), time.monotonic() + LAND_WALL_S
-        while (any(v.armed for v in self._vehicles.values()) and self._tick < t_end
-               and time.monotonic() < wall_end):
+        while any(self.motors_armed.values()) and self._tick < t_end and time.monotonic() < wall_end:
             self._advance()
         for v in self._vehicles.values():
             how = "PX4's offboard-loss failsafe" if v.link_cut else "a land command"
             log.info("px4 hil: vehicle %d %s by %s at z = %.2f m, %.1f s of simulated time", v.id,
-                     "landed and disarmed" if not v.armed else "still armed", how, self._x[4, v.index],
-                     self._tick * self.h)
+                     "still armed, not landed" if self.motors_armed[v.id] else "landed and disarmed", how,
+                     self._x[4, v.index], self._tick * self.h)
 
 
 __all__ = ["HilPlant", "ground_contact", "odometry_state", "quaternion_to_euler"]
