@@ -48,7 +48,9 @@ class PlantNode:
         self.started_at: float | None = None
         for i in self.ids:
             bus.subscribe(keys.ctrl(i), self._on_control)
+        self.stopping = False  # the run was told to stop: agents leaving now are not lost
         if wait_for_start:
+            bus.subscribe(keys.stop(), self._on_stop)
             # The orchestrator says "start" once every process of the run is ready (SPEC section 4).
             bus.subscribe(keys.status("orchestrator", 0), self._on_orchestrator)
             # A restarted agent (orchestrator.supervision) comes back after its step's state was sent
@@ -64,6 +66,9 @@ class PlantNode:
         if msg.state == "start" and self.started_at is None:
             self.start()
 
+    def _on_stop(self, _key: str, _payload: bytes) -> None:
+        self.stopping = True
+
     def _on_agent_token(self, key: str, alive: bool) -> None:
         """Lockstep: an agent back during the run is handed the state of the step the plant waits on. An agent
         gone during the run is the backend's to know (PX4: its vehicle gets no setpoints any more)."""
@@ -74,7 +79,7 @@ class PlantNode:
         except wire.WireError:
             return
         if not alive:
-            if i in self.ids:
+            if i in self.ids and not self.stopping:  # an agent that died during the run, not one told to stop
                 self.backend.agent_lost(i)
             return
         if self.cfg.clock != "lockstep":

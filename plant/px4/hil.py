@@ -54,7 +54,7 @@ ODOMETRY_RATE_HZ = 100.0  # PX4's estimate is streamed every 10 ms of simulated 
 ESTIMATE_WINDOWS = 3
 ESTIMATE_SETTLE_S = 0.002
 LAND_SIM_S = 30.0  # at the end: simulated time the vehicles may take to land and disarm
-LAND_WALL_S = 7.0  # ... and wall time (within the orchestrator's 10 s stop timeout)
+LAND_WALL_S = 8.0  # ... and wall time (within the orchestrator's 10 s stop timeout)
 PROGRESS_EVERY_S = 10.0  # the plant logs its simulated and wall time this often (simulated s)
 _SETUP_POLL_TICKS = 5  # start-up: sensor periods between two looks at a condition
 
@@ -473,9 +473,6 @@ class HilPlant:
     def _land(self) -> None:
         """Every vehicle down: a vehicle whose agent went silent during the run by PX4's failsafe, the others by a
         land command; flown until all are disarmed, within LAND_SIM_S simulated and LAND_WALL_S wall seconds."""
-        silent = [v for v in self._vehicles.values() if self._k < self.cfg.steps and v.command_k < self._k]
-        for v in silent:
-            self.agent_lost(v.id)
         commanded = {v.id: v.action.land for v in self._vehicles.values() if not v.link_cut and v.action is not None}
         threads = [threading.Thread(target=fn, daemon=True) for fn in commanded.values()]
         for th in threads:
