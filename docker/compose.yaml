@@ -1,13 +1,13 @@
-# The SIL run with PX4: five PX4 SITL instances (PX4's own SIH physics, headless), the EDMPC processes, a
-# Zenoh router, all from the one image of docker/Dockerfile; PX4 itself comes from a PX4 SITL build folder
-# (bin/px4, etc/), mounted read-only: EDMPC_PX4_SITL, default ../shared/px4-sitl beside the repository.
+# The SIL run with PX4: five PX4 SITL instances (headless, the plant as their simulator: the hil plant, in
+# lockstep), the EDMPC processes, a Zenoh router, all from the one image of docker/Dockerfile; PX4 itself comes
+# from a PX4 SITL build folder (bin/px4, etc/), mounted read-only: EDMPC_PX4_SITL, default ../shared/px4-sitl
+# beside the repository.
 #
 #   EDMPC_PX4_SITL=/path/to/px4-sitl docker compose -f docker/compose.yaml up --build --exit-code-from orchestrator
 #
-# EDMPC_REALTIME_FACTOR (default 1.0) is the run's realtime.factor: 0.5 on a 2-core machine.
-#
-# Vehicle i <-> service px4-i <-> PX4 instance i-1 (MAV_SYS_ID i) <-> MAVLink UDP 14540+i-1 on the plant
-# (udpin://0.0.0.0:14540+i-1, the scenario's plant.px4.system_address_base plus i-1). See docker/README.md.
+# Vehicle i <-> service px4-i <-> PX4 instance i-1 (MAV_SYS_ID i) <-> its simulator link, TCP 4560+i-1 on the
+# plant, and MAVLink UDP 14540+i-1 on the plant (udpin://0.0.0.0:14540+i-1, the scenario's
+# plant.px4.system_address_base plus i-1). See docker/README.md.
 
 # What every service shares (YAML anchors, merged with <<: one block per kind of process, not per process).
 # Every process runs from the one image.
@@ -32,8 +32,9 @@ x-agent: &agent
   volumes:
     - jit-cache:/root/.cache/edmpc-sil
 
-# Vehicle i's PX4 SITL (SIH physics), instance i - 1, from the PX4 build folder mounted read-only; started by
-# `python -m orchestrator.px4_sitl` with the parameters of the run's plant slice, in the plant's network.
+# Vehicle i's PX4 SITL, instance i - 1, from the PX4 build folder mounted read-only; started by
+# `python -m orchestrator.px4_sitl` with the parameters of the run's plant slice, in the plant's network (so it
+# connects to its simulator, the plant, on 127.0.0.1 as outside Docker).
 x-px4: &px4
   <<: *image
   network_mode: service:plant
@@ -59,9 +60,8 @@ services:
   # Run folders: runs/<UTC time>-paper-edmpc/ in the repository (the ../runs volume).
   orchestrator:
     <<: *process
-    # EDMPC_REALTIME_FACTOR below 1 flies slower than the wall clock (PX4_SIM_SPEED_FACTOR too), for a machine
-    # that cannot keep real time with five autopilots (2 cores: 0.5, see README)
-    command: ["orchestrator", "up", "--plant", "px4", "--clock", "realtime", "--set", "realtime.factor=${EDMPC_REALTIME_FACTOR:-1.0}", "--connect", "tcp/router:7447", "--run-id", "sil", "--external", "agent:1,agent:2,agent:3,agent:4,agent:5,network:0,plant:0"]
+    # lockstep with PX4 inside: the autopilots' clock is the plant's, so the run is the same on any machine
+    command: ["orchestrator", "up", "--plant", "px4", "--connect", "tcp/router:7447", "--run-id", "sil", "--external", "agent:1,agent:2,agent:3,agent:4,agent:5,network:0,plant:0"]
     volumes:
       - ${EDMPC_RUNS:-../runs}:/app/runs
     # --exit-code-from stops every container once one has ended: the orchestrator defers that SIGTERM
@@ -72,8 +72,8 @@ services:
     <<: *process
     command: ["network", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120"]
 
-  # Backend px4 (from the scenario the orchestrator serves): MAVSDK listens on UDP 14540..14544; the
-  # px4-i containers share this container's network, so PX4 reaches it on 127.0.0.1 as outside Docker.
+  # Backend px4 (from the scenario the orchestrator serves): PX4's simulator on TCP 4560..4564, MAVSDK on UDP
+  # 14540..14544; the px4-i containers share this container's network, so PX4 reaches it on 127.0.0.1.
   plant:
     <<: *process
     command: ["plant", "--run", "sil", "--connect", "tcp/router:7447", "--config-timeout", "120"]

@@ -176,31 +176,34 @@ def link() -> Iterator[tuple[SimulatorServer, int]]:
 
 def test_the_link_steps_on_until_px4_answers_then_waits_for_each_answer(link) -> None:
     server, port = link
-    px4 = ScriptedPx4(port, answers=10)
+    px4 = ScriptedPx4(port, answers=40, skip_first=2)
     assert server.accept(5.0) == set()
-    m = SensorModel(SensorConfig(preset="perfect"), AF, 0, 1)
+    imu = SensorModel(SensorConfig(preset="perfect"), AF, 0, 1).imu(hover_state(), np.zeros(3), False, False)
     got = []
-    for t in range(1, 9):
-        server.send_sensors(t * 4000, {1: m.imu(hover_state(), np.zeros(3), False, False)})
+    for t in range(1, 31):
+        server.send_sensors(t * 4000, {1: imu})
+        if not got or got[-1] is None:  # before PX4's first answer nothing is waited for: let it read this one
+            wait_for(lambda t=t: len(px4.sensors) >= t, 5, f"the scripted PX4 to read sensor message {t}")
         a = server.actuators(5.0)[1]
         got.append(None if a is None else a.time_usec)
-    wait_for(lambda: len(px4.sensors) >= 8, 5, "the scripted PX4 to read every sensor message")
-    assert px4.sensors[:8] == [t * 4000 for t in range(1, 9)]
-    # no answer is waited for before the first; once PX4 answers, each sensor message's answer is
-    answered = [g for g in got if g is not None]
-    assert answered and answered[-1] == 8 * 4000
+    assert px4.sensors[:30] == [t * 4000 for t in range(1, 31)]
+    first = next(n for n, g in enumerate(got) if g is not None)
+    # from PX4's first answer on, every sensor message's own answer (matched by its stamp) was waited for
+    assert got[first + 1:] == [t * 4000 for t in range(first + 2, 31)]
 
 
 def test_a_px4_that_stops_answering_is_named_within_the_timeout(link) -> None:
     server, port = link
-    ScriptedPx4(port, answers=4, skip_first=0)
+    px4 = ScriptedPx4(port, answers=4, skip_first=0)
     assert server.accept(5.0) == set()
-    m = SensorModel(SensorConfig(preset="perfect"), AF, 0, 1)
-    imu = m.imu(hover_state(), np.zeros(3), False, False)
+    imu = SensorModel(SensorConfig(preset="perfect"), AF, 0, 1).imu(hover_state(), np.zeros(3), False, False)
+    server.send_sensors(4000, {1: imu})
+    wait_for(lambda: server.actuators(0.5)[1] is not None, 5, "the scripted PX4's first answer")
     with pytest.raises(AutopilotLost, match=rf"vehicle 1 \(simulator port {port}\).*within 0\.5 s"):
-        for t in range(1, 10):
+        for t in range(2, 10):
             server.send_sensors(t * 4000, {1: imu})
             server.actuators(0.5)
+    assert len(px4.sensors) == 5  # it answered four, then the fifth was waited for in vain
 
 
 def test_a_px4_missing_at_start_is_reported(link) -> None:

@@ -141,28 +141,40 @@ class SensorConfig:
             check(getattr(self, name) > 0, name, f"must be positive, got {getattr(self, name)}")
 
 
+# EKF2's noise is never told below these: what the HIL messages themselves carry (GPS velocity in cm/s, position in
+# 1e-7 deg, 1.1 cm; float32 fields) and what keeps its covariances well conditioned. Told EKF2_GYR_NOISE = 1e-4 and
+# bias noises of 1e-6 for the perfect preset, EKF2 diverged: 2.9 m of position error, [-0.42, +3.39] m of distance
+# error (paper, seed 0), against 0.14 m and [-0.14, +0.30] m with the typical preset's noise.
+EKF2_NOISE_FLOOR = {"EKF2_ACC_NOISE": 0.03, "EKF2_GYR_NOISE": 0.005, "EKF2_ACC_B_NOISE": 0.003,
+                    "EKF2_GYR_B_NOISE": 4e-5, "EKF2_BARO_NOISE": 0.05, "EKF2_MAG_NOISE": 0.001,
+                    "EKF2_GPS_P_NOISE": 0.02, "EKF2_GPS_V_NOISE": 0.05, "EKF2_EVP_NOISE": 0.01, "EKF2_EVA_NOISE": 0.01}
+
+
 def ekf2_parameters(s: SensorConfig) -> dict[str, int | float]:
-    """EKF2 told the noise the sensors really have (each floored at EKF2's own minimum), and where its position
+    """EKF2 told the noise the sensors really have (each at least :data:`EKF2_NOISE_FLOOR`), and where its position
     comes from."""
+    f = EKF2_NOISE_FLOOR
     imu_sigma_a = s.accel_noise_density * math.sqrt(s.imu_rate_hz)
     imu_sigma_g = s.gyro_noise_density * math.sqrt(s.imu_rate_hz)
     out: dict[str, int | float] = {
-        "EKF2_ACC_NOISE": max(imu_sigma_a, 0.01),
-        "EKF2_GYR_NOISE": max(imu_sigma_g, 0.0001),
-        "EKF2_ACC_B_NOISE": max(s.accel_bias_walk, 1e-6),
-        "EKF2_GYR_B_NOISE": max(s.gyro_bias_walk, 1e-6),
-        "EKF2_BARO_NOISE": max(s.baro_noise_m, 0.01),
-        "EKF2_MAG_NOISE": max(s.mag_noise_gauss, 0.001),
+        "EKF2_ACC_NOISE": max(imu_sigma_a, f["EKF2_ACC_NOISE"]),
+        "EKF2_GYR_NOISE": max(imu_sigma_g, f["EKF2_GYR_NOISE"]),
+        "EKF2_ACC_B_NOISE": max(s.accel_bias_walk, f["EKF2_ACC_B_NOISE"]),
+        "EKF2_GYR_B_NOISE": max(s.gyro_bias_walk, f["EKF2_GYR_B_NOISE"]),
+        "EKF2_BARO_NOISE": max(s.baro_noise_m, f["EKF2_BARO_NOISE"]),
+        "EKF2_MAG_NOISE": max(s.mag_noise_gauss, f["EKF2_MAG_NOISE"]),
         # the declination of our field, not PX4's world-magnetic-model lookup (so heading is exact)
         "EKF2_DECL_TYPE": 0,
         "EKF2_MAG_DECL": s.magnetic_field.declination_deg,
     }
     if s.position_source == "gps":
-        out.update({"EKF2_GPS_P_NOISE": max(s.gps_sigma_h_m, 0.01), "EKF2_GPS_V_NOISE": max(s.gps_vel_noise_mps, 0.01),
+        out.update({"EKF2_GPS_P_NOISE": max(s.gps_sigma_h_m, f["EKF2_GPS_P_NOISE"]),
+                    "EKF2_GPS_V_NOISE": max(s.gps_vel_noise_mps, f["EKF2_GPS_V_NOISE"]),
                     "EKF2_GPS_CTRL": 7, "EKF2_EV_CTRL": 0, "EKF2_HGT_REF": 1})
     else:  # motion capture: horizontal and vertical position and yaw from vision, no GPS
         out.update({"EKF2_GPS_CTRL": 0, "EKF2_EV_CTRL": 11, "EKF2_HGT_REF": 3,
-                    "EKF2_EVP_NOISE": max(s.vision_noise_m, 0.01), "EKF2_EVA_NOISE": max(s.vision_yaw_noise_rad, 0.01),
+                    "EKF2_EVP_NOISE": max(s.vision_noise_m, f["EKF2_EVP_NOISE"]),
+                    "EKF2_EVA_NOISE": max(s.vision_yaw_noise_rad, f["EKF2_EVA_NOISE"]),
                     "EKF2_EV_DELAY": 0.0})
     return out
 

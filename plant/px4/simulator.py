@@ -52,8 +52,14 @@ class _Connection:
         self.mav = mavlink.MAVLink(None, srcSystem=vehicle, srcComponent=mavlink.MAV_COMP_ID_USER1)
         self.mav.robust_parsing = True
         self.answering = False  # PX4 has answered a sensor message: from now on every one is waited for
-        self.pending = 0  # sensor messages not answered yet
+        self.sent_us = 0  # the stamp of the newest sensor message sent
         self.latest: Actuators | None = None
+
+    @property
+    def waiting(self) -> bool:
+        """PX4 answers, and has not answered the newest sensor message yet (it stamps its answer with the time the
+        sensors set, so an answer is matched to its sensor message, never counted: a late answer is no answer)."""
+        return self.answering and (self.latest is None or self.latest.time_usec < self.sent_us)
 
     def send(self, msg: mavlink.MAVLink_message) -> None:
         self.sock.sendall(msg.pack(self.mav))
@@ -73,7 +79,6 @@ class _Connection:
                 self.latest = Actuators(np.array(msg.controls[:4], dtype=float), bool(msg.mode & ARMED),
                                         int(msg.time_usec))
                 self.answering = True
-                self.pending = max(self.pending - 1, 0)
         return True
 
 
@@ -144,8 +149,7 @@ class SimulatorServer:
             self._send(link, mavlink.MAVLink_hil_sensor_message(
                 time_usec, float(a[0]), float(a[1]), float(a[2]), float(g[0]), float(g[1]), float(g[2]), *mag,
                 pressure, 0.0, pressure_alt, s.temperature_c, fields, 0))
-            if link.answering:
-                link.pending += 1
+            link.sent_us = time_usec
 
     def send_gps(self, time_usec: int, fixes: dict[int, GpsFix]) -> None:
         """One ``HIL_GPS`` to every vehicle's PX4 (velocities in cm/s, accuracies in cm)."""
@@ -184,7 +188,7 @@ class SimulatorServer:
         deadline = time.monotonic() + timeout_s
         self.drain()  # the answer to the first sensor message may be in already: from then on each one is waited for
         while True:
-            waiting = [v for v in chosen if self._links[v].pending > 0]
+            waiting = [v for v in chosen if self._links[v].waiting]
             if not waiting:
                 break
             remaining = deadline - time.monotonic()
