@@ -28,7 +28,7 @@ from typing import Any
 import pytest
 
 from orchestrator.px4_sitl import default_build
-from tests.conftest import PX4_FIVE_REALTIME_FACTOR
+from tests.conftest import PX4_RUN_SPREAD_M
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
@@ -167,32 +167,27 @@ def test_sim_compose_run_equals_the_plain_run(project, cli, tmp_path: Path) -> N
 @engine
 @pytest.mark.px4
 @pytest.mark.skipif(PX4_BUILD is None, reason="no PX4 SITL build at ../shared/px4-sitl or $EDMPC_PX4_SITL")
-def test_px4_compose_flies_the_formation_on_five_autopilot_containers(project, tmp_path: Path) -> None:
-    """docker/compose.yaml: five PX4 SITL containers from the mounted build, the px4 plant on the wall clock."""
-    px4 = project("compose.yaml", EDMPC_PX4_SITL=str(PX4_BUILD), EDMPC_REALTIME_FACTOR=str(PX4_FIVE_REALTIME_FACTOR))
+def test_px4_compose_flies_the_formation_on_five_autopilot_containers(project, cli, tmp_path: Path) -> None:
+    """docker/compose.yaml: five PX4 SITL containers from the mounted build, the plant as their simulator, in
+    lockstep; its metrics against the same run made natively (``up --plant px4 --px4-sitl``)."""
+    px4 = project("compose.yaml", EDMPC_PX4_SITL=str(PX4_BUILD))
     up = px4.compose("up", "--build", "--exit-code-from", "orchestrator", timeout_s=1800)
-    if up.returncode != 0 and "Preflight Fail: No valid data from Baro" in up.stdout and "not reached" in up.stdout:
-        # Seen once in four runs here: one SIH instance that never published sensor data (PX4's own pre-flight
-        # check says so), and the plant names the vehicle. A PX4 boot failure, not ours: one more run, said.
-        print("\nPX4 SITL boot failure (an instance without sensor data): the compose run is made once more")
-        px4.compose("down", "--volumes", timeout_s=300)
-        for old_run in (tmp_path / "runs").iterdir():
-            shutil.rmtree(old_run)
-        up = px4.compose("up", "--exit-code-from", "orchestrator", timeout_s=1800)
     assert up.returncode == 0, f"compose exit {up.returncode}\n{up.stdout[-4000:]}\n{up.stderr[-3000:]}"
     run = _one_run(tmp_path)
     manifest, metrics = _json(run / "manifest.json"), _json(run / "metrics.json")
-    assert (manifest["status"], manifest["plant"], manifest["clock"]) == ("completed", "px4", "realtime")
+    assert (manifest["status"], manifest["plant"], manifest["clock"]) == ("completed", "px4", "lockstep")
     for i in range(1, 6):
         code, log = px4.container_exit(f"px4-{i}")
         assert code == 0, f"px4-{i} exit {code}\n{log[-2000:]}"
         assert f"vehicle {i}: PX4 SITL instance {i - 1}" in log, log[-2000:]
-    steps = metrics["steps"]
-    assert not metrics["diverged"]
-    assert metrics["totals"]["deadline_misses"] <= 0.02 * steps * 5, metrics["totals"]
-    keep = metrics["formation"]
-    # measured here: [-0.48, +1.02] m over 60 s (PX4's tracking under SIH's IMU noise, see plant/px4_params.toml)
-    assert -1.5 <= keep["distance_error_min_m"] and keep["distance_error_max_m"] <= 1.5, keep
+    assert not metrics["diverged"] and metrics["totals"]["deadline_misses"] == 0
+    native = cli("up", "--plant", "px4", "--px4-sitl", str(PX4_BUILD), "--quiet", out=tmp_path / "native")
+    assert native.wait(900) == 0, native.output()[-3000:]
+    plain = _json(tmp_path / "native" / "metrics.json")
+    # PX4's own threads make two lockstep runs differ by a few centimetres (docs/px4.md: the measured spread);
+    # containers or not, the formation is the same within it
+    for key in ("distance_error_min_m", "distance_error_max_m"):
+        assert abs(metrics["formation"][key] - plain["formation"][key]) <= PX4_RUN_SPREAD_M, (key, metrics, plain)
 
 
 @engine

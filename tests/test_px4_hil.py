@@ -87,8 +87,6 @@ def test_gps_round_trip_and_gauss_markov_error() -> None:
 
 
 def test_sensor_presets_and_their_errors() -> None:
-    assert SensorConfig(preset="mocap").position_source == "vision"
-    assert ekf2_parameters(SensorConfig(preset="mocap"))["EKF2_GPS_CTRL"] == 0
     assert build(SensorConfig, {"preset": "perfect", "baro_noise_m": 0.5}).baro_noise_m == 0.5
     with pytest.raises(ConfigError, match="preset"):
         build(SensorConfig, {"preset": "military"})

@@ -55,6 +55,8 @@ ESTIMATE_WINDOWS = 3
 ESTIMATE_SETTLE_S = 0.002
 LAND_SIM_S = 30.0  # at the end: simulated time the vehicles may take to land and disarm
 LAND_WALL_S = 8.0  # ... and wall time (within the orchestrator's 10 s stop timeout)
+START_AT_S = 15.0  # step 0 starts at this simulated time of every PX4 (s; the start-up takes 5-8 s)
+START_STEP_S = 5.0  # ... or at a later whole multiple of this, if the start-up took longer
 PROGRESS_EVERY_S = 10.0  # the plant logs its simulated and wall time this often (simulated s)
 _SETUP_POLL_TICKS = 5  # start-up: sensor periods between two looks at a condition
 
@@ -135,7 +137,7 @@ class HilPlant:
         self._setpoint_every = max(1, int(round(self.sensors.imu_rate_hz / px4.setpoint_rate_hz)))
         self._every = {name: max(1, int(round(self.sensors.imu_rate_hz / rate))) for name, rate in (
             ("mag", self.sensors.mag_rate_hz), ("baro", self.sensors.baro_rate_hz),
-            ("gps", self.sensors.gps_rate_hz), ("vision", self.sensors.vision_rate_hz))}
+            ("gps", self.sensors.gps_rate_hz))}
         self.parameters = autopilot_parameters(cfg)
         self.ids = [v.id for v in cfg.vehicles]
         self._vehicles = {v.id: _Vehicle(v.id, n, a) for n, (v, a) in enumerate(zip(cfg.vehicles, addresses,
@@ -186,12 +188,9 @@ class HilPlant:
                                                                                                   strict=True))}
         live = [i for i in self.ids if i in self._server.connected]
         self._server.send_sensors(t, {i: samples[i] for i in live})
-        if self._tick % self._every["gps"] == 0 and self.sensors.position_source == "gps":
+        if self._tick % self._every["gps"] == 0:
             self._server.send_gps(t, {i: self._models[self._vehicles[i].index].gps(self._x[:, self._vehicles[i].index])
                                       for i in live})
-        if self._tick % self._every["vision"] == 0 and self.sensors.position_source == "vision":
-            self._server.send_vision(t, {i: self._models[self._vehicles[i].index].vision(
-                self._x[:, self._vehicles[i].index]) for i in live})
         answers = self._server.actuators(self.cfg.px4.autopilot_timeout_s, live)
         fmax = self.cfg.airframe.thrust_max_n
         for i, a in answers.items():
@@ -298,11 +297,29 @@ class HilPlant:
                         or v.odometry.time_usec <= self.time_usec - ESTIMATE_WINDOWS * window]
 
         self._run_until(no_estimate, f"no estimate (ODOMETRY at {ODOMETRY_RATE_HZ:g} Hz)")
+        self._settle()
         self._t0_tick = self._tick
         self._wait_estimates()
         self._started_at = time.monotonic()
         log.info("px4 hil: %d vehicles armed in offboard on the ground after %.1f s of simulated time; %d sensor "
                  "periods a step", len(self.ids), self._tick * self.h, self.ticks_per_step)
+
+    def _settle(self) -> None:
+        """Step 0 at a fixed simulated time, with the sensors' noise streams started afresh there.
+
+        How long the start-up takes in simulated time depends on when MAVSDK's acknowledgements arrive in wall
+        time (5.4 to 8.2 s of simulated time seen over eight runs), so without this two runs of one seed would
+        start step 0 from different noise histories and times on the ground (their true positions differed by
+        4e-8 m at step 0, which the fly-in amplified to 0.18 m by step 8). The vehicles wait on the ground until
+        START_AT_S (or the next whole multiple of START_STEP_S if the start-up took longer), where the sensors'
+        streams are seeded again.
+        """
+        t = self._tick * self.h
+        start = START_AT_S if t <= START_AT_S else START_AT_S + START_STEP_S * math.ceil((t - START_AT_S)
+                                                                                         / START_STEP_S)
+        while self._tick * self.h < start - self.h / 2:
+            self._advance()
+        self._models = [SensorModel(self.sensors, self.cfg.airframe, self.cfg.seed, i) for i in self.ids]
 
     def _follow(self, v: _Vehicle) -> None:
         def on_health(h: Any, _: Any) -> None:
@@ -331,9 +348,7 @@ class HilPlant:
             (param.set_param_int if isinstance(value, int) else param.set_param_float)(name, value)
 
     def _ekf_origin(self, v: _Vehicle) -> np.ndarray:
-        """Where the vehicle's EKF origin is in our world: its GPS origin (vision: the world origin)."""
-        if self.sensors.position_source == "vision":
-            return np.zeros(3)
+        """Where the vehicle's EKF origin is in our world: its GPS origin."""
         result: list[Any] = []
         self._in_background({v.id: lambda: result.append(v.telemetry.get_gps_global_origin())}, "EKF origin")
         o = result[0]

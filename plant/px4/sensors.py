@@ -1,6 +1,5 @@
-"""What PX4's sensors read off the true state: the IMU, magnetometer, barometer, GPS and (optionally) a
-motion-capture system, each a seeded noise model (the ``hil`` plant serves these to PX4 as ``HIL_SENSOR``,
-``HIL_GPS`` and ``VISION_POSITION_ESTIMATE``).
+"""What PX4's sensors read off the true state: the IMU, magnetometer, barometer and GPS, each a seeded noise model
+(the ``hil`` plant serves these to PX4 as ``HIL_SENSOR`` and ``HIL_GPS``).
 
 The models (one seeded stream per vehicle, so a run is repeatable):
 - IMU: specific force f = R_ENU←FLU^T (a + g ẑ) and body rates ω, both turned to PX4's FRD body, plus white noise
@@ -8,10 +7,9 @@ The models (one seeded stream per vehicle, so a run is repeatable):
 - magnetometer: the earth field of :class:`MagneticField` (NED, gauss) in the FRD body, plus white noise;
 - barometer: the ISA pressure of the altitude above mean sea level, plus white noise in metres;
 - GPS: position with a first-order Gauss–Markov error (σ, correlation time τ: PX4's own Gazebo GPS model is one),
-  velocity with white noise; it reports ``eph``/``epv`` as the accuracies of the preset, which EKF2 weights it by;
-- vision (``position_source = "vision"``): position and yaw with white noise, as a motion-capture system gives.
+  velocity with white noise; it reports ``eph``/``epv`` as the accuracies of the preset, which EKF2 weights it by.
 
-Presets live in ``plant/px4/sensors.toml`` (``perfect``, ``typical``, ``mocap``); a scenario picks one with
+Presets live in ``plant/px4/sensors.toml`` (``perfect``, ``typical``); a scenario picks one with
 ``px4.sensors.preset`` and may override any field.
 """
 
@@ -22,7 +20,7 @@ import math
 import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
@@ -33,7 +31,6 @@ from plant.px4.frames import euler_to_body_rates, rotation_zyx
 PRESETS_FILE = Path(__file__).with_name("sensors.toml")
 EARTH_RADIUS_M = 6371000.0  # PX4's CONSTANTS_RADIUS_OF_EARTH, so the two projections agree
 _FLU_TO_FRD = np.array([1.0, -1.0, -1.0])
-PositionSource = Literal["gps", "vision"]
 
 
 @functools.cache
@@ -67,7 +64,7 @@ class SensorConfig:
     """The sensors of every vehicle of the ``hil`` plant (a preset of ``plant/px4/sensors.toml``, then overrides).
 
     Attributes:
-        preset: the preset the other fields start from (``perfect``, ``typical``, ``mocap``).
+        preset: the preset the other fields start from (``perfect``, ``typical``).
         imu_rate_hz: IMU samples a second; each one is a lockstep tick of PX4's clock (Δt must be a whole number
             of them).
         accel_noise_density: accelerometer white noise (m/s²/√Hz).
@@ -78,7 +75,6 @@ class SensorConfig:
         mag_noise_gauss: magnetometer white noise per sample (gauss).
         baro_rate_hz: barometer samples a second.
         baro_noise_m: barometer white noise per sample, as altitude (m).
-        position_source: ``gps`` (HIL_GPS) or ``vision`` (motion capture to EKF2's external vision, GPS off).
         gps_rate_hz: GPS fixes a second.
         gps_sigma_h_m: horizontal Gauss–Markov position error, standard deviation (m).
         gps_sigma_v_m: vertical Gauss–Markov position error, standard deviation (m).
@@ -86,9 +82,6 @@ class SensorConfig:
         gps_vel_noise_mps: velocity white noise per fix (m/s).
         gps_eph_m: horizontal accuracy the receiver reports (m).
         gps_epv_m: vertical accuracy the receiver reports (m).
-        vision_rate_hz: motion-capture samples a second.
-        vision_noise_m: motion-capture position white noise per sample (m).
-        vision_yaw_noise_rad: motion-capture yaw white noise per sample (rad).
         home_lat_deg: latitude of the world origin (deg).
         home_lon_deg: longitude of the world origin (deg).
         home_alt_m: altitude of the world origin above mean sea level (m).
@@ -105,7 +98,6 @@ class SensorConfig:
     mag_noise_gauss: float | None = None
     baro_rate_hz: float = 50.0
     baro_noise_m: float | None = None
-    position_source: PositionSource | None = None
     gps_rate_hz: float = 10.0
     gps_sigma_h_m: float | None = None
     gps_sigma_v_m: float | None = None
@@ -113,9 +105,6 @@ class SensorConfig:
     gps_vel_noise_mps: float | None = None
     gps_eph_m: float | None = None
     gps_epv_m: float | None = None
-    vision_rate_hz: float = 50.0
-    vision_noise_m: float | None = None
-    vision_yaw_noise_rad: float | None = None
     home_lat_deg: float = 47.397742  # PX4's default SITL home
     home_lon_deg: float = 8.545594
     home_alt_m: float = 488.0
@@ -129,14 +118,12 @@ class SensorConfig:
             if getattr(self, f.name) is None:
                 check(f.name in preset, f.name, f"missing (the preset {self.preset!r} has no value for it)")
                 value = preset[f.name]
-                object.__setattr__(self, f.name, value if isinstance(value, str) else float(value))
-        check(self.position_source in ("gps", "vision"), "position_source",
-              f"{self.position_source!r} is not allowed (expected 'gps' or 'vision')")
+                object.__setattr__(self, f.name, float(value))
         for f in fields(self):
             value = getattr(self, f.name)
             if isinstance(value, float) and not f.name.startswith("home_"):
                 check(math.isfinite(value) and value >= 0, f.name, f"must be a finite number >= 0, got {value}")
-        for name in ("imu_rate_hz", "mag_rate_hz", "baro_rate_hz", "gps_rate_hz", "vision_rate_hz", "gps_tau_s",
+        for name in ("imu_rate_hz", "mag_rate_hz", "baro_rate_hz", "gps_rate_hz", "gps_tau_s",
                      "gps_eph_m", "gps_epv_m"):
             check(getattr(self, name) > 0, name, f"must be positive, got {getattr(self, name)}")
 
@@ -147,12 +134,11 @@ class SensorConfig:
 # error (paper, seed 0), against 0.14 m and [-0.14, +0.30] m with the typical preset's noise.
 EKF2_NOISE_FLOOR = {"EKF2_ACC_NOISE": 0.03, "EKF2_GYR_NOISE": 0.005, "EKF2_ACC_B_NOISE": 0.003,
                     "EKF2_GYR_B_NOISE": 4e-5, "EKF2_BARO_NOISE": 0.05, "EKF2_MAG_NOISE": 0.001,
-                    "EKF2_GPS_P_NOISE": 0.02, "EKF2_GPS_V_NOISE": 0.05, "EKF2_EVP_NOISE": 0.01, "EKF2_EVA_NOISE": 0.01}
+                    "EKF2_GPS_P_NOISE": 0.02, "EKF2_GPS_V_NOISE": 0.05}
 
 
 def ekf2_parameters(s: SensorConfig) -> dict[str, int | float]:
-    """EKF2 told the noise the sensors really have (each at least :data:`EKF2_NOISE_FLOOR`), and where its position
-    comes from."""
+    """EKF2 told the noise the sensors really have (each at least :data:`EKF2_NOISE_FLOOR`)."""
     f = EKF2_NOISE_FLOOR
     imu_sigma_a = s.accel_noise_density * math.sqrt(s.imu_rate_hz)
     imu_sigma_g = s.gyro_noise_density * math.sqrt(s.imu_rate_hz)
@@ -167,15 +153,9 @@ def ekf2_parameters(s: SensorConfig) -> dict[str, int | float]:
         "EKF2_DECL_TYPE": 0,
         "EKF2_MAG_DECL": s.magnetic_field.declination_deg,
     }
-    if s.position_source == "gps":
-        out.update({"EKF2_GPS_P_NOISE": max(s.gps_sigma_h_m, f["EKF2_GPS_P_NOISE"]),
-                    "EKF2_GPS_V_NOISE": max(s.gps_vel_noise_mps, f["EKF2_GPS_V_NOISE"]),
-                    "EKF2_GPS_CTRL": 7, "EKF2_EV_CTRL": 0, "EKF2_HGT_REF": 1})
-    else:  # motion capture: horizontal and vertical position and yaw from vision, no GPS
-        out.update({"EKF2_GPS_CTRL": 0, "EKF2_EV_CTRL": 11, "EKF2_HGT_REF": 3,
-                    "EKF2_EVP_NOISE": max(s.vision_noise_m, f["EKF2_EVP_NOISE"]),
-                    "EKF2_EVA_NOISE": max(s.vision_yaw_noise_rad, f["EKF2_EVA_NOISE"]),
-                    "EKF2_EV_DELAY": 0.0})
+    out["EKF2_GPS_P_NOISE"] = max(s.gps_sigma_h_m, f["EKF2_GPS_P_NOISE"])
+    out["EKF2_GPS_V_NOISE"] = max(s.gps_vel_noise_mps, f["EKF2_GPS_V_NOISE"])
+    out.update({"EKF2_GPS_CTRL": 7, "EKF2_HGT_REF": 1})  # GNSS position, altitude and velocity; height from GNSS
     return out
 
 
@@ -201,14 +181,6 @@ class GpsFix:
     vel_ned: np.ndarray
     eph_m: float
     epv_m: float
-
-
-@dataclass(frozen=True)
-class VisionSample:
-    """One ``VISION_POSITION_ESTIMATE``: position NED relative to the world origin (m), Euler angles in NED (rad)."""
-
-    pos_ned: np.ndarray
-    euler_ned: np.ndarray
 
 
 def isa_pressure_hpa(alt_msl_m: float) -> float:
@@ -286,12 +258,6 @@ class SensorModel:
         lat, lon, alt = enu_to_geodetic(pos, c)
         v = xi[[1, 3, 5]] + self._noise(c.gps_vel_noise_mps)
         return GpsFix(lat, lon, alt, np.array([v[1], v[0], -v[2]]), c.gps_eph_m, c.gps_epv_m)
-
-    def vision(self, xi: np.ndarray) -> VisionSample:
-        """A motion-capture sample of true state ξ (NED about the world origin)."""
-        p = xi[[0, 2, 4]] + self._noise(self.cfg.vision_noise_m)
-        yaw_ned = math.pi / 2 - xi[10] + float(self._noise(self.cfg.vision_yaw_noise_rad, 1)[0])
-        return VisionSample(np.array([p[1], p[0], -p[2]]), np.array([xi[6], -xi[8], yaw_ned]))
 
 
 def acceleration(x: np.ndarray, thrust: np.ndarray, af: Airframe, disturbance: np.ndarray | None) -> np.ndarray:

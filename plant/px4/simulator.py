@@ -1,7 +1,7 @@
 """The simulator's end of PX4's ``simulator_mavlink`` link (what Gazebo Classic's plugin is to PX4), over pymavlink.
 
 PX4 SITL instance n connects as a TCP client to port 4560 + n; the simulator sends ``HIL_SENSOR`` (and
-``HIL_GPS``, ``VISION_POSITION_ESTIMATE``) stamped with simulated ``time_usec``, PX4 sets its clock to the stamp
+``HIL_GPS``) stamped with simulated ``time_usec``, PX4 sets its clock to the stamp
 (lockstep) and answers each sensor message with ``HIL_ACTUATOR_CONTROLS``. PX4 sends no answer to its first
 sensor messages (about 1.2 s of simulated time while its modules start): until the first one arrives the
 simulator steps on without waiting; from then on it waits for one answer per sensor message. A PX4 that closes
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from plant.px4.sensors import GpsFix, ImuSample, VisionSample
+from plant.px4.sensors import GpsFix, ImuSample
 
 log = logging.getLogger(__name__)
 
@@ -160,13 +160,6 @@ class SimulatorServer:
                 time_usec, _GPS_FIX_3D, int(round(f.lat_deg * 1e7)), int(round(f.lon_deg * 1e7)),
                 int(round(f.alt_m * 1000)), max(int(round(100 * f.eph_m)), 1), max(int(round(100 * f.epv_m)), 1),
                 speed, vn, ve, vd, 65535, 16, 0, 0))
-
-    def send_vision(self, time_usec: int, samples: dict[int, VisionSample]) -> None:
-        """One ``VISION_POSITION_ESTIMATE`` to every vehicle's PX4 (NED about the world origin)."""
-        for vehicle, s in samples.items():
-            p, e = s.pos_ned, s.euler_ned
-            self._send(self._links[vehicle], mavlink.MAVLink_vision_position_estimate_message(
-                time_usec, float(p[0]), float(p[1]), float(p[2]), float(e[0]), float(e[1]), float(e[2])))
 
     def _send(self, link: _Connection, msg: mavlink.MAVLink_message) -> None:
         try:
