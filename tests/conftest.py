@@ -16,7 +16,8 @@ from typing import Any
 
 import pytest
 
-# The realtime factor of the five-vehicle PX4 flights (realtime.factor, PX4_SIM_SPEED_FACTOR). Five PX4 SIH
+# The realtime factor of the five-vehicle flights on PX4's own SIH physics (realtime.factor, PX4_SIM_SPEED_FACTOR);
+# the hil plant flies in lockstep and needs none. Five PX4 SIH
 # instances take about 21 % of a core each on the 2-core test machines (two thirds of it kernel time, their timers:
 # `python -m orchestrator up --plant px4 ...` under psutil; 7 % when the build was made), and the run's own processes
 # about one core more at 1x: the flight cannot keep real time there. Measured at 1x on 2 cores: 420-727 of 750
@@ -26,6 +27,11 @@ import pytest
 # (the cores this process may use; macOS has no sched_getaffinity, so there all of them)
 _CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 PX4_FIVE_REALTIME_FACTOR = 1.0 if _CORES >= 4 else 0.5
+
+# How far two lockstep runs of one seed with PX4 inside (the hil plant, five vehicles, 60 s, typical sensors) lie
+# apart in their keeping-phase distance-error extremes: 0.013 m and 0.007 m measured here (docs/px4.md: PX4's own
+# threads order their work within a sensor period as the machine lets them); a run in containers is the same run.
+PX4_RUN_SPREAD_M = 0.05
 
 
 def pid_alive(pid: int) -> bool:
