@@ -212,6 +212,27 @@ def test_hil_one_vehicle_takes_off_holds_and_lands_in_lockstep(sitl, tmp_path: P
     assert plant.states()[1][4] == 0.0 and not plant.motors_armed[1]  # down and disarmed
 
 
+def test_hil_an_autopilot_that_stops_answering_is_named_and_lockstep_does_not_hang(sitl, tmp_path: Path) -> None:
+    first = free_instances(1)
+    cfg = hil_one_vehicle(first, autopilot_timeout_s=3.0)
+    start_px4(cfg, tmp_path, sitl)
+    plant = HilPlant(cfg)
+    try:
+        plant.command(1, 0, np.full(4, AF.hover_thrust_n), np.zeros((1, 12)), 0.0)
+        plant.apply(0, {})
+        os.kill(sitl[0].pid, signal.SIGSTOP)  # PX4 frozen: it answers no sensor message any more
+        t0 = time.monotonic()
+        try:
+            with pytest.raises(Px4Error, match=rf"vehicle 1 \(simulator port {4560 + first}\).*within 3\.0 s "
+                                               rf"\(px4\.autopilot_timeout_s\)"):
+                plant.apply(1, {})
+            assert time.monotonic() - t0 < 3.0 + 2.0
+        finally:
+            os.kill(sitl[0].pid, signal.SIGCONT)
+    finally:
+        plant.close()
+
+
 def test_hil_an_autopilot_that_never_becomes_healthy_is_named_within_the_timeout(sitl, tmp_path: Path) -> None:
     first = free_instances(1)
     # no position aiding (GPS fusion off and no vision): PX4 runs and answers, but never has a local position

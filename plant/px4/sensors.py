@@ -156,6 +156,10 @@ def ekf2_parameters(s: SensorConfig) -> dict[str, int | float]:
     out["EKF2_GPS_P_NOISE"] = max(s.gps_sigma_h_m, f["EKF2_GPS_P_NOISE"])
     out["EKF2_GPS_V_NOISE"] = max(s.gps_vel_noise_mps, f["EKF2_GPS_V_NOISE"])
     out.update({"EKF2_GPS_CTRL": 7, "EKF2_HGT_REF": 1})  # GNSS position, altitude and velocity; height from GNSS
+    # The model's fixes have no latency; told PX4's default of 110 ms, EKF2 compared each fix with the state of
+    # 110 ms before, rejected the fixes of the fly-in's accelerations through its gate and dead-reckoned: one
+    # vehicle's estimate drifted 2.8-3.5 m from the truth in two of eleven runs before a reset
+    out["EKF2_GPS_DELAY"] = 0.0
     return out
 
 
