@@ -1,0 +1,49 @@
+"""Write the golden metrics (metrics.json minus ``timing``) of the MPC presets: ``python -m tests.golden.make``.
+
+Made once from the code before the controller interface (issue 19) and committed; ``tests/test_golden.py`` checks
+that every later commit reproduces them exactly. Rerun only on purpose (a change of the algorithm's results).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).parent
+CONTROLLERS = ("edmpc", "dmpc", "decoupled", "edmpc-measured")
+# (name, scenario, delay profile or None for the scenario's own)
+CASES = (
+    ("paper", "paper", None),
+    ("paper-gust", "paper-gust", None),
+    ("tau8-loss30", "paper", "uniform:min=1,max=8+loss:p=0.3"),
+)
+
+
+def golden_path(case: str, controller: str) -> Path:
+    """Where the golden metrics of a case and controller live."""
+    return HERE / f"{case}-{controller}.json"
+
+
+def golden_metrics(scenario: str, profile: str | None, controller: str) -> dict:
+    """The metrics of an in-memory run (the same as through the processes: SPEC section 4), without ``timing``."""
+    from orchestrator.harness import run_in_memory
+    from orchestrator.metrics import compute_metrics
+    from orchestrator.scenario import load_scenario, resolve
+
+    m = compute_metrics(run_in_memory(resolve(load_scenario(scenario, (), profile, controller=controller))))
+    return json.loads(json.dumps({k: v for k, v in m.items() if k != "timing"}))
+
+
+def main() -> int:
+    """Write every golden file."""
+    for case, scenario, profile in CASES:
+        for controller in CONTROLLERS:
+            path = golden_path(case, controller)
+            path.write_text(json.dumps(golden_metrics(scenario, profile, controller), indent=1, sort_keys=True) + "\n")
+            print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
