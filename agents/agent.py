@@ -1,8 +1,9 @@
-"""One quadrotor's controller: Algorithm 1 of the paper, one step at a time, with no transport.
+"""EDMPC: Algorithm 1 of the paper, one step at a time, as a :class:`controllers.Controller` (no transport).
 
 EDMPC, periodic DMPC and the decoupled control are this one class under different settings (SPEC section 2):
 DMPC triggers every step and drops the consistency constraint; the decoupled control takes its reference from
-the preloaded path and broadcasts nothing.
+the preloaded path and broadcasts nothing. The agent node (``agents/node.py``) numbers and sends its broadcasts
+and its control.
 """
 
 from __future__ import annotations
@@ -27,7 +28,8 @@ from agents.reference import (
     path_reference,
 )
 from agents.trigger import EventTrigger, Reason
-from network import wire
+from controllers.api import Account, Broadcast, Controller, Output
+from controllers.loader import context_of
 from plant.model import NU, POS, VEL, rk4_step
 
 log = logging.getLogger(__name__)
@@ -66,28 +68,13 @@ class _StoredPlan:
         return states[: len(self.states)], thrusts[: len(self.thrusts)]
 
 
-@dataclass(frozen=True)
-class AgentOutput:
-    """What agent i does at step k.
+class Agent(Controller):
+    """Agent i of the formation under EDMPC (or DMPC, or the decoupled control): trigger, solve K_i(t_k),
+    broadcast, apply. Built from its whole typed slice: the context and its preset's MPC settings."""
 
-    Attributes:
-        control: the control message of step k: motor thrusts F1..F4 applied over [k, k+1) (N), the stored
-            plan's states from step k on (empty before the first solve), and the agent's account of the step.
-        plan: the broadcast (5) made at this step, or None.
-        plan_payload: its encoded bytes, b"" if none (encoded once: the account holds their size).
-    """
-
-    control: wire.ControlMessage
-    plan: wire.PlanMessage | None
-    plan_payload: bytes = b""
-
-
-class Agent:
-    """Agent i of the formation: trigger, solve K_i(t_k), broadcast, apply."""
-
-    def __init__(self, cfg: AgentConfig, ocp: LocalOcp | None = None, first_seq: int = 1) -> None:
-        """``first_seq``: the seq of the first broadcast; a restarted agent goes on from its last one, so that its
-        neighbours take its plans as newer than those of its previous life."""
+    def __init__(self, cfg: AgentConfig, ocp: LocalOcp | None = None) -> None:
+        """``ocp``: a local OCP already built for ``cfg`` (None: build it)."""
+        super().__init__(context_of(cfg))
         self.cfg = cfg
         self.ocp = ocp or LocalOcp(cfg.ocp, cfg.airframe, cfg.dt_s, cfg.rk4_substeps)
         self.trigger = EventTrigger(cfg.trigger, cfg.horizon_s)
@@ -100,9 +87,6 @@ class Agent:
         self._applied: tuple[np.ndarray, np.ndarray] | None = None  # ξ̄(k−1) and F(k−1): the one-step error
         self._last_broadcast: Plan | None = None
         self._frame = np.eye(3)
-        self._seq = first_seq - 1
-        self.rejected = 0
-        self.solver_failures = 0
 
     @property
     def uses_broadcasts(self) -> bool:
@@ -115,7 +99,7 @@ class Agent:
         return neighbour_mode(k, plans, round(self.cfg.silent_after_s / self.cfg.dt_s))
 
     def receive(self, plan: Plan) -> None:
-        """A delivered in-neighbour plan (newest per sender wins; older or duplicate ones are discarded)."""
+        """A delivered in-neighbour plan (the node hands only plans newer than those held)."""
         self.store.offer(plan)
 
     def _reference(self, steps: np.ndarray) -> Reference:
@@ -187,10 +171,9 @@ class Agent:
         else:
             frames = np.concatenate([ref.frames, np.repeat(ref.frames[-1:], pad, axis=0)])
         self._frame = frames[min(1, len(frames) - 1)]
-        self._seq += 1
-        return Plan(self.cfg.id, self._seq, k, states, frames, len(sol.states))
+        return Plan(self.cfg.id, 0, k, states, frames, len(sol.states))  # own copy; the node numbers the sent one
 
-    def step(self, k: int, state: np.ndarray) -> AgentOutput:
+    def step(self, k: int, state: np.ndarray) -> Output:
         """Algorithm 1 at step k from the measured state ξ̄_i(k)."""
         cfg = self.cfg
         waiting = self.uses_broadcasts and not self.store.complete()
@@ -219,11 +202,11 @@ class Agent:
         if sol.success:
             self._plan = _StoredPlan(k, sol.states, sol.thrusts, ref.states)
             self._plan_seqs = self._neighbour_seqs() if self.uses_broadcasts else ()
-            self._last_broadcast = self._broadcast(k, sol, ref)
-            broadcast = self._last_broadcast if cfg.broadcast.enabled and cfg.out_neighbours else None
+            self._last_broadcast = b = self._broadcast(k, sol, ref)
+            broadcast = Broadcast(b.states, b.frames, b.genuine) if cfg.broadcast.enabled and cfg.out_neighbours \
+                else None
         else:
-            # A failed solve runs the shifted previous plan (11): counted, never raised.
-            self.solver_failures += 1
+            # A failed solve runs the shifted previous plan (11): counted (by the node, from the account), never raised.
             log.warning("agent %d: solve at step %d failed (%s); running the shifted plan", cfg.id, k, sol.status)
         return self._output(k, state, decision.reason, sol, decision.deviation, ref, broadcast)
 
@@ -235,34 +218,15 @@ class Agent:
         sol: OcpSolution | None,
         deviation: float,
         ref: Reference | None,
-        broadcast: Plan | None,
-    ) -> AgentOutput:
+        broadcast: Broadcast | None,
+    ) -> Output:
         plan = self._plan
         control = plan.thrust(k, self.hover) if plan is not None else self.hover
         self._applied = (state, control)
         reference = plan.ref(k) if plan is not None else np.asarray(self.cfg.initial_state, dtype=float)
-        msg = None
-        if broadcast is not None:
-            msg = wire.PlanMessage(
-                id=self.cfg.id,
-                seq=broadcast.seq,
-                k=k,
-                states=broadcast.states,
-                frames=broadcast.frames,
-                genuine=broadcast.genuine,
-            )
-        payload = wire.encode(msg) if msg is not None else b""
         ages = ref.plan_ages if ref is not None else ()
-        control_msg = wire.ControlMessage(
-            id=self.cfg.id,
-            seq=k,
-            k=k,
-            thrust=np.array(control, dtype=float),
-            plan_seq=msg.seq if msg is not None else -1,
-            prediction=plan.ahead(k) if plan is not None else np.zeros((0, len(state))),
-            triggered=sol is not None,
-            reason=reason or "",
-            reference=reference,
+        account = Account(
+            reason=reason,
             solve_ms=sol.solve_ms if sol else 0.0,
             iterations=sol.iterations if sol else 0,
             solver_failed=bool(sol is not None and not sol.success),
@@ -271,15 +235,9 @@ class Agent:
             plan_age_max=max(ages) if ages else -1,
             plan_age_mean=float(np.mean(ages)) if ages else -1.0,
             padding_fraction=ref.padding_fraction if ref is not None else 0.0,
-            broadcast_bytes=len(payload),
-            rejected=self.rejected,
-            discarded=self.store.discarded,
-            deviation=deviation if np.isfinite(deviation) else -1.0,
+            deviation=deviation,
+            reference=reference,
             mode=self.mode(k),
         )
-        return AgentOutput(control=control_msg, plan=msg, plan_payload=payload)
-
-
-def plan_from_message(msg: wire.PlanMessage) -> Plan:
-    """A validated plan message as the receiver holds it."""
-    return Plan(msg.id, msg.seq, msg.k, msg.states, msg.frames, msg.genuine)
+        return Output(thrust=np.array(control, dtype=float), broadcast=broadcast,
+                      prediction=plan.ahead(k) if plan is not None else None, account=account)

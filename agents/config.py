@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 from common.config import check
 from plant.model import NX, Airframe
@@ -262,14 +262,14 @@ class AgentConfig:
 
     Attributes:
         id: vehicle id (1 = leader).
-        controller: controller name (``edmpc``, ``dmpc``, ``decoupled``).
+        controller: the controller preset's name (``edmpc``, ``dmpc``, ``decoupled``, ``consensus``, …).
         dt_s: sampling period Δt (s).
         rk4_substeps: RK4 sub-steps of the nominal model per Δt (the plant uses the same).
         airframe: the vehicle's airframe.
         initial_state: ξ_i(0) (12).
         offset_m: e_i, the formation offset relative to the leader in the formation frame (m).
         in_neighbours: the agents whose plans build this agent's reference (empty for the leader).
-        out_neighbours: ids of the agents that receive this agent's broadcasts.
+        out_neighbours: the agents that receive this agent's broadcasts.
         leader_path: the leader's predefined reference path.
         ocp: the OCP settings.
         trigger: the trigger settings.
@@ -278,6 +278,10 @@ class AgentConfig:
         reference: reference settings.
         silent_after_s: an in-neighbour whose newest plan is older than this is silent (the reported mode,
             :func:`agents.reference.neighbour_mode`); the scenario's ``neighbour_timeout_s`` (s).
+        kind: the preset's controller (:mod:`controllers.loader`): ``edmpc`` (this class's MPC settings apply),
+            ``consensus``, ``package.module:Class`` or an entry point name.
+        params: the preset's ``params`` table, handed to a controller other than ``edmpc``.
+        step_timeout_s: a ``step`` that takes longer stops the agent process (exit 3), naming the step (s).
     """
 
     id: int
@@ -288,7 +292,7 @@ class AgentConfig:
     initial_state: tuple[float, ...]
     offset_m: tuple[float, float, float]
     in_neighbours: tuple[NeighbourSpec, ...]
-    out_neighbours: tuple[int, ...]
+    out_neighbours: tuple[NeighbourSpec, ...]
     leader_path: LeaderPath = field(default_factory=LeaderPath)
     ocp: OcpConfig = field(default_factory=OcpConfig)
     trigger: TriggerConfig = field(default_factory=TriggerConfig)
@@ -296,8 +300,12 @@ class AgentConfig:
     broadcast: BroadcastConfig = field(default_factory=BroadcastConfig)
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     silent_after_s: float = 2.0
+    kind: str = "edmpc"
+    params: dict[str, Any] = field(default_factory=dict)
+    step_timeout_s: float = 60.0
 
     def __post_init__(self) -> None:
+        check(self.step_timeout_s > 0, "step_timeout_s", f"must be positive, got {self.step_timeout_s}")
         check(self.dt_s > 0, "dt_s", f"must be positive, got {self.dt_s}")
         check(self.silent_after_s > 0, "silent_after_s", f"must be positive, got {self.silent_after_s}")
         check(self.rk4_substeps >= 1, "rk4_substeps", f"must be >= 1, got {self.rk4_substeps}")

@@ -12,8 +12,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from agents.agent import Agent
 from agents.node import AgentNode
+from controllers.loader import make_controller
 from network import wire
 from network.bus import Bus, InMemoryBus, KeySpace
 from network.emulator import NetworkNode
@@ -81,7 +81,7 @@ def run_in_memory(resolved: Resolved, run_id: str = "harness") -> Recording:
     recording = Recording(resolved.info)
     attach_recorder(bus, keys, recording)
     t0 = time.perf_counter()
-    agents = [AgentNode(Agent(cfg), bus, keys) for cfg in resolved.agents]
+    agents = [AgentNode(make_controller(cfg), bus, keys) for cfg in resolved.agents]
     network = NetworkNode(resolved.network, bus, keys)
     plant = PlantNode(resolved.plant, bus, keys, SimPlant(resolved.plant))
     t1 = time.perf_counter()

@@ -32,6 +32,7 @@ from agents.config import (
     TriggerKind,
 )
 from common.config import ConfigError, build, check, parse_toml, to_mapping
+from controllers.loader import check_preset
 from network.emulator import LinkSpec, NetworkConfig
 from network.profiles import parse_profile
 from orchestrator.record import RunInfo
@@ -160,9 +161,15 @@ class DeploymentSection:
 
 @dataclass(frozen=True)
 class ControllerPreset:
-    """What makes EDMPC, DMPC, the decoupled control or a preset beyond the paper (one agent, different settings).
+    """A controller of the scenario: EDMPC, DMPC, the decoupled control and the presets beyond the paper are one
+    MPC under different settings (``kind = "edmpc"``); any other ``kind`` is a controller of its own.
 
     Attributes:
+        kind: ``edmpc`` (the MPC: the settings below apply), ``consensus`` (docs/controllers.md),
+            ``package.module:Class`` or the name of an ``edmpc_sil.controllers`` entry point
+            (:mod:`controllers.loader`).
+        params: the table handed to a controller other than ``edmpc`` (its ``Params``, if it declares them).
+        step_timeout_s: a step of the controller that takes longer stops the run (exit 3), naming the step (s).
         trigger: ``event`` (7)-(8) or ``periodic``. consistency: impose (10).
         reference: ``broadcast`` (6) or ``path`` (no communication). broadcast: send plans.
         padding: the broadcast's padding past t_k + T for this preset (None: the scenario's ``broadcast.padding``).
@@ -172,10 +179,13 @@ class ControllerPreset:
         disturbance_steps: the OCP's ``disturbance_steps`` for this preset (None: the scenario's ``ocp``).
     """
 
-    trigger: TriggerKind
-    consistency: bool
-    reference: ReferenceSource
-    broadcast: bool
+    kind: str = "edmpc"
+    params: dict[str, Any] = field(default_factory=dict)
+    step_timeout_s: float = 60.0
+    trigger: TriggerKind = "event"
+    consistency: bool = True
+    reference: ReferenceSource = "broadcast"
+    broadcast: bool = True
     padding: Padding | None = None
     measured_level: MeasuredLevelConfig | None = None
     bridged_losses: int = 0
@@ -183,6 +193,7 @@ class ControllerPreset:
 
     def __post_init__(self) -> None:
         check(self.bridged_losses >= 0, "bridged_losses", f"must be >= 0, got {self.bridged_losses}")
+        check(self.step_timeout_s > 0, "step_timeout_s", f"must be positive, got {self.step_timeout_s}")
 
 
 @dataclass(frozen=True)
@@ -232,6 +243,8 @@ class Scenario:
         check(all(i >= 1 for i in ids), "vehicles", f"ids must be >= 1, got {ids}")
         check(self.controller in self.controllers, "controller",
               f"{self.controller!r} is not a controller of this scenario ({', '.join(self.controllers)})")
+        preset = self.controllers[self.controller]  # the one that runs is imported, and its params checked, here
+        check_preset(preset.kind, preset.params, f"controllers.{self.controller}")
         for n, (src, dst) in enumerate(self.topology.edges):
             check(src in ids and dst in ids, f"topology.edges.{n}", f"[{src}, {dst}] names an unknown vehicle")
             check(src != dst, f"topology.edges.{n}", f"[{src}, {dst}] is a self-loop")
@@ -441,7 +454,7 @@ def resolve(sc: Scenario) -> Resolved:
                 initial_state=initial,
                 offset_m=v.offset_m,
                 in_neighbours=tuple(NeighbourSpec(src, offsets[src]) for src, dst in sc.topology.edges if dst == v.id),
-                out_neighbours=tuple(dst for src, dst in sc.topology.edges if src == v.id),
+                out_neighbours=tuple(NeighbourSpec(dst, offsets[dst]) for src, dst in sc.topology.edges if src == v.id),
                 leader_path=sc.leader_path,
                 ocp=ocp,
                 trigger=trigger,
@@ -449,6 +462,9 @@ def resolve(sc: Scenario) -> Resolved:
                 broadcast=broadcast,
                 reference=reference,
                 silent_after_s=sc.neighbour_timeout_s,
+                kind=preset.kind,
+                params=preset.params,
+                step_timeout_s=preset.step_timeout_s,
             ))
     plant = PlantConfig(
         backend=sc.plant,

@@ -7,11 +7,18 @@ import dataclasses
 import numpy as np
 import pytest
 
-from agents.agent import Agent, plan_from_message
+from agents.agent import Agent
 from agents.ocp import OcpSolution
+from agents.reference import Plan
 from orchestrator.scenario import load_scenario, resolve
 
 pytestmark = pytest.mark.unit
+
+
+def _sent(sender: int, seq: int, k: int, out) -> Plan:  # noqa: ANN001
+    """The broadcast of ``out`` as its receivers hold it (the node numbers it ``seq``)."""
+    b = out.broadcast
+    return Plan(sender, seq, k, b.states, b.frames, b.genuine)
 
 
 @pytest.fixture(scope="module")
@@ -23,17 +30,17 @@ def configs():  # noqa: ANN201
 def test_follower_holds_until_the_first_plan_then_triggers(configs) -> None:  # noqa: ANN001
     leader, follower = Agent(configs["edmpc"][0]), Agent(configs["edmpc"][1])
     out = follower.step(0, np.array(follower.cfg.initial_state))
-    assert not out.control.triggered and out.plan is None
-    np.testing.assert_allclose(out.control.thrust, follower.hover)
+    assert out.account.reason is None and out.broadcast is None
+    np.testing.assert_allclose(out.thrust, follower.hover)
     lead = leader.step(0, np.array(leader.cfg.initial_state))
-    assert lead.control.reason == "initial" and lead.plan is not None
-    assert lead.plan.states.shape == (25 + 1 + leader.cfg.broadcast.pad_steps, 12)
-    follower.receive(plan_from_message(lead.plan))
+    assert lead.account.reason == "initial" and lead.broadcast is not None
+    assert lead.broadcast.states.shape == (25 + 1 + leader.cfg.broadcast.pad_steps, 12)
+    follower.receive(_sent(1, 1, 0, lead))
     out = follower.step(2, np.array(follower.cfg.initial_state))
-    assert out.control.reason == "first_plan" and out.plan is not None
-    assert out.control.plan_age_max == 2
+    assert out.account.reason == "first_plan" and out.broadcast is not None
+    assert out.account.plan_age_max == 2
     # the follower relays the leader's frame, sampled at the same absolute steps
-    np.testing.assert_allclose(out.plan.frames[0], lead.plan.frames[2])
+    np.testing.assert_allclose(out.broadcast.frames[0], lead.broadcast.frames[2])
 
 
 def test_between_triggers_the_stored_plan_runs_open_loop(configs) -> None:  # noqa: ANN001
@@ -43,9 +50,9 @@ def test_between_triggers_the_stored_plan_runs_open_loop(configs) -> None:  # no
     stored = leader._plan
     assert stored is not None
     out = leader.step(1, stored.states[1])  # exactly on the prediction: no trigger
-    assert not out.control.triggered
-    np.testing.assert_allclose(out.control.thrust, stored.thrusts[1])
-    assert first.plan is not None
+    assert out.account.reason is None
+    np.testing.assert_allclose(out.thrust, stored.thrusts[1])
+    assert first.broadcast is not None
 
 
 def test_solver_failure_runs_the_shifted_plan_and_is_counted(configs, monkeypatch) -> None:  # noqa: ANN001
@@ -60,16 +67,15 @@ def test_solver_failure_runs_the_shifted_plan_and_is_counted(configs, monkeypatc
 
     monkeypatch.setattr(leader.ocp, "solve", fail)
     out = leader.step(1, stored.states[1])
-    assert out.control.triggered and out.control.solver_failed and out.plan is None
-    assert leader.solver_failures == 1
-    np.testing.assert_allclose(out.control.thrust, stored.thrusts[1])  # (11): the shifted previous plan
-    assert np.all(np.isfinite(out.control.thrust))
+    assert out.account.reason is not None and out.account.solver_failed and out.broadcast is None
+    np.testing.assert_allclose(out.thrust, stored.thrusts[1])  # (11): the shifted previous plan
+    assert np.all(np.isfinite(out.thrust))
 
 
 def test_decoupled_control_neither_waits_nor_broadcasts(configs) -> None:  # noqa: ANN001
     follower = Agent(configs["decoupled"][1])
     out = follower.step(0, np.array(follower.cfg.initial_state))
-    assert out.control.reason == "initial" and out.plan is None
+    assert out.account.reason == "initial" and out.broadcast is None
 
 
 def test_dmpc_has_no_consistency_constraint(configs) -> None:  # noqa: ANN001
@@ -97,11 +103,11 @@ def test_measured_agent_fires_on_a_push_and_plans_against_it(configs) -> None:  
     assert stored is not None
     _calm(leader)
     on_plan = leader.step(1, stored.states[1])  # the nominal model's step: no one-step error, no trigger
-    assert not on_plan.control.triggered
+    assert on_plan.account.reason is None
     pushed = stored.states[2].copy()
     pushed[1] += 0.6  # one step of 3 m/s² along x
     out = leader.step(2, pushed)
-    assert out.control.reason == "deviation" and out.plan is not None
+    assert out.account.reason == "deviation" and out.broadcast is not None
     # the plan carries the push it met over ocp.disturbance_steps: it predicts moving on with it
     assert leader._plan.states[1, 1] > pushed[1] + 0.3  # type: ignore[union-attr]
 
@@ -109,16 +115,16 @@ def test_measured_agent_fires_on_a_push_and_plans_against_it(configs) -> None:  
 def test_follower_reacts_to_a_neighbour_plan_that_moves_its_reference(configs) -> None:  # noqa: ANN001
     leader, follower = Agent(configs["edmpc-measured"][0]), Agent(configs["edmpc-measured"][1])
     lead = leader.step(0, np.array(leader.cfg.initial_state))
-    assert lead.plan is not None
-    follower.receive(plan_from_message(lead.plan))
+    assert lead.broadcast is not None
+    follower.receive(_sent(1, 1, 0, lead))
     follower.step(1, np.array(follower.cfg.initial_state))
     stored = follower._plan
     assert stored is not None
     _calm(follower)
-    same = plan_from_message(dataclasses.replace(lead.plan, seq=lead.plan.seq + 1))
+    same = _sent(1, 2, 0, lead)
     follower.receive(same)  # newer, but it moves nothing
-    assert not follower.step(2, stored.states[1]).control.triggered
-    moved = lead.plan.states.copy()
+    assert follower.step(2, stored.states[1]).account.reason is None
+    moved = lead.broadcast.states.copy()
     moved[:, 0] += 0.5  # the leader's new plan is half a metre further along x
-    follower.receive(plan_from_message(dataclasses.replace(lead.plan, seq=lead.plan.seq + 2, states=moved)))
-    assert follower.step(3, stored.states[2]).control.reason == "neighbour"
+    follower.receive(dataclasses.replace(_sent(1, 3, 0, lead), states=moved))
+    assert follower.step(3, stored.states[2]).account.reason == "neighbour"
