@@ -5,7 +5,7 @@ body's current z axis and the attitude that points that axis along it (the model
 given); a PD on roll, pitch and yaw gives the torques; the allocation (2) gives F1..F4, clipped to the
 airframe's bounds. The structure of gym-pybullet-drones' DSLPIDControl, run here at the controller's own rate:
 the thrusts are held over Δt (0.2 s in the paper's scenarios), so the attitude loop's bandwidth stays well
-below 1/Δt (ω_n Δt ≈ 0.6 by default, as the plant's failsafe).
+below 1/Δt (ω_n = 4 rad/s, ζ = 1 by default, the plant's failsafe's: ω_n Δt = 0.8 at Δt = 0.2 s).
 """
 
 from __future__ import annotations
@@ -31,8 +31,8 @@ class AttitudeGains:
         max_tilt_rad: the largest roll or pitch asked for (rad).
     """
 
-    kp_rp: float = 9.0
-    kd_rp: float = 5.4
+    kp_rp: float = 16.0
+    kd_rp: float = 8.0
     kp_yaw: float = 4.0
     kd_yaw: float = 4.0
     max_tilt_rad: float = 0.5

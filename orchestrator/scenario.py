@@ -39,7 +39,8 @@ from orchestrator.record import RunInfo
 from plant.config import Backend, Clock, DisturbanceConfig, PlantConfig, Px4Config, VehicleSpec
 from plant.model import NX, load_airframe
 
-CONTROLLERS = ("edmpc", "dmpc", "decoupled", "edmpc-measured")  # compare's default; a scenario may name more presets
+# compare's default; a scenario may name more presets
+CONTROLLERS = ("edmpc", "dmpc", "decoupled", "edmpc-measured", "consensus")
 T = TypeVar("T")
 
 

@@ -1,0 +1,121 @@
+"""The controller interface: the consensus baseline on it, controllers named by import path, and what the node
+does with a controller that raises, returns NaN or the wrong shape, or cannot be imported."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from common.config import ConfigError
+from controllers import Context, Controller, ControllerError, Output
+from controllers.attitude import thrusts_for_acceleration
+from controllers.loader import load_kind
+from orchestrator.harness import run_in_memory
+from orchestrator.metrics import compute_metrics
+from orchestrator.scenario import load_scenario, resolve
+
+pytestmark = pytest.mark.unit
+
+HERE = "tests.test_controllers"
+
+
+class Hover(Controller):
+    """Hovers in place: a controller that does nothing wrong."""
+
+    def step(self, k: int, state: np.ndarray) -> Output:
+        return Output(thrust=thrusts_for_acceleration(state, -state[[1, 3, 5]], self.ctx.airframe))
+
+
+class Raises(Hover):
+    def step(self, k: int, state: np.ndarray) -> Output:
+        if k == 3 and self.ctx.id == 2:
+            raise RuntimeError("boom")
+        return super().step(k, state)
+
+
+class NanThrust(Hover):
+    def step(self, k: int, state: np.ndarray) -> Output:
+        out = super().step(k, state)
+        return Output(thrust=np.full(4, np.nan)) if k == 2 else out
+
+
+class WrongShape(Hover):
+    def step(self, k: int, state: np.ndarray) -> Output:
+        return Output(thrust=np.zeros(3))
+
+
+class NotAController:
+    pass
+
+
+def _run(kind: str, *sets: str, duration_s: float = 2.0) -> dict[str, Any]:
+    sc = load_scenario("paper", (f"controllers.mine.kind={kind!r}".replace("'", '"'), *sets), controller="mine",
+                       duration_s=duration_s)
+    return compute_metrics(run_in_memory(resolve(sc)))
+
+
+def test_a_controller_named_by_import_path_runs_in_the_harness() -> None:
+    m = _run(f"{HERE}:Hover")
+    assert m["steps"] == 10 and m["nan_count"] == 0 and m["totals"]["broadcasts"] == 0
+
+
+@pytest.mark.parametrize(("kind", "message"), [
+    ("Raises", "controller 'mine' of agent 2 raised in step at step 3: RuntimeError: boom"),
+    ("NanThrust", "controller 'mine' of agent 1 at step 2: thrust is not finite"),
+    ("WrongShape", "controller 'mine' of agent 1 at step 0: thrust has shape (3,), expected (4)"),
+])
+def test_a_broken_controller_is_named_with_its_step(kind: str, message: str) -> None:
+    with pytest.raises(ControllerError) as info:
+        _run(f"{HERE}:{kind}")
+    assert message in str(info.value)
+
+
+@pytest.mark.parametrize(("kind", "message"), [
+    ("nosuchpkg.ctrl:Mine", "cannot import 'nosuchpkg.ctrl:Mine': ModuleNotFoundError: No module named 'nosuchpkg'"),
+    (f"{HERE}:Missing", "AttributeError"),
+    (f"{HERE}:NotAController", "not a subclass of controllers.Controller"),
+    ("no-such-entry-point", "no entry point of group 'edmpc_sil.controllers'"),
+    (":x", "is not 'package.module:Class'"),
+])
+def test_an_unimportable_kind_is_a_config_error_naming_the_field(kind: str, message: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        _run(kind)
+    assert info.value.field == "controllers.mine.kind" and message in str(info.value)
+
+
+def test_consensus_params_are_checked_when_the_scenario_loads() -> None:
+    with pytest.raises(ConfigError) as info:
+        load_scenario("paper", ("controllers.consensus.params.kp=-1",), controller="consensus")
+    assert info.value.field == "controllers.consensus.params.kp"
+    with pytest.raises(ConfigError) as info:
+        load_scenario("paper", ("controllers.consensus.params.attitude.max_tilt_rad=2",), controller="consensus")
+    assert info.value.field == "controllers.consensus.params.attitude.max_tilt_rad"
+
+
+def test_builtin_kinds_load() -> None:
+    assert load_kind("consensus").__name__ == "Consensus" and load_kind("edmpc").__name__ == "Agent"
+
+
+def test_the_context_carries_the_neighbours_offsets_and_params() -> None:
+    from controllers.loader import context_of
+
+    cfg = resolve(load_scenario("paper", controller="consensus")).agents[1]  # vehicle 2: 1 -> 2 -> 4
+    ctx = context_of(cfg)
+    assert isinstance(ctx, Context) and ctx.id == 2 and ctx.name == "consensus"
+    assert [(n.id, n.offset_m) for n in ctx.in_neighbours] == [(1, (0.0, 0.0, 0.0))]
+    assert [(n.id, n.offset_m) for n in ctx.out_neighbours] == [(4, (0.0, -0.5, 0.0))]
+    assert ctx.params["kp"] == 1.0 and ctx.dt_s == 0.2
+
+
+@pytest.mark.closed_loop
+def test_consensus_composes_the_formation_broadcasting_every_step_with_no_solve() -> None:
+    m = compute_metrics(run_in_memory(resolve(load_scenario("paper", controller="consensus"))))
+    f = m["formation"]
+    assert not m["diverged"] and m["nan_count"] == 0 and m["thrust_bound_violations"] == 0
+    assert -0.5 < f["distance_error_min_m"] and f["distance_error_max_m"] < 0.5, f
+    assert m["totals"]["solves"] == 0
+    # agents 1, 2, 3 have out-neighbours and broadcast at each of the 300 steps
+    assert m["totals"]["broadcasts"] == 3 * 300
+    assert m["per_agent"]["4"]["broadcasts"] == 0
