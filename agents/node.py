@@ -66,6 +66,7 @@ class AgentNode:
         self.rejected = 0
         self.solver_failures = 0
         self.stepping: tuple[int, float] | None = None  # (k, since when) while the controller's step runs
+        self.step_s_total = 0.0  # wall time inside the controller's step, all steps (bench: the rest is ours)
         self.bus = bus
         self.keys = keys
         self.lockstep = lockstep
@@ -187,7 +188,9 @@ class AgentNode:
 
     def _step(self, k: int, state: np.ndarray) -> None:
         self.stepping = (k, time.monotonic())
+        t0 = time.perf_counter()
         out = self._guarded(lambda: self.agent.step(k, state), "step", k)
+        self.step_s_total += time.perf_counter() - t0
         self.stepping = None
         if not isinstance(out, Output):
             raise ControllerError(f"{self.who()} at step {k}: step returned {type(out).__name__}, not an Output")

@@ -15,6 +15,13 @@ Sections (each can be skipped with ``--skip``):
   ``rtf`` is simulated seconds per wall second of the stepping phase; ``overhead_ms_per_step`` the stepping
   wall time not spent on the slowest solve of each step, per step (the bus, the network, the plant, the
   recorder: ``transport_ms_per_step`` of ``metrics.json``);
+- ``controller``: what the testbed costs a controller per step, outside its own ``step``: lockstep runs of
+  ``edmpc`` and ``consensus`` in the in-memory harness, where one thread runs everything, so the stepping wall
+  time not spent inside the controllers' ``step`` calls (timed by the agent node) is the node, the wire's
+  encoding and validation, the network emulator, the plant and the recorder (``testbed_ms_per_step``, the sum
+  over the formation's agents); and the same ``consensus`` run through the processes, whose step is its whole
+  account (``solve_ms``), so its ``transport_ms_per_step`` is what Zenoh and the processes add per step on the
+  critical path;
 - ``scaling``: EDMPC runs of generated formations (``gen:SHAPE:N``) through the processes, each size with
   every delay profile of ``--scaling-profiles`` (τ = 1 and the scenario's): wall time per simulated second,
   peak RSS of the agent processes (VmHWM from ``/proc``), the memory of all the run's processes
@@ -69,7 +76,8 @@ from orchestrator.scenario import DeploymentSection, Scenario, load_scenario, re
 
 log = logging.getLogger(__name__)
 
-SECTIONS = ("solver", "accuracy", "run", "scaling", "transport", "secure", "routers")
+SECTIONS = ("solver", "accuracy", "run", "controller", "scaling", "transport", "secure", "routers")
+CONTROLLER_BENCH = ("edmpc", "consensus")  # the controller section's presets: an MPC and a law with no solve
 
 
 @dataclass(frozen=True)
@@ -380,6 +388,24 @@ def bench_runs(sc: Scenario, duration_s: float | None, root: Path) -> dict[str, 
             "edmpc": e, "dmpc": d}
 
 
+def bench_controller(sc: Scenario, duration_s: float | None, root: Path) -> dict[str, Any]:
+    """The testbed's cost per step outside the controllers' ``step``, in process and through the processes."""
+    from orchestrator.harness import run_in_memory
+
+    out: dict[str, Any] = {"duration_s": duration_s or sc.duration_s}
+    for controller in CONTROLLER_BENCH:
+        run_sc = dataclasses.replace(sc, controller=controller, clock="lockstep", plant="sim",
+                                     duration_s=duration_s or sc.duration_s)
+        timing = run_in_memory(resolve(run_sc), f"bench-ctrl-{controller}-{os.getpid()}").timing
+        out[controller] = {k: float(timing[k]) for k in ("wall_s", "controller_ms_per_step", "testbed_ms_per_step")}
+    run_sc = dataclasses.replace(sc, controller="consensus", clock="lockstep", plant="sim",
+                                 duration_s=duration_s or sc.duration_s)
+    out["consensus_processes"] = _execute(run_sc, root / "run-consensus", f"bench-consensus-{os.getpid()}")
+    out["testbed_ms_per_step"] = out["consensus"]["testbed_ms_per_step"]
+    out["processes_ms_per_step"] = out["consensus_processes"]["transport_ms_per_step"]
+    return out
+
+
 def fit_exponent(n: Sequence[float], y: Sequence[float]) -> float | None:
     """b of y = a n^b, least squares in log-log (None with fewer than two usable points)."""
     pts = [(math.log(a), math.log(b)) for a, b in zip(n, y, strict=True) if a and b and a > 0 and b > 0]
@@ -613,6 +639,12 @@ def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
                 _target(f"RTF DMPC ({r['duration_s']:g} s run)", r["rtf_dmpc"], ">=", 20, ""),
                 _target("work outside the solver (EDMPC)", r["overhead_ms_per_step"], "<=", 2, " ms/step"),
                 _target("start-up (warm caches)", result.get("startup_s"), "<=", 5, " s")]
+    c = result.get("controller")
+    if c:
+        out += [_target("testbed per step outside the controller (in process)", c["testbed_ms_per_step"], "<=", 2,
+                        " ms/step"),
+                _target("the same through the processes (consensus)", c["processes_ms_per_step"], "<=", 2,
+                        " ms/step")]
     rows = result.get("scaling")
     if rows:
         first = result["scaling_settings"]["profiles"][0]
@@ -684,6 +716,17 @@ def format_table(result: dict[str, Any]) -> str:
                          f"start-up {_f(x['startup_s'])} s  "
                          f"transport {_f(x['transport_ms_per_step'])} ms/step  solves {_f(x['solves'], 'd')}")
         lines.append("")
+    c = result.get("controller")
+    if c:
+        lines.append(f"the testbed's cost outside the controllers' step, per step of the formation "
+                     f"({c['duration_s']:g} s lockstep runs)")
+        for name in CONTROLLER_BENCH:
+            x = c[name]
+            lines.append(f"  {name:9s} in process: wall {x['wall_s']:.2f} s, inside step "
+                         f"{x['controller_ms_per_step']:.3f} ms/step, outside {x['testbed_ms_per_step']:.3f} ms/step")
+        p = c["consensus_processes"]
+        lines += [f"  consensus through the processes: {p['status']}, outside step (critical path) "
+                  f"{_f(p['transport_ms_per_step'], '.3f')} ms/step, wall {_f(p['wall_s'])} s", ""]
     rec = result.get("recording")
     if rec:
         lines += [f"run.mcap of the EDMPC run: written in {rec['write_s']:.3f} s "
@@ -784,6 +827,8 @@ def bench(cfg: BenchConfig) -> dict[str, Any]:
             result["overhead_ms_per_step"] = result["run"]["overhead_ms_per_step"]
             if result["run"]["edmpc"]["status"] == "completed":
                 result["recording"] = bench_recording(result["run"]["edmpc"], root / "run-edmpc")
+        if "controller" not in cfg.skip:
+            result["controller"] = bench_controller(sc, cfg.run_duration_s, root)
         if "scaling" not in cfg.skip:
             result.update(bench_scaling(sc, cfg, root))
         if "secure" not in cfg.skip:
@@ -800,6 +845,8 @@ def bench(cfg: BenchConfig) -> dict[str, Any]:
 def _failed_runs(result: dict[str, Any]) -> list[str]:
     runs = result.get("run") or {}
     bad = [f"run {c}" for c in ("edmpc", "dmpc") if runs and runs[c]["status"] == "failed"]
+    ctrl = (result.get("controller") or {}).get("consensus_processes")
+    bad += ["controller section's consensus run"] if ctrl and ctrl["status"] == "failed" else []
     bad += [f"scaling N = {row['n']} ({row['profile']})" for row in result.get("scaling") or []
             if row["status"] == "failed"]
     bad += ["secure runs"] if "failed" in (result.get("secure") or {}).get("status", []) else []

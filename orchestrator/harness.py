@@ -92,5 +92,11 @@ def run_in_memory(resolved: Resolved, run_id: str = "harness") -> Recording:
     recording.add(network.status())
     for node in agents:
         recording.add(node.status())
-    record_timing(recording, time.perf_counter() - t1, t1 - t0)
+    wall_s = time.perf_counter() - t1
+    record_timing(recording, wall_s, t1 - t0)
+    # one thread runs everything here: what the controllers' steps did not take is the testbed's (bench)
+    k = max(recording.steps_recorded, 1)
+    inside_ms = sum(node.step_s_total for node in agents) * 1e3
+    recording.timing.update({"controller_ms_per_step": inside_ms / k,
+                             "testbed_ms_per_step": max(wall_s * 1e3 - inside_ms, 0.0) / k})
     return recording
