@@ -52,7 +52,7 @@ def _check_completed_run(run_dir: Path) -> dict:
     return manifest
 
 
-@pytest.mark.parametrize("controller", ["edmpc", "dmpc", "decoupled"])
+@pytest.mark.parametrize("controller", ["edmpc", "dmpc", "decoupled", "consensus"])
 def test_up_runs_the_60s_paper_scenario_like_the_in_memory_harness(cli, tmp_path: Path, controller: str) -> None:
     run_dir = tmp_path / "run"
     run = cli("up", "--controller", controller, "--quiet", out=run_dir)
