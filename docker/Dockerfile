@@ -30,6 +30,7 @@ WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY common ./common
 COPY agents ./agents
+COPY controllers ./controllers
 COPY network ./network
 COPY plant ./plant
 COPY orchestrator ./orchestrator
