@@ -29,7 +29,8 @@ def main(opts: ProcessOptions) -> int:
     def make(config: dict[str, Any], bus: ZenohBus, keys: KeySpace) -> AgentNode:
         cfg = build(AgentConfig, config["agent"], "agent")
         lockstep = config["clock"] == "lockstep"
-        rejoin = config.get("rejoin")  # a restart (orchestrator.supervision): where its plans' seq goes on from
+        # a restart (orchestrator.processes.supervision): where its plans' seq goes on from
+        rejoin = config.get("rejoin")
         node = AgentNode(make_controller(cfg), bus, keys, lockstep=lockstep,
                          period_s=None if lockstep else config["period_s"], rejoin=bool(rejoin),
                          first_seq=int(rejoin["first_seq"]) if rejoin else 1)

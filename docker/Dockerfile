@@ -42,7 +42,7 @@ FROM base
 COPY --from=install /opt/edmpc /opt/edmpc
 # The paper scenario's compiled Jacobian, so that the first run does not compile it while PX4 boots; a new
 # jit-cache volume starts as a copy of this folder.
-RUN python -c "from orchestrator.scenario import load_scenario, resolve; from agents.ocp import LocalOcp; \
+RUN python -c "from orchestrator.scenarios import load_scenario, resolve; from agents.ocp import LocalOcp; \
 a = resolve(load_scenario('paper')).agents[0]; LocalOcp(a.ocp, a.airframe, a.dt_s, a.rk4_substeps)"
 # Run folders go to /app/runs (mount a volume there to keep them).
 WORKDIR /app

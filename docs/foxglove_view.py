@@ -1,4 +1,4 @@
-"""Draw what orchestrator/foxglove-layout.json shows of a run.mcap at one moment, with matplotlib.
+"""Draw what orchestrator/results/foxglove-layout.json shows of a run.mcap at one moment, with matplotlib.
 
 Foxglove's app is not reachable from the machines this was made on, so the README's picture is this rendering of
 the same channels, read back from the MCAP file (not from the run's CSV files): the 3D panel (vehicles, each one's

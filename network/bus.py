@@ -196,7 +196,7 @@ def start_router(listen_endpoint: str, *, connect: tuple[str, ...] = (), cfg: tu
             trying an endpoint that does not answer yet.
         cfg: further ``KEY:VALUE`` overrides.
         tls: secure mode: the router's certificate and the CA its clients' certificates must be signed by.
-        access_control: Zenoh's ``access_control`` section (``orchestrator.secure.access_control``).
+        access_control: Zenoh's ``access_control`` section (``orchestrator.processes.secure.access_control``).
 
     Raises:
         zenoh.ZError: the endpoint cannot be listened on (e.g. the port is taken).

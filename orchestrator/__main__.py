@@ -13,7 +13,7 @@ from pathlib import Path
 
 from common.config import ConfigError, build, check
 from network.runtime import EXIT_CONFIG, EXIT_FAILED, EXIT_OK
-from orchestrator.scenario import CONTROLLERS, Scenario, load_scenario
+from orchestrator.scenarios import CONTROLLERS, Scenario, load_scenario
 
 log = logging.getLogger("orchestrator")
 
@@ -90,7 +90,7 @@ def _parser() -> argparse.ArgumentParser:
     for name, help_ in (("stress", "sweep delay profiles, loss and any scenario field; write stress.csv/md/png"),
                         ("bench", "measure solver, run, scaling and transport speed against the targets"),
                         ("soak", "a long realtime run watched from outside: memory and queue lengths over time")):
-        module = importlib.import_module(f"orchestrator.{name}")
+        module = importlib.import_module(f"orchestrator.experiments.{name}")
         module.add_arguments(sub.add_parser(name, help=help_, description=module.__doc__))
     return parser
 
@@ -130,8 +130,8 @@ def _check_plant(sc: Scenario) -> None:
 
 def cmd_up(ns: argparse.Namespace) -> int:
     """``up``: one run."""
-    from orchestrator.run import RunRequest, execute, summary
-    from orchestrator.supervision import parse_on_exit
+    from orchestrator.processes.run import RunRequest, execute, summary
+    from orchestrator.processes.supervision import parse_on_exit
 
     if ns.from_run is not None:
         manifest = json.loads((ns.from_run / "manifest.json").read_text())
@@ -154,7 +154,7 @@ def cmd_up(ns: argparse.Namespace) -> int:
 
 def cmd_compare(ns: argparse.Namespace) -> int:
     """``compare``: the same scenario and seed under several controllers, side by side."""
-    from orchestrator.compare import compare
+    from orchestrator.experiments.compare import compare
 
     controllers = tuple(c.strip() for c in ns.controllers.split(",") if c.strip())
     check(bool(controllers), "--controllers", "needs at least one controller")
@@ -173,12 +173,12 @@ def cmd_compare(ns: argparse.Namespace) -> int:
 def cmd_report(ns: argparse.Namespace) -> int:
     """``report RUN_DIR``: rebuild figures, report and run.mcap from the run folder (older ones too); a folder
     whose orchestrator was killed (manifest still ``running``) is first rebuilt from its journal."""
-    from orchestrator.journal import JOURNAL
-    from orchestrator.metrics import compute_metrics
-    from orchestrator.record import load_run
-    from orchestrator.report import write_report
-    from orchestrator.run import recover_run
-    from orchestrator.scene import write_mcap
+    from orchestrator.processes.run import recover_run
+    from orchestrator.results.journal import JOURNAL
+    from orchestrator.results.metrics import compute_metrics
+    from orchestrator.results.record import load_run
+    from orchestrator.results.report import write_report
+    from orchestrator.results.scene import write_mcap
 
     manifest = json.loads((ns.run_dir / "manifest.json").read_text())
     if manifest.get("status") == "running" and (ns.run_dir / JOURNAL).exists():
@@ -195,7 +195,7 @@ def cmd_report(ns: argparse.Namespace) -> int:
 
 
 def _module_command(name: str) -> Callable[[argparse.Namespace], int]:
-    return lambda ns: importlib.import_module(f"orchestrator.{name}").run(ns)
+    return lambda ns: importlib.import_module(f"orchestrator.experiments.{name}").run(ns)
 
 
 COMMANDS = {"up": cmd_up, "compare": cmd_compare, "report": cmd_report,

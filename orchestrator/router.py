@@ -10,7 +10,7 @@ the two route each other's clients' traffic, liveliness tokens and queries (Zeno
 
 Secure mode (``--tls-dir DIR --access-control FILE``, as ``up --secure`` starts it): it listens on a ``tls/``
 endpoint with DIR's ``router-0`` certificate, accepts only clients whose certificates the run's CA signed
-(mutual TLS), and enforces FILE's access control (``orchestrator.secure.access_control``).
+(mutual TLS), and enforces FILE's access control (``orchestrator.processes.secure.access_control``).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import zenoh
 from common.config import ConfigError
 from network.bus import KeySpace, ZenohBus, identity, start_router, tls_files
 from network.runtime import EXIT_CONFIG, EXIT_FAILED, POLL_S
-from orchestrator.secure import read_policy
+from orchestrator.processes.secure import read_policy
 
 log = logging.getLogger(__name__)
 

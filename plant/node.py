@@ -51,7 +51,7 @@ class PlantNode:
         if wait_for_start:
             # The orchestrator says "start" once every process of the run is ready (SPEC section 4).
             bus.subscribe(keys.status("orchestrator", 0), self._on_orchestrator)
-            # A restarted agent (orchestrator.supervision) comes back after its step's state was sent
+            # A restarted agent (orchestrator.processes.supervision) comes back after its step's state was sent
             bus.watch_liveliness(keys.alive("agent", "*"), self._on_agent_token)  # type: ignore[attr-defined]
 
     def _on_orchestrator(self, key: str, payload: bytes) -> None:

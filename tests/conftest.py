@@ -116,9 +116,9 @@ def cli(tmp_path: Path) -> Iterator[Callable[..., Cli]]:
 @functools.cache
 def harness_run(scenario: str, controller: str, *overrides: str, **fields: Any) -> tuple[dict[str, Any], Any]:
     """Metrics and recording of an in-memory run, cached for the session (several modules compare with it)."""
-    from orchestrator.harness import run_in_memory
-    from orchestrator.metrics import compute_metrics
-    from orchestrator.scenario import load_scenario, resolve
+    from orchestrator.processes.harness import run_in_memory
+    from orchestrator.results.metrics import compute_metrics
+    from orchestrator.scenarios import load_scenario, resolve
 
     rec = run_in_memory(resolve(load_scenario(scenario, overrides, controller=controller, **fields)))
     return compute_metrics(rec), rec

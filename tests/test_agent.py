@@ -10,7 +10,7 @@ import pytest
 from agents.agent import Agent
 from agents.ocp import OcpSolution
 from agents.reference import Plan
-from orchestrator.scenario import load_scenario, resolve
+from orchestrator.scenarios import load_scenario, resolve
 
 pytestmark = pytest.mark.unit
 

@@ -14,9 +14,9 @@ from pathlib import Path
 import pytest
 
 from common.config import ConfigError
-from orchestrator import bench
-from orchestrator.generate import FormationSpec, formation_mapping, main, offsets, to_toml, tree_edges
-from orchestrator.scenario import load_scenario, resolve
+from orchestrator.experiments import bench
+from orchestrator.scenarios import load_scenario, resolve
+from orchestrator.scenarios.generate import FormationSpec, formation_mapping, main, offsets, to_toml, tree_edges
 
 STATS = ("name", "first_ms", "median_ms", "p95_ms", "max_ms", "iterations_median", "failures")
 

@@ -12,9 +12,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from orchestrator.harness import run_in_memory
-from orchestrator.metrics import compute_metrics
-from orchestrator.scenario import load_scenario, resolve
+from orchestrator.processes.harness import run_in_memory
+from orchestrator.results.metrics import compute_metrics
+from orchestrator.scenarios import load_scenario, resolve
 from tests.conftest import harness_run, without_timing
 
 pytestmark = pytest.mark.closed_loop

@@ -12,9 +12,9 @@ from common.config import ConfigError
 from controllers import Context, Controller, ControllerError, Output
 from controllers.attitude import thrusts_for_acceleration
 from controllers.loader import load_kind
-from orchestrator.harness import run_in_memory
-from orchestrator.metrics import compute_metrics
-from orchestrator.scenario import load_scenario, resolve
+from orchestrator.processes.harness import run_in_memory
+from orchestrator.results.metrics import compute_metrics
+from orchestrator.scenarios import load_scenario, resolve
 
 pytestmark = pytest.mark.unit
 

@@ -23,7 +23,7 @@ import yaml
 
 from network.bus import free_tcp_port
 from network.runtime import process_parser
-from orchestrator.launch import wait_line
+from orchestrator.processes.launch import wait_line
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
@@ -113,7 +113,7 @@ def test_the_parsers_refuse_what_they_should() -> None:
 @pytest.mark.parametrize("file", COMPOSE_FILES)
 def test_services_are_wired(file: str) -> None:
     from orchestrator.__main__ import _external
-    from orchestrator.scenario import load_scenario
+    from orchestrator.scenarios import load_scenario
 
     data = compose(file)
     services = data["services"]
@@ -155,7 +155,7 @@ def test_services_are_wired(file: str) -> None:
 def test_every_vehicle_has_its_autopilot_beside_the_plant() -> None:
     """px4-i starts vehicle i's PX4 (``autopilots`` picks its instance from the plant's address for i), in the
     plant's network, so that PX4's MAVLink to 127.0.0.1:14540+i-1 reaches the plant as outside Docker."""
-    from orchestrator.scenario import load_scenario, resolve
+    from orchestrator.scenarios import load_scenario, resolve
 
     services = compose("compose.yaml")["services"]
     plant = resolve(load_scenario("paper", plant="px4", clock="realtime")).plant

@@ -12,7 +12,7 @@ from agents.node import AgentNode
 from network import wire
 from network.bus import InMemoryBus, KeySpace
 from network.emulator import NetworkNode
-from orchestrator.scenario import load_scenario, resolve
+from orchestrator.scenarios import load_scenario, resolve
 
 pytestmark = pytest.mark.unit
 

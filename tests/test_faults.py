@@ -15,8 +15,8 @@ import pytest
 
 from network import wire
 from network.bus import KeySpace, ZenohBus, ZenohOptions, free_tcp_port, open_session
-from orchestrator.metrics import formation_errors
-from orchestrator.record import load_run
+from orchestrator.results.metrics import formation_errors
+from orchestrator.results.record import load_run
 from tests.conftest import pid_alive, wait_for
 
 pytestmark = pytest.mark.integration

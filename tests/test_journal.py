@@ -11,9 +11,9 @@ import pytest
 
 from common.config import ConfigError
 from network import wire
-from orchestrator.journal import Journal, journal_in_use, read_journal, replay
-from orchestrator.record import Recording
-from orchestrator.scenario import load_scenario, resolve
+from orchestrator.results.journal import Journal, journal_in_use, read_journal, replay
+from orchestrator.results.record import Recording
+from orchestrator.scenarios import load_scenario, resolve
 from tests.test_wire import _equal
 
 pytestmark = pytest.mark.unit

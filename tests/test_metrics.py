@@ -15,10 +15,10 @@ from agents.config import LeaderPath
 from agents.reference import leader_path_state, path_frames
 from common.config import ConfigError
 from network.wire import ControlMessage, LinkRecordMessage, StatusMessage
-from orchestrator.metrics import compute_metrics
-from orchestrator.plots import COMPARISON_FIGURES, FIGURES, overlay_plots, plot_all
-from orchestrator.record import TIMESERIES_COLUMNS, Recording, RunInfo, load_run, save_run
-from orchestrator.report import write_comparison, write_report
+from orchestrator.results.metrics import compute_metrics
+from orchestrator.results.plots import COMPARISON_FIGURES, FIGURES, overlay_plots, plot_all
+from orchestrator.results.record import TIMESERIES_COLUMNS, Recording, RunInfo, load_run, save_run
+from orchestrator.results.report import write_comparison, write_report
 from plant.model import POS
 
 pytestmark = pytest.mark.unit
@@ -306,8 +306,8 @@ def test_plots_and_reports(tmp_path: Path) -> None:
 def test_the_summary_names_the_way_out_when_a_realtime_run_misses_its_deadlines(clock: str, misses: int,
                                                                                hinted: bool) -> None:
     """Beyond 5 % of its deadlines missed, a realtime run did not keep real time: the summary says so, and how."""
-    from orchestrator.run import RunOutcome, summary
-    from orchestrator.scenario import load_scenario, resolve
+    from orchestrator.processes.run import RunOutcome, summary
+    from orchestrator.scenarios import load_scenario, resolve
 
     info = resolve(load_scenario("paper", clock=clock, duration_s=60.0)).info
     keep = {"distance_error_min_m": 0.0, "distance_error_max_m": 0.1, "distance_error_rms_m": 0.05,

@@ -22,7 +22,7 @@ import pytest
 
 from network import wire
 from network.bus import KeySpace, ZenohBus, ZenohOptions, free_tcp_port, open_session
-from orchestrator.progress import PLAIN_EVERY_S
+from orchestrator.results.progress import PLAIN_EVERY_S
 from tests.conftest import harness_run, pid_alive, wait_for, without_timing
 
 pytestmark = pytest.mark.integration
@@ -246,9 +246,9 @@ class _StepClock:
 def test_a_killed_orchestrators_run_is_rebuilt_from_its_journal(cli, tmp_path: Path) -> None:
     """SIGKILL the orchestrator of a lockstep run mid-way; its children stop by themselves; ``report`` rebuilds
     the folder from journal.msgpack, equal to a clean run on the steps it covers, losing at most ~1 s."""
-    from orchestrator.journal import FLUSH_INTERVAL_S
-    from orchestrator.record import EXTRA_FIELDS, load_run
-    from orchestrator.scene import link_end_step
+    from orchestrator.results.journal import FLUSH_INTERVAL_S
+    from orchestrator.results.record import EXTRA_FIELDS, load_run
+    from orchestrator.results.scene import link_end_step
 
     run_dir = tmp_path / "killed"
     run = cli("up", "--quiet", out=run_dir)

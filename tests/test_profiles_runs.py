@@ -23,10 +23,10 @@ import numpy as np
 import pytest
 
 from network.wire import LinkRecordMessage
-from orchestrator.harness import run_in_memory
-from orchestrator.metrics import compute_metrics, formation_errors
-from orchestrator.record import Recording
-from orchestrator.scenario import load_scenario, resolve
+from orchestrator.processes.harness import run_in_memory
+from orchestrator.results.metrics import compute_metrics, formation_errors
+from orchestrator.results.record import Recording
+from orchestrator.scenarios import load_scenario, resolve
 from tests.conftest import pid_alive
 from tests.stats import ALPHA, Z, binomial_ok, chi2_sf
 
@@ -296,7 +296,7 @@ def test_stale_plans_are_still_used_and_a_slow_link_is_reported_silent() -> None
 # -------------------------------------------------------------------------------- jitter (wall clock)
 @pytest.mark.integration
 def test_jitter_adds_wall_clock_delay_in_a_realtime_run(tmp_path: Path) -> None:
-    from orchestrator.run import RunRequest, execute
+    from orchestrator.processes.run import RunRequest, execute
 
     jitter_ms, tau, dt_ms = 150.0, 2, 200.0  # jitter below one step: the order holds
     sc = load_scenario("paper", (), f"constant:tau={tau}+jitter:ms={jitter_ms:g}", controller="dmpc",

@@ -12,8 +12,10 @@ import pytest
 
 from agents.config import LeaderPath
 from network.wire import LinkRecordMessage
-from orchestrator.launch import run_status
-from orchestrator.progress import (
+from orchestrator.experiments.stress import Progress
+from orchestrator.experiments.stress.pool import RunResult
+from orchestrator.processes.launch import run_status
+from orchestrator.results.progress import (
     BAR_EVERY_S,
     PLAIN_EVERY_S,
     Display,
@@ -24,9 +26,7 @@ from orchestrator.progress import (
     format_sweep,
     render_bar,
 )
-from orchestrator.record import Recording, RunInfo
-from orchestrator.stress import Progress
-from orchestrator.stress.pool import RunResult
+from orchestrator.results.record import Recording, RunInfo
 
 pytestmark = pytest.mark.unit
 

@@ -24,7 +24,7 @@ from hypothesis.extra.numpy import arrays
 
 from common.config import ConfigError
 from network import wire
-from orchestrator.scenario import load_mapping, load_scenario, resolve
+from orchestrator.scenarios import load_mapping, load_scenario, resolve
 
 pytestmark = pytest.mark.unit
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from common.config import ConfigError
-from orchestrator.scenario import load_scenario, parse_override, resolve, router_of
+from orchestrator.scenarios import load_scenario, parse_override, resolve, router_of
 
 pytestmark = pytest.mark.unit
 

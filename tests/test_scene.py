@@ -17,10 +17,10 @@ from mcap.reader import make_reader
 from mcap.records import Schema
 from mcap_protobuf.decoder import DecoderFactory
 
-from orchestrator.harness import run_in_memory
-from orchestrator.record import Recording, load_run, save_run
-from orchestrator.scenario import load_scenario, resolve
-from orchestrator.scene import write_mcap
+from orchestrator.processes.harness import run_in_memory
+from orchestrator.results.record import Recording, load_run, save_run
+from orchestrator.results.scene import write_mcap
+from orchestrator.scenarios import load_scenario, resolve
 
 pytestmark = pytest.mark.closed_loop
 
@@ -150,12 +150,13 @@ def test_report_writes_run_mcap_for_an_older_run_folder(run_folder, tmp_path: Pa
 
 
 def test_the_layout_file_is_the_scene_s_and_names_only_its_channels(run_folder) -> None:
-    """orchestrator/foxglove-layout.json is what foxglove_layout makes for the paper scenario (regenerate it with
-    ``python -m orchestrator.scene``), and every topic it shows is a channel of run.mcap."""
-    from orchestrator.scene import foxglove_layout
+    """orchestrator/results/foxglove-layout.json is what foxglove_layout makes for the paper scenario (regenerate it
+    with ``python -m orchestrator.results.scene``), and every topic it shows is a channel of run.mcap."""
+    from orchestrator.results.scene import foxglove_layout
 
     folder, _ = run_folder
-    committed = json.loads((Path(__file__).parents[1] / "orchestrator" / "foxglove-layout.json").read_text())
+    layout = Path(__file__).parents[1] / "orchestrator" / "results" / "foxglove-layout.json"
+    committed = json.loads(layout.read_text())
     assert committed == json.loads(foxglove_layout(resolve(load_scenario("paper")).info))
     channels, _, _ = read(folder / "run.mcap")
 

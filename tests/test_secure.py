@@ -46,12 +46,12 @@ from network.bus import (
     zenoh_config,
 )
 from network.emulator import NetworkNode
-from orchestrator import secure
-from orchestrator.harness import attach_recorder
-from orchestrator.launch import config_slices
-from orchestrator.record import Recording
-from orchestrator.scenario import Resolved, load_scenario, resolve
-from orchestrator.secure import ORCHESTRATOR, ROUTER, Identity, access_control, make_pki, run_rights
+from orchestrator.processes import secure
+from orchestrator.processes.harness import attach_recorder
+from orchestrator.processes.launch import config_slices
+from orchestrator.processes.secure import ORCHESTRATOR, ROUTER, Identity, access_control, make_pki, run_rights
+from orchestrator.results.record import Recording
+from orchestrator.scenarios import Resolved, load_scenario, resolve
 from plant.node import PlantNode
 from plant.sim import SimPlant
 from tests.conftest import wait_for, without_timing

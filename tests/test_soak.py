@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from orchestrator.soak import FLAT_MB, Sample, summarise
+from orchestrator.experiments.soak import FLAT_MB, Sample, summarise
 
 pytestmark = pytest.mark.unit
 

@@ -18,9 +18,9 @@ from typing import Any
 import pytest
 
 from network.bus import free_tcp_port
-from orchestrator import stress
 from orchestrator.__main__ import main
-from orchestrator.stress import grid, pool, tables
+from orchestrator.experiments import stress
+from orchestrator.experiments.stress import grid, pool, tables
 from tests.conftest import Cli, pid_alive, wait_for
 
 
@@ -314,7 +314,7 @@ UNUSED = f"tcp://127.0.0.1:{free_tcp_port()}"  # nothing listens there
 def test_a_scheduler_that_does_not_answer_exits_2_naming_it(address: str, says: str, tmp_path: Path,
                                                              monkeypatch: pytest.MonkeyPatch,
                                                              capsys: pytest.CaptureFixture[str]) -> None:
-    from orchestrator.stress import cluster
+    from orchestrator.experiments.stress import cluster
 
     monkeypatch.setattr(cluster, "CONNECT_TIMEOUT_S", 0.5)
     assert main(["stress", *REDUCED, "--out", str(tmp_path / "s"), "--scheduler", address]) == 2

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from common.config import ConfigError
-from orchestrator.supervision import RestartPolicy, Supervisor, parse_on_exit
+from orchestrator.processes.supervision import RestartPolicy, Supervisor, parse_on_exit
 
 pytestmark = pytest.mark.unit
 

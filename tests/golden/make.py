@@ -27,9 +27,9 @@ def golden_path(case: str, controller: str) -> Path:
 
 def golden_metrics(scenario: str, profile: str | None, controller: str) -> dict:
     """The metrics of an in-memory run (the same as through the processes: SPEC section 4), without ``timing``."""
-    from orchestrator.harness import run_in_memory
-    from orchestrator.metrics import compute_metrics
-    from orchestrator.scenario import load_scenario, resolve
+    from orchestrator.processes.harness import run_in_memory
+    from orchestrator.results.metrics import compute_metrics
+    from orchestrator.scenarios import load_scenario, resolve
 
     m = compute_metrics(run_in_memory(resolve(load_scenario(scenario, (), profile, controller=controller))))
     return json.loads(json.dumps({k: v for k, v in m.items() if k != "timing"}))

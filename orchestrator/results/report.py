@@ -6,8 +6,8 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from orchestrator.plots import COMPARISON_FIGURES, FIGURES, overlay_plots, plot_all
-from orchestrator.record import Recording
+from orchestrator.results.plots import COMPARISON_FIGURES, FIGURES, overlay_plots, plot_all
+from orchestrator.results.record import Recording
 
 logger = logging.getLogger(__name__)
 

@@ -29,8 +29,8 @@ import msgpack
 
 from common.config import ConfigError
 from network import wire
-from orchestrator.harness import record_timing
-from orchestrator.record import Recording, RunInfo
+from orchestrator.processes.harness import record_timing
+from orchestrator.results.record import Recording, RunInfo
 
 log = logging.getLogger(__name__)
 

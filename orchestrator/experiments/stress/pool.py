@@ -19,9 +19,9 @@ from pathlib import Path
 from typing import Any
 
 from network.runtime import EXIT_INTERRUPTED
-from orchestrator.scenario import Scenario
-from orchestrator.stress.grid import GridPoint, StressConfig, scenario_of
-from orchestrator.stress.tables import STATUSES, row_metrics
+from orchestrator.experiments.stress.grid import GridPoint, StressConfig, scenario_of
+from orchestrator.experiments.stress.tables import STATUSES, row_metrics
+from orchestrator.scenarios import Scenario
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +95,7 @@ def _watch_parent(parent_pid: int) -> None:
 
 def execute_task(task: RunTask) -> RunResult:
     """Make one run through the processes (in a worker process: the launcher needs its main thread)."""
-    from orchestrator.run import RunRequest, execute
+    from orchestrator.processes.run import RunRequest, execute
 
     t0 = time.monotonic()
     _IDLE.clear()

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from orchestrator.stress.grid import GridPoint, StressConfig
+from orchestrator.experiments.stress.grid import GridPoint, StressConfig
 
 STATUSES = ("completed", "diverged", "failed", "interrupted")  # interrupted: only when the sweep is
 METRIC_COLUMNS = (

@@ -10,7 +10,7 @@ from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from orchestrator.stress.tables import Row, by_cell, by_group, mean_of
+from orchestrator.experiments.stress.tables import Row, by_cell, by_group, mean_of
 
 
 def _plot_group(ax_err: Axes, ax_load: Axes, rows: Sequence[Row], divergence_m: float | None) -> None:

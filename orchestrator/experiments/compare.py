@@ -5,9 +5,9 @@ from __future__ import annotations
 import datetime as dt
 from pathlib import Path
 
-from orchestrator.report import write_comparison
-from orchestrator.run import RunRequest, execute, summary
-from orchestrator.scenario import Scenario
+from orchestrator.processes.run import RunRequest, execute, summary
+from orchestrator.results.report import write_comparison
+from orchestrator.scenarios import Scenario
 
 
 def compare(scenarios: dict[str, Scenario], out: Path | None, quiet: bool = False, listen: str | None = None,

@@ -32,7 +32,7 @@ VALIDITY = dt.timedelta(days=2)  # a run's certificates outlive any run, not by 
 if TYPE_CHECKING:
     from cryptography import x509
 
-    from orchestrator.scenario import Resolved
+    from orchestrator.scenarios import Resolved
 
 
 @dataclass(frozen=True, order=True)
@@ -134,12 +134,12 @@ def run_rights(keys: KeySpace, resolved: Resolved) -> dict[Identity, Rights]:
     rights[plant] = _merge(_process_rights(keys, plant), Rights(
         puts=(keys.clock(),),
         subscribes=(*(keys.ctrl(i) for i in vehicles), keys.status(ORCHESTRATOR.role, ORCHESTRATOR.id)),
-        # a restarted agent (orchestrator.supervision) is handed the state it waits on when its token is back
+        # a restarted agent (orchestrator.processes.supervision) is handed the state it waits on when its token is back
         watches=(keys.alive("agent", "*"),),
     ))
     rights[ORCHESTRATOR] = Rights(
         puts=(keys.status(ORCHESTRATOR.role, ORCHESTRATOR.id), keys.stop()),
-        # what orchestrator.harness.attach_recorder subscribes to
+        # what orchestrator.processes.harness.attach_recorder subscribes to
         subscribes=(keys.clock(), keys.ctrl("*"), keys.tx("*"), keys.link_records(), keys.status("*", "*")),
         serves=tuple(keys.config(p.role, p.id) for p in processes),
         tokens=(keys.alive(ORCHESTRATOR.role, ORCHESTRATOR.id),),

@@ -6,8 +6,8 @@ of every ``--max-delay`` value: ``uniform`` → ``uniform:min=1,max=τ̄``), ``-
 applied like ``--set``), ``--controllers`` and ``--seeds N`` (seeds 0 … N−1). τ̄ = 1 is the ideal network
 ``none`` whatever the law. Each run goes through the processes with its own router, port and key prefix
 (``execute``), ``--jobs`` at a time in a pool of worker processes, or with ``--scheduler`` on the workers of a
-Dask distributed cluster (``orchestrator.stress.cluster``); grid points that resolve to the same run (``none``
-reached from two laws) share it.
+Dask distributed cluster (``orchestrator.experiments.stress.cluster``); grid points that resolve to the same run
+(``none`` reached from two laws) share it.
 
 Writes into ``--out``: one folder per run, ``stress.csv`` (one row per grid point), ``stress.md`` (pivot
 tables τ̄ × loss per controller, profile and sweep value) and ``stress.png`` (formation-error band and
@@ -25,9 +25,8 @@ import time
 from pathlib import Path
 
 from network.runtime import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
-from orchestrator.progress import Display, SweepStatus, eta_s, format_sweep
-from orchestrator.stress import pool
-from orchestrator.stress.grid import (
+from orchestrator.experiments.stress import pool
+from orchestrator.experiments.stress.grid import (
     DEFAULT_CONTROLLERS,
     DEFAULT_JOBS,
     DEFAULT_LOSSES,
@@ -40,8 +39,9 @@ from orchestrator.stress.grid import (
     expand,
     point_label,
 )
-from orchestrator.stress.plots import write_plot
-from orchestrator.stress.tables import Row, write_csv, write_markdown
+from orchestrator.experiments.stress.plots import write_plot
+from orchestrator.experiments.stress.tables import Row, write_csv, write_markdown
+from orchestrator.results.progress import Display, SweepStatus, eta_s, format_sweep
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -149,7 +149,7 @@ def sweep(cfg: StressConfig) -> tuple[list[Row], int]:
         jobs = cfg.jobs or DEFAULT_JOBS
         return _sweep(dataclasses.replace(cfg, jobs=jobs),
                       lambda tasks, on_result: pool.run_tasks(tasks, jobs, on_result))
-    from orchestrator.stress import cluster
+    from orchestrator.experiments.stress import cluster
 
     with cluster.connect(cfg.scheduler) as client:  # before anything is written
         out = (cfg.out or default_out(cfg.scenario)).resolve()  # a worker's folder is not ours

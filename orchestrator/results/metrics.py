@@ -35,7 +35,7 @@ import numpy as np
 
 from agents.reference import MODES, path_frames
 from agents.trigger import REASONS
-from orchestrator.record import Recording
+from orchestrator.results.record import Recording
 from plant.model import POS
 
 COUNTS = ("solves", "broadcasts", "bytes_sent", "solver_failures", "deadline_misses", "failsafe_steps",

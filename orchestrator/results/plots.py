@@ -15,8 +15,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from agents.reference import leader_path_state
-from orchestrator.metrics import REASONS, formation_errors
-from orchestrator.record import Recording
+from orchestrator.results.metrics import REASONS, formation_errors
+from orchestrator.results.record import Recording
 from plant.model import POS
 
 logger = logging.getLogger(__name__)

@@ -165,7 +165,7 @@ class Recording:
         plans: the broadcast plans keyed by (sender, seq).
         status: final status messages keyed by (role, id).
         timing: wall-clock figures filled by the runner (wall_s, startup_s, transport_ms_per_step).
-        restarts: the processes the orchestrator started again (``orchestrator.supervision.Restart`` dicts).
+        restarts: the processes the orchestrator started again (``orchestrator.processes.supervision.Restart`` dicts).
     """
 
     def __init__(self, info: RunInfo) -> None:

@@ -3,17 +3,17 @@
 The orchestrator starts a Zenoh router child on a loopback port (or joins ``--connect``), serves each process
 its config slice over a Zenoh queryable, spawns the processes in one process group it owns, waits until each
 has declared itself ready (no sleeps), says ``start``, records everything (appending it to the run's journal as
-it comes: ``orchestrator/journal.py``), and stops the group at the end, on Ctrl-C, or as soon as one process
-dies (or starts it again: ``orchestrator/supervision.py``). Every child also watches the orchestrator's
+it comes: ``orchestrator/results/journal.py``), and stops the group at the end, on Ctrl-C, or as soon as one process
+dies (or starts it again: ``orchestrator/processes/supervision.py``). Every child also watches the orchestrator's
 liveliness token and ends by itself if it disappears.
 
 With ``deployment.routers = N`` (``up --routers N``) it starts N routers, each on its own loopback port, router
 r > 0 linked with router 0 the way a router on a second host would be; the network, the plant and the
 orchestrator sit behind router 0, each agent behind the router its placement names
-(``orchestrator.scenario.router_of``), and the manifest says which router each process used.
+(``orchestrator.scenarios.router_of``), and the manifest says which router each process used.
 
 With ``secure`` (``up --secure``), the run gets its own CA and certificates in ``<run>/secrets/`` first, the
-router listens on ``tls/`` with mutual TLS and the run's access control (``orchestrator.secure``), every child
+router listens on ``tls/`` with mutual TLS and the run's access control (``orchestrator.processes.secure``), every child
 gets ``--tls-dir`` (a path, never key material), and the private keys are deleted when the run is over.
 """
 
@@ -36,13 +36,14 @@ import numpy as np
 from common.config import ConfigError, to_mapping
 from network import wire
 from network.bus import KeySpace, TlsFiles, ZenohBus, ZenohOptions, free_tcp_port, open_session, tls_files
-from orchestrator import px4_sitl, secure
-from orchestrator.harness import attach_recorder, record_timing
-from orchestrator.journal import JOURNAL, Journal
-from orchestrator.progress import Display, RunStatus, format_run
-from orchestrator.record import Recording
-from orchestrator.scenario import Resolved, Scenario, router_of
-from orchestrator.supervision import RestartPolicy, Supervisor
+from orchestrator import px4_sitl
+from orchestrator.processes import secure
+from orchestrator.processes.harness import attach_recorder, record_timing
+from orchestrator.processes.supervision import RestartPolicy, Supervisor
+from orchestrator.results.journal import JOURNAL, Journal
+from orchestrator.results.progress import Display, RunStatus, format_run
+from orchestrator.results.record import Recording
+from orchestrator.scenarios import Resolved, Scenario, router_of
 from plant.model import POS
 
 log = logging.getLogger(__name__)
@@ -241,7 +242,7 @@ class _Group:
         return info
 
     def respawn(self, child: ProcessInfo) -> None:
-        """Start a dead child again with its command (``orchestrator.supervision``)."""
+        """Start a dead child again with its command (``orchestrator.processes.supervision``)."""
         child.popen = self._popen(child.role, child.id, child.command, None, None, None)
         child.pid, child.exit_code = child.popen.pid, None
         child.restarts += 1

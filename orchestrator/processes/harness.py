@@ -17,8 +17,8 @@ from controllers.loader import make_controller
 from network import wire
 from network.bus import Bus, InMemoryBus, KeySpace
 from network.emulator import NetworkNode
-from orchestrator.record import Recording
-from orchestrator.scenario import Resolved
+from orchestrator.results.record import Recording
+from orchestrator.scenarios import Resolved
 from plant.node import PlantNode
 from plant.sim import SimPlant
 

@@ -35,7 +35,7 @@ from common.config import ConfigError, build, check, parse_toml, to_mapping
 from controllers.loader import check_preset
 from network.emulator import LinkSpec, NetworkConfig
 from network.profiles import parse_profile
-from orchestrator.record import RunInfo
+from orchestrator.results.record import RunInfo
 from plant.config import Backend, Clock, DisturbanceConfig, PlantConfig, Px4Config, VehicleSpec
 from plant.model import NX, load_airframe
 
@@ -297,8 +297,8 @@ def router_of(sc: Scenario) -> dict[int, int]:
 
 
 def _scenario_text(name_or_path: str) -> tuple[str, str]:
-    if name_or_path.startswith("gen:"):  # a generated formation, e.g. gen:v:40 (orchestrator/generate.py)
-        from orchestrator.generate import scenario_text
+    if name_or_path.startswith("gen:"):  # a generated formation, e.g. gen:v:40 (orchestrator/scenarios/generate.py)
+        from orchestrator.scenarios.generate import scenario_text
 
         return scenario_text(name_or_path), name_or_path
     path = Path(name_or_path)

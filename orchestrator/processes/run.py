@@ -19,14 +19,14 @@ from typing import Any
 
 from common.config import ConfigError
 from network.runtime import EXIT_CONFIG, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
-from orchestrator.journal import JOURNAL, JournalContent, journal_in_use, read_journal, replay
-from orchestrator.launch import LaunchOptions, LaunchResult, ProcessInfo, check_deployment, run_processes
-from orchestrator.metrics import compute_metrics
-from orchestrator.record import Recording, save_run
-from orchestrator.report import write_report
-from orchestrator.scenario import Scenario, resolve, scenario_mapping
-from orchestrator.scene import LiveView, write_mcap
-from orchestrator.supervision import RestartPolicy
+from orchestrator.processes.launch import LaunchOptions, LaunchResult, ProcessInfo, check_deployment, run_processes
+from orchestrator.processes.supervision import RestartPolicy
+from orchestrator.results.journal import JOURNAL, JournalContent, journal_in_use, read_journal, replay
+from orchestrator.results.metrics import compute_metrics
+from orchestrator.results.record import Recording, save_run
+from orchestrator.results.report import write_report
+from orchestrator.results.scene import LiveView, write_mcap
+from orchestrator.scenarios import Scenario, resolve, scenario_mapping
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +48,7 @@ class RunRequest:
         plots: write the figures, the report and ``run.mcap``.
         live_port: serve the live view (Foxglove WebSocket) on this localhost port while the run goes.
         restart: what to do when a process dies before the end (``--on-exit``).
-        secure: secure mode (``up --secure``): mutual TLS and access control (``orchestrator.secure``).
+        secure: secure mode (``up --secure``): mutual TLS and access control (``orchestrator.processes.secure``).
     """
 
     scenario: Scenario

@@ -27,8 +27,8 @@ from collections.abc import Callable, Iterator, Sequence
 from typing import TYPE_CHECKING, Any
 
 from common.config import ConfigError
-from orchestrator.stress import pool
-from orchestrator.stress.pool import RunResult, RunTask
+from orchestrator.experiments.stress import pool
+from orchestrator.experiments.stress.pool import RunResult, RunTask
 
 if TYPE_CHECKING:
     from distributed import Client
@@ -88,7 +88,7 @@ def run_on_worker(task: RunTask, stop_event: str) -> RunResult | None:
     stop = Event(stop_event)
     if stop.is_set():
         return None
-    with subprocess.Popen([sys.executable, "-m", "orchestrator.stress.cluster", str(os.getpid())],
+    with subprocess.Popen([sys.executable, "-m", "orchestrator.experiments.stress.cluster", str(os.getpid())],
                           stdin=subprocess.PIPE, stdout=subprocess.PIPE) as child:
         assert child.stdin is not None and child.stdout is not None
         child.stdin.write(pickle.dumps(task))

@@ -53,8 +53,8 @@ from foxglove.messages import (
 
 from common.config import ConfigError
 from network.wire import LinkRecordMessage
-from orchestrator.metrics import FormationErrors, formation_errors
-from orchestrator.record import PlanRecord, Recording, RunInfo
+from orchestrator.results.metrics import FormationErrors, formation_errors
+from orchestrator.results.record import PlanRecord, Recording, RunInfo
 from plant.model import POS, attitude_quaternion
 
 WORLD = "world"
@@ -359,7 +359,8 @@ class LiveView:
 __all__ = ["LiveView", "foxglove_layout", "Scene", "link_end_step", "log_recording", "vehicle_frame", "write_mcap"]
 
 
-if __name__ == "__main__":  # python -m orchestrator.scene > orchestrator/foxglove-layout.json (the paper's vehicles)
-    from orchestrator.scenario import load_scenario, resolve
+# python -m orchestrator.results.scene > orchestrator/results/foxglove-layout.json (the paper's vehicles)
+if __name__ == "__main__":
+    from orchestrator.scenarios import load_scenario, resolve
 
     print(json.dumps(json.loads(foxglove_layout(resolve(load_scenario("paper")).info)), indent=2))

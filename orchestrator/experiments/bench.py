@@ -10,7 +10,7 @@ Sections (each can be skipped with ``--skip``):
   reference median over the solver median;
 - ``accuracy`` (not with ``--quick``): formation metrics of in-memory runs (EDMPC and DMPC) with the
   configured solver against the same runs with IPOPT;
-- ``run``: a full lockstep run each of EDMPC and DMPC through the real processes (``orchestrator.run``), and
+- ``run``: a full lockstep run each of EDMPC and DMPC through the real processes (``orchestrator.processes.run``), and
   ``recording``: what writing the EDMPC run's ``run.mcap`` costs against it, and its size;
   ``rtf`` is simulated seconds per wall second of the stepping phase; ``overhead_ms_per_step`` the stepping
   wall time not spent on the slowest solve of each step, per step (the bus, the network, the plant, the
@@ -72,7 +72,7 @@ from network import wire
 from network.bus import ZenohOptions, transport_latency
 from network.profiles import parse_profile
 from network.runtime import EXIT_FAILED, EXIT_OK
-from orchestrator.scenario import DeploymentSection, Scenario, load_scenario, resolve, router_of
+from orchestrator.scenarios import DeploymentSection, Scenario, load_scenario, resolve, router_of
 
 log = logging.getLogger(__name__)
 
@@ -211,7 +211,7 @@ def rti_solver(sc: SolverConfig) -> SolverConfig:
 
 def record_instances(sc: Scenario, duration_s: float) -> list[OcpInstance]:
     """The OCP instances of an in-memory DMPC run of ``sc`` (every agent solves every step)."""
-    from orchestrator.harness import run_in_memory
+    from orchestrator.processes.harness import run_in_memory
 
     dmpc = dataclasses.replace(sc, controller="dmpc", duration_s=duration_s, clock="lockstep", plant="sim")
     with recording_instances() as instances:
@@ -261,8 +261,8 @@ def bench_solver(sc: Scenario, duration_s: float) -> dict[str, Any]:
 
 def bench_accuracy(sc: Scenario) -> dict[str, Any]:
     """Formation metrics of in-memory EDMPC and DMPC runs: configured solver against IPOPT."""
-    from orchestrator.harness import run_in_memory
-    from orchestrator.metrics import compute_metrics
+    from orchestrator.processes.harness import run_in_memory
+    from orchestrator.results.metrics import compute_metrics
 
     keys = ("distance_error_min_m", "distance_error_max_m", "shape_error_max_m")
     reference_ocp = dataclasses.replace(sc.ocp, solver=reference_solver(sc.ocp.solver))
@@ -347,7 +347,7 @@ def _proc_kb(path: Path, field: str) -> int:
 
 def _execute(sc: Scenario, folder: Path, run_id: str, sample_rss: bool = False, secure: bool = False,
              keep_metrics: bool = False) -> dict[str, Any]:
-    from orchestrator.run import RunRequest, execute
+    from orchestrator.processes.run import RunRequest, execute
 
     t0 = time.perf_counter()
     with RssSampler(run_id) if sample_rss else contextlib.nullcontext() as rss:
@@ -382,7 +382,7 @@ def bench_runs(sc: Scenario, duration_s: float | None, root: Path) -> dict[str, 
             "rtf_dmpc": d["rtf"], "transport_ms_per_step": e["transport_ms_per_step"],
             "transport_ms_per_step_dmpc": d["transport_ms_per_step"],
             # the same figure under the name of the scale issue: the stepping wall time not spent on the
-            # slowest solve of each step, per step (orchestrator.harness.record_timing)
+            # slowest solve of each step, per step (orchestrator.processes.harness.record_timing)
             "overhead_ms_per_step": e["transport_ms_per_step"],
             "overhead_ms_per_step_dmpc": d["transport_ms_per_step"], "startup_s": e["startup_s"],
             "edmpc": e, "dmpc": d}
@@ -390,7 +390,7 @@ def bench_runs(sc: Scenario, duration_s: float | None, root: Path) -> dict[str, 
 
 def bench_controller(sc: Scenario, duration_s: float | None, root: Path) -> dict[str, Any]:
     """The testbed's cost per step outside the controllers' ``step``, in process and through the processes."""
-    from orchestrator.harness import run_in_memory
+    from orchestrator.processes.harness import run_in_memory
 
     out: dict[str, Any] = {"duration_s": duration_s or sc.duration_s}
     for controller in CONTROLLER_BENCH:
@@ -418,7 +418,7 @@ def fit_exponent(n: Sequence[float], y: Sequence[float]) -> float | None:
 def bench_scaling(sc: Scenario, cfg: BenchConfig, root: Path) -> dict[str, Any]:
     """EDMPC runs of generated formations of each size and delay profile through the processes (``scaling``
     rows; the exponent of wall time in N per profile, ``scaling_exponent`` the first profile's)."""
-    from orchestrator.generate import FormationSpec, generate
+    from orchestrator.scenarios.generate import FormationSpec, generate
 
     profiles = cfg.scaling_profiles or ("none", sc.network.profile)
     rows = []
@@ -503,7 +503,7 @@ def secure_transport(sc: Scenario, messages: int, folder: Path) -> dict[str, Any
     half the round trip of a plan message (mutual TLS, and an access control that checks every message: one
     subject allowed the bench's keys)."""
     from network.bus import free_tcp_port, start_router, tls_files
-    from orchestrator import secure
+    from orchestrator.processes import secure
 
     payload = wire.encode(plan_message(sc))
     me = secure.Identity("bench", 0)
@@ -523,7 +523,7 @@ def secure_transport(sc: Scenario, messages: int, folder: Path) -> dict[str, Any
 
 def bench_secure(sc: Scenario, cfg: BenchConfig, root: Path) -> dict[str, Any]:
     """Plain and secure EDMPC lockstep runs, interleaved (the order alternates), and their medians."""
-    from orchestrator.launch import LaunchOptions, prepare_secure
+    from orchestrator.processes.launch import LaunchOptions, prepare_secure
 
     run_sc = dataclasses.replace(sc, controller="edmpc", clock="lockstep", plant="sim",
                                  duration_s=cfg.run_duration_s or sc.duration_s)
@@ -598,8 +598,8 @@ def _median(values: Sequence[float | None]) -> float | None:
 def bench_recording(run: dict[str, Any], folder: Path, repeats: int = 3) -> dict[str, Any]:
     """What ``run.mcap`` costs: writing it from a lockstep run's folder (best of ``repeats``), against the
     run's stepping wall time and the whole ``up``; and its size."""
-    from orchestrator.record import load_run
-    from orchestrator.scene import write_mcap
+    from orchestrator.results.record import load_run
+    from orchestrator.results.scene import write_mcap
 
     rec = load_run(folder)
     manifest = json.loads((folder / "manifest.json").read_text())

@@ -14,7 +14,7 @@ from typing import Any
 
 from common.config import ConfigError, check
 from network import profiles as laws
-from orchestrator.scenario import Scenario, load_scenario, parse_override, resolve
+from orchestrator.scenarios import Scenario, load_scenario, parse_override, resolve
 
 DEFAULT_PROFILES = "uniform"
 DEFAULT_MAX_DELAYS = "1,2,4,6,8,12"
