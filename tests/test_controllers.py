@@ -119,3 +119,19 @@ def test_consensus_composes_the_formation_broadcasting_every_step_with_no_solve(
     # agents 1, 2, 3 have out-neighbours and broadcast at each of the 300 steps
     assert m["totals"]["broadcasts"] == 3 * 300
     assert m["per_agent"]["4"]["broadcasts"] == 0
+
+
+def test_a_controller_declared_as_an_entry_point_loads_by_its_name(tmp_path, monkeypatch) -> None:  # noqa: ANN001
+    """An installed package's ``[project.entry-points."edmpc_sil.controllers"]``, as importlib.metadata finds it."""
+    (tmp_path / "eppkg").mkdir()
+    (tmp_path / "eppkg" / "__init__.py").write_text(
+        "from controllers import Controller\n\n\nclass Mine(Controller):\n    def step(self, k, state):\n"
+        "        raise NotImplementedError\n")
+    info = tmp_path / "eppkg-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: eppkg\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text("[edmpc_sil.controllers]\nmine-ep = eppkg:Mine\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert load_kind("mine-ep").__name__ == "Mine"
+    sc = load_scenario("paper", ('controllers.mine.kind="mine-ep"',), controller="mine")
+    assert resolve(sc).agents[0].kind == "mine-ep"
