@@ -122,7 +122,7 @@ class Output:
             the airframe's bounds).
         broadcast: a plan to send to the out-neighbours now, or None.
         prediction: (m, 12) its predicted states of steps k, k+1, … (what the PX4 plants take setpoints from);
-            None: none (PX4 then holds the vehicle's measured position).
+            None: none (PX4 then holds the take-off point).
         account: its account of the step.
     """
 
