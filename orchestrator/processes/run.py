@@ -1,0 +1,347 @@
+"""One run end to end: the run folder, the manifest (written at start, completed at the end), the processes,
+the metrics, the time series, the message log, the plans, the figures, the report and run.mcap (SPEC section 3);
+and the rebuild of a folder whose orchestrator was killed, from its journal."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import logging
+import re
+import signal
+import subprocess
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from common.config import ConfigError
+from network.runtime import EXIT_CONFIG, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
+from orchestrator.processes.launch import LaunchOptions, LaunchResult, ProcessInfo, check_deployment, run_processes
+from orchestrator.processes.supervision import RestartPolicy
+from orchestrator.results.journal import JOURNAL, JournalContent, journal_in_use, read_journal, replay
+from orchestrator.results.metrics import compute_metrics
+from orchestrator.results.record import Recording, save_run
+from orchestrator.results.report import write_report
+from orchestrator.results.scene import LiveView, write_mcap
+from orchestrator.scenarios import Scenario, resolve, scenario_mapping
+
+log = logging.getLogger(__name__)
+
+EXIT_DIVERGED = 1
+
+
+@dataclass(frozen=True)
+class RunRequest:
+    """A run to make.
+
+    Attributes:
+        scenario: the validated scenario (its ``controller``, ``seed``, ``clock``, ``plant`` are the run's).
+        out: the run folder (None: ``runs/<UTC time>-<scenario>-<controller>``).
+        run_id: the run id (None: the run folder's name).
+        listen: endpoint of the router to start (None: a free loopback port).
+        connect: join an existing router instead.
+        external: processes started by hand (role, id).
+        quiet: no live progress.
+        plots: write the figures, the report and ``run.mcap``.
+        live_port: serve the live view (Foxglove WebSocket) on this localhost port while the run goes.
+        restart: what to do when a process dies before the end (``--on-exit``).
+        secure: secure mode (``up --secure``): mutual TLS and access control (``orchestrator.processes.secure``).
+    """
+
+    scenario: Scenario
+    out: Path | None = None
+    run_id: str | None = None
+    listen: str | None = None
+    connect: str | None = None
+    external: tuple[tuple[str, int], ...] = ()
+    quiet: bool = False
+    plots: bool = True
+    live_port: int | None = None
+    restart: RestartPolicy = field(default_factory=RestartPolicy)
+    timeouts: dict[str, float] = field(default_factory=dict)
+    secure: bool = False
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """What a run left behind.
+
+    Attributes:
+        exit_code: the ``up`` exit code (SPEC section 3).
+        run_dir: the run folder.
+        status: the manifest status.
+        metrics: metrics.json's content (empty when nothing was recorded).
+        recording: the recording.
+        failure: what failed, if anything.
+    """
+
+    exit_code: int
+    run_dir: Path
+    status: str
+    metrics: dict[str, Any]
+    recording: Recording | None
+    failure: str = ""
+
+
+def default_run_dir(scenario: Scenario, root: Path = Path("runs")) -> Path:
+    """``runs/<UTC time>-<scenario>-<controller>``, made unique."""
+    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
+    base = root / f"{stamp}-{scenario.name}-{scenario.controller}"
+    path, n = base, 1
+    while path.exists():
+        n += 1
+        path = base.with_name(f"{base.name}-{n}")
+    return path
+
+
+def _run_id(run_dir: Path) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", run_dir.name) or "run"
+
+
+def _versions() -> dict[str, str | None]:
+    out: dict[str, str | None] = {}
+    for name in ("casadi", "eclipse-zenoh", "numpy", "msgpack", "mavsdk"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def _git_commit() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                             cwd=Path(__file__).resolve().parent)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None if out.returncode == 0 else None
+
+
+def _now() -> str:
+    return dt.datetime.now(dt.UTC).isoformat(timespec="milliseconds")
+
+
+def _iso(wall_s: float) -> str:
+    return dt.datetime.fromtimestamp(wall_s, dt.UTC).isoformat(timespec="milliseconds")
+
+
+def _write_json(path: Path, data: dict[str, Any]) -> None:
+    """Write atomically: a reader (or a kill) never sees half a file."""
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    tmp.replace(path)
+
+
+class Manifest:
+    """``manifest.json``: written at the start, rewritten as the run goes, completed at the end."""
+
+    def __init__(self, path: Path, scenario: Scenario, run_id: str, secure: bool = False) -> None:
+        self.path = path
+        try:
+            version = metadata.version("edmpc-sil")
+        except metadata.PackageNotFoundError:
+            version = None
+        self.data: dict[str, Any] = {
+            "run_id": run_id,
+            "scenario": scenario_mapping(scenario),
+            "seed": scenario.seed,
+            "controller": scenario.controller,
+            "plant": scenario.plant,
+            "clock": scenario.clock,
+            # secure: the run's certificates are in secrets/ (never their keys here, only where they are)
+            "zenoh": {"endpoint": None, "routers": [], "prefix": f"edmpc/{run_id}", "secure": secure,
+                      **({"tls_dir": "secrets"} if secure else {})},
+            "processes": [],
+            "started_at": _now(),
+            "ended_at": None,
+            "status": "running",
+            "package_version": version,
+            "git_commit": _git_commit(),
+            "versions": _versions(),
+        }
+        self.write()
+
+    def write(self) -> None:
+        """Write the manifest atomically."""
+        _write_json(self.path, self.data)
+
+    def processes(self, processes: list[ProcessInfo], endpoints: tuple[str, ...]) -> None:
+        """Record the processes and the routers' endpoints (the orchestrator's router first)."""
+        self.data["processes"] = [p.to_dict() for p in processes]
+        self.data["zenoh"]["endpoint"] = endpoints[0]
+        self.data["zenoh"]["routers"] = list(endpoints)
+        self.write()
+
+    def finish(self, status: str, failure: str = "") -> None:
+        """Complete the manifest."""
+        self.data.update({"status": status, "ended_at": _now()})
+        if failure:
+            self.data["failure"] = failure
+        self.write()
+
+
+def write_metrics(run_dir: Path, rec: Recording, recovered: dict[str, Any] | None = None) -> dict[str, Any]:
+    """metrics.json and the recorded data (timeseries.csv, messages.csv, recording.json); returns the metrics.
+
+    ``recovered``: the note of a folder rebuilt from a killed run's journal, kept in metrics.json under that key.
+    """
+    metrics = compute_metrics(rec)
+    if recovered is not None:
+        metrics["recovered"] = recovered
+    (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    save_run(rec, run_dir)
+    return metrics
+
+
+def _recovery_note(rec: Recording, content: JournalContent) -> dict[str, Any]:
+    """What a rebuilt folder holds: the complete steps, how much journal was whole, whose final counters are
+    missing (a process reports them only when the run stops)."""
+    n, info = rec.steps_recorded, rec.info
+    expected = [("network", 0), ("plant", 0), *(("agent", v) for v in info.vehicle_ids)]
+    final = {key for key, msg in rec.status.items() if msg.state in ("done", "error")}
+    return {
+        "from": JOURNAL,
+        "steps_complete": n,  # every state of steps 0..n and every telemetry of 0..n-1
+        "steps": info.steps,
+        "t_complete_s": n * info.dt_s,
+        "journal_ends_at": _iso(content.ended_at),
+        "journal_bytes": content.whole_bytes,
+        "torn_bytes": content.torn_bytes,
+        "skipped_records": content.skipped,
+        "missing_final_status": [f"{role}:{i}" for role, i in expected if (role, i) not in final],
+        "rebuilt_at": _now(),
+    }
+
+
+def recover_run(run_dir: Path) -> tuple[Recording, dict[str, Any], dict[str, Any]]:
+    """Rebuild a folder whose orchestrator ended without completing it (manifest still ``running``) from its
+    journal: metrics.json (with a ``recovered`` note), the recorded data, and the manifest marked ``killed`` with
+    the same note. Returns the recording, the metrics and the manifest.
+
+    Raises:
+        ConfigError: the orchestrator still holds the journal (the run goes on), the journal has no header, or
+            it holds no complete step (the manifest is marked all the same).
+    """
+    if journal_in_use(run_dir / JOURNAL):
+        raise ConfigError("RUN_DIR", f"{run_dir} is still being recorded: its orchestrator holds {JOURNAL}")
+    content = read_journal(run_dir / JOURNAL)
+    rec = replay(content)
+    note = _recovery_note(rec, content)
+    n = rec.steps_recorded
+    metrics = write_metrics(run_dir, rec, recovered=note) if n > 0 else {}
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    manifest.update({"status": "killed", "ended_at": note["journal_ends_at"], "recovered": note,
+                     "failure": f"the orchestrator ended without completing the run; rebuilt from {JOURNAL}: "
+                                f"steps 0..{n} of {rec.info.steps} complete"})
+    _write_json(run_dir / "manifest.json", manifest)  # last, like execute: a kill before it leaves "running"
+    if n == 0:
+        raise ConfigError("RUN_DIR", f"{JOURNAL} holds no complete step: nothing to report")
+    return rec, metrics, manifest
+
+
+def make_run_dir(run_dir: Path) -> None:
+    """Create the run folder; raises ConfigError naming ``--out`` when it cannot be written (a read-only or
+    foreign-owned volume, say), before any process starts."""
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        probe = run_dir / ".write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ConfigError("--out", f"cannot write the run folder {run_dir}: {exc.strerror or exc}") from None
+
+
+@contextmanager
+def _sigterm_deferred() -> Iterator[None]:
+    """SIGTERM waits until the run folder is written (``docker compose up --exit-code-from`` stops every
+    container as soon as the first of the run's processes has ended, while the orchestrator still writes)."""
+    received: list[int] = []
+    previous = signal.signal(signal.SIGTERM, lambda signum, _frame: received.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        if received:
+            log.info("SIGTERM while the run folder was written: ending now")
+            signal.raise_signal(signal.SIGTERM)
+
+
+def execute(req: RunRequest) -> RunOutcome:
+    """Make one run through the processes and write its folder."""
+    sc = req.scenario
+    run_dir = req.out or default_run_dir(sc)
+    make_run_dir(run_dir)
+    run_id = req.run_id or _run_id(run_dir)
+    resolved = resolve(sc)
+    opts = LaunchOptions(run_dir=run_dir, run_id=run_id, listen=req.listen, connect=req.connect,
+                         external=req.external, quiet=req.quiet,
+                         px4_sitl=Path(sc.px4.sitl_dir) if sc.px4.sitl_dir else None, secure=req.secure,
+                         restart=req.restart, **req.timeouts)
+    check_deployment(sc, opts)
+    manifest = Manifest(run_dir / "manifest.json", sc, run_id, secure=req.secure)
+    live = None if req.live_port is None else LiveView(resolved.info, port=req.live_port, name=f"edmpc-sil {run_id}")
+    if live is not None:
+        manifest.data["live"] = {"url": live.url}
+        manifest.write()
+        print(f"live view: {live.url} (Foxglove: Open connection, Foxglove WebSocket)", flush=True)
+    try:
+        result: LaunchResult = run_processes(resolved, opts, started=manifest.processes,
+                                             on_step=live.update if live is not None else None)
+    finally:
+        if live is not None:
+            live.close()
+    with _sigterm_deferred():
+        manifest.processes(result.processes, result.endpoints)
+        metrics: dict[str, Any] = {}
+        recorded = result.recording.steps_recorded > 0
+        if recorded:
+            metrics = write_metrics(run_dir, result.recording)
+        status = result.status
+        if status == "completed" and metrics.get("diverged"):
+            status = "diverged"
+        manifest.finish(status, result.failure)
+        if recorded and req.plots:
+            write_report(run_dir, result.recording, metrics, manifest.data)  # draws the figures too
+            write_mcap(run_dir, result.recording, manifest.data)
+        # all it holds is in the folder now: it is there for a killed orchestrator, and the folder stays as before
+        (run_dir / JOURNAL).unlink(missing_ok=True)
+    code = {"completed": EXIT_OK, "diverged": EXIT_DIVERGED, "interrupted": EXIT_INTERRUPTED}.get(status, EXIT_FAILED)
+    return RunOutcome(code, run_dir, status, metrics, result.recording, result.failure)
+
+
+MISSED_DEADLINES_HINT = 0.05  # realtime: beyond this share of missed deadlines the summary names the way out
+
+
+def summary(outcome: RunOutcome) -> str:
+    """A few lines for the terminal."""
+    m = outcome.metrics
+    lines = [f"run {outcome.run_dir}: {outcome.status}" + (f" ({outcome.failure})" if outcome.failure else "")]
+    if m:
+        keep = m["formation"]
+        lines.append(
+            f"  formation distance error (t >= keeping phase): [{_fmt(keep['distance_error_min_m'])}, "
+            f"{_fmt(keep['distance_error_max_m'])}] m, rms {_fmt(keep['distance_error_rms_m'])} m; "
+            f"shape error max {_fmt(keep['shape_error_max_m'])} m"
+        )
+        t = m["totals"]
+        lines.append(f"  solves {t['solves']}, broadcasts {t['broadcasts']}, bytes {t['bytes_sent']}, "
+                     f"solver failures {t['solver_failures']}, min separation {_fmt(m['min_separation_m'])} m")
+        timing = m["timing"]
+        lines.append(f"  wall {timing.get('wall_s') or 0:.1f} s, start-up {timing.get('startup_s') or 0:.1f} s; "
+                     f"report: {outcome.run_dir / 'report.md'}")
+        deadlines = m.get("steps", 0) * len(outcome.recording.info.vehicle_ids)
+        if outcome.recording.info.clock == "realtime" and t["deadline_misses"] > MISSED_DEADLINES_HINT * deadlines:
+            # the usual cause on a small machine (five PX4 SIH instances take a core of two): say the way out
+            lines.append(f"  {t['deadline_misses']} of {deadlines} deadlines missed: this machine did not keep real "
+                         "time; a lower realtime.factor (--set realtime.factor=0.5) gives every step more wall time")
+    return "\n".join(lines)
+
+
+def _fmt(v: float | None) -> str:
+    return "n/a" if v is None else f"{v:+.3f}"
+
+
+__all__ = ["EXIT_CONFIG", "RunOutcome", "RunRequest", "execute", "recover_run", "summary", "write_metrics"]
