@@ -61,7 +61,7 @@ services:
   orchestrator:
     <<: *process
     # lockstep with PX4 inside: the autopilots' clock is the plant's, so the run is the same on any machine
-    command: ["orchestrator", "up", "--plant", "px4", "--connect", "tcp/router:7447", "--run-id", "sil", "--external", "agent:1,agent:2,agent:3,agent:4,agent:5,network:0,plant:0"]
+    command: ["orchestrator", "up", "--plant", "px4", "--clock", "lockstep", "--connect", "tcp/router:7447", "--run-id", "sil", "--external", "agent:1,agent:2,agent:3,agent:4,agent:5,network:0,plant:0"]
     volumes:
       - ${EDMPC_RUNS:-../runs}:/app/runs
     # --exit-code-from stops every container once one has ended: the orchestrator defers that SIGTERM

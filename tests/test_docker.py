@@ -146,7 +146,8 @@ def test_services_are_wired(file: str) -> None:
     assert external == {("network", 0), ("plant", 0), *(("agent", i) for i in AGENT_IDS)}
     sc = load_scenario(orch.scenario, plant=orch.plant, clock=orch.clock)
     assert {v.id for v in sc.vehicles} == set(AGENT_IDS)
-    assert (orch.plant, orch.clock) == (("px4", "realtime") if px4 else ("sim", "lockstep"))
+    assert (orch.plant, orch.clock) == (("px4", "lockstep") if px4 else ("sim", "lockstep"))
+    assert sc.px4.simulator == "hil"  # the PX4 run: the plant as PX4's simulator, in lockstep
     assert mine["orchestrator"]["volumes"] == ["${EDMPC_RUNS:-../runs}:/app/runs"]
     assert mine["orchestrator"]["stop_grace_period"] == "60s"
 
@@ -154,11 +155,12 @@ def test_services_are_wired(file: str) -> None:
 @pytest.mark.unit
 def test_every_vehicle_has_its_autopilot_beside_the_plant() -> None:
     """px4-i starts vehicle i's PX4 (``autopilots`` picks its instance from the plant's address for i), in the
-    plant's network, so that PX4's MAVLink to 127.0.0.1:14540+i-1 reaches the plant as outside Docker."""
+    plant's network, so that PX4's simulator link to 127.0.0.1:4560+i-1 and its MAVLink to 127.0.0.1:14540+i-1
+    reach the plant as outside Docker."""
     from orchestrator.scenarios import load_scenario, resolve
 
     services = compose("compose.yaml")["services"]
-    plant = resolve(load_scenario("paper", plant="px4", clock="realtime")).plant
+    plant = resolve(load_scenario("paper", plant="px4")).plant
     assert sorted(n for n in services if n.startswith("px4-")) == [f"px4-{v.id}" for v in plant.vehicles]
     for v in plant.vehicles:
         svc = services[f"px4-{v.id}"]
@@ -173,13 +175,9 @@ def test_the_two_runs_differ_only_in_plant_and_clock() -> None:
     px4, sim = ours(compose("compose.yaml")), ours(compose("compose.sim.yaml"))
     for name in sim:
         a, b = px4[name], sim[name]
-        if name == "orchestrator":
-            # and the PX4 run's realtime factor, which a machine that cannot keep real time lowers
-            factor = a["command"].index("realtime.factor=${EDMPC_REALTIME_FACTOR:-1.0}")
-            assert a["command"][factor - 1] == "--set"
-            a_command = a["command"][:factor - 1] + a["command"][factor + 1:]
-            strip = {"px4", "sim", "realtime", "lockstep"}
-            assert [x for x in a_command if x not in strip] == [x for x in b["command"] if x not in strip]
+        if name == "orchestrator":  # both in lockstep: the PX4 run has the plant as PX4's simulator
+            strip = {"px4", "sim"}
+            assert [x for x in a["command"] if x not in strip] == [x for x in b["command"] if x not in strip]
         else:
             assert a == b, name
 

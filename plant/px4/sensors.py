@@ -159,7 +159,7 @@ def ekf2_parameters(s: SensorConfig) -> dict[str, int | float]:
     out["EKF2_GPS_P_NOISE"] = max(s.gps_sigma_h_m, f["EKF2_GPS_P_NOISE"])
     out["EKF2_GPS_V_NOISE"] = max(s.gps_vel_noise_mps, f["EKF2_GPS_V_NOISE"])
     out.update({"EKF2_GPS_CTRL": 7, "EKF2_HGT_REF": 1})  # GNSS position, altitude and velocity; height from GNSS
-    out["SENS_GPS0_DELAY"] = 0.0  # the model's fixes have no latency (px4-rc.mavlinksim sets 10 ms)
+    out["SENS_GPS0_DELAY"] = 0  # (ms, an integer) the model's fixes have no latency (px4-rc.mavlinksim sets 10 ms)
     return out
 
 
