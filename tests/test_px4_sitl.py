@@ -55,10 +55,13 @@ def free_instances(n: int) -> int:
     pytest.fail("no block of free PX4 MAVLink ports")
 
 
-def one_vehicle(first: int, **px4: object) -> PlantConfig:
-    return PlantConfig(backend="px4", clock="realtime", dt_s=0.2, steps=100, rk4_substeps=2, airframe=AF,
+def one_vehicle(first: int, simulator: str = "sih", **px4: object) -> PlantConfig:
+    """One vehicle on PX4 instance ``first``: PX4's SIH on the wall clock, or the hil plant in lockstep."""
+    clock, steps = ("realtime", 100) if simulator == "sih" else ("lockstep", 75)
+    return PlantConfig(backend="px4", clock=clock, dt_s=0.2, steps=steps, rk4_substeps=2, airframe=AF,  # type: ignore[arg-type]
                        vehicles=(VehicleSpec(1, (0.0,) * 12),),
-                       px4=Px4Config(system_address_base=f"udpin://0.0.0.0:{14540 + first}", simulator="sih", **px4))  # type: ignore[arg-type]
+                       px4=Px4Config(system_address_base=f"udpin://0.0.0.0:{14540 + first}", simulator=simulator,  # type: ignore[arg-type]
+                                     **px4))  # type: ignore[arg-type]
 
 
 @pytest.fixture
@@ -85,7 +88,7 @@ def start_px4(cfg: PlantConfig, run_dir: Path, procs: list[subprocess.Popen[byte
     return logs
 
 
-def test_one_vehicle_takes_off_flies_a_setpoint_survives_a_freeze_and_lands(sitl, tmp_path: Path) -> None:
+def test_sih_one_vehicle_takes_off_flies_a_setpoint_survives_a_freeze_and_lands(sitl, tmp_path: Path) -> None:
     first = free_instances(1)
     cfg = one_vehicle(first, takeoff_altitude_m=2.0, telemetry_timeout_s=1.0, connect_timeout_s=60.0)
     (log,) = start_px4(cfg, tmp_path, sitl)
@@ -135,16 +138,20 @@ def test_one_vehicle_takes_off_flies_a_setpoint_survives_a_freeze_and_lands(sitl
     wait_for(lambda: "Landing detected" in log.read_text(errors="replace"), 60, "PX4 to detect the landing")
 
 
-def test_an_autopilot_that_never_becomes_healthy_is_named_within_the_timeout(sitl, tmp_path: Path) -> None:
+@pytest.mark.parametrize("simulator", ["sih", "hil"])
+def test_an_autopilot_that_never_becomes_healthy_is_named_within_the_timeout(simulator: str, sitl,
+                                                                            tmp_path: Path) -> None:
     first = free_instances(1)
-    # no GPS fix (SIM_GPS_USED = 0 from boot): PX4 runs and answers, but never has a valid local position
-    cfg = one_vehicle(first, connect_timeout_s=15.0, parameters={"SIM_GPS_USED": 0})
+    # PX4 runs and answers, but never has a valid local position: SIH without a GPS fix (SIM_GPS_USED = 0 from
+    # boot), the hil plant's PX4 without GPS fusion (EKF2_GPS_CTRL = 0)
+    no_position = {"sih": {"SIM_GPS_USED": 0}, "hil": {"EKF2_GPS_CTRL": 0}}[simulator]
+    cfg = one_vehicle(first, simulator, connect_timeout_s=15.0, parameters=no_position)
     start_px4(cfg, tmp_path, sitl)
     t0 = time.monotonic()
     with pytest.raises(Px4Error, match=rf"vehicle 1 \(udpin://0\.0\.0\.0:{14540 + first}, PX4 SITL instance "
-                                       rf"{first}\): not armable with a valid local position within 15\.0 s"):
-        SihPlant(cfg)
-    assert time.monotonic() - t0 < 15.0 + 10.0
+                                       rf"{first}\).*not armable with a valid local position within 15\.0 s"):
+        (SihPlant if simulator == "sih" else HilPlant)(cfg)
+    assert time.monotonic() - t0 < 15.0 + 15.0
 
 
 def _metrics(run_dir: Path) -> dict:
@@ -177,15 +184,9 @@ def test_sih_paper_scenario_flies_on_five_px4_autopilots_started_by_up(cli, tmp_
     assert -1.0 <= f["distance_error_min_m"] and f["distance_error_max_m"] <= 1.0, f  # t in [20, 30] s
 
 
-def hil_one_vehicle(first: int, **px4: object) -> PlantConfig:
-    return PlantConfig(backend="px4", clock="lockstep", dt_s=0.2, steps=75, rk4_substeps=2, airframe=AF,
-                       vehicles=(VehicleSpec(1, (0.0,) * 12),),
-                       px4=Px4Config(system_address_base=f"udpin://0.0.0.0:{14540 + first}", **px4))  # type: ignore[arg-type]
-
-
 def test_hil_one_vehicle_takes_off_holds_and_lands_in_lockstep(sitl, tmp_path: Path) -> None:
     first = free_instances(1)
-    cfg = hil_one_vehicle(first, connect_timeout_s=60.0)
+    cfg = one_vehicle(first, "hil", connect_timeout_s=60.0)
     start_px4(cfg, tmp_path, sitl)
     plant = HilPlant(cfg)  # connect, health, parameters, arm, offboard on the ground: all in simulated time
     try:
@@ -214,7 +215,7 @@ def test_hil_one_vehicle_takes_off_holds_and_lands_in_lockstep(sitl, tmp_path: P
 
 def test_hil_an_autopilot_that_stops_answering_is_named_and_lockstep_does_not_hang(sitl, tmp_path: Path) -> None:
     first = free_instances(1)
-    cfg = hil_one_vehicle(first, autopilot_timeout_s=3.0)
+    cfg = one_vehicle(first, "hil", autopilot_timeout_s=3.0)
     start_px4(cfg, tmp_path, sitl)
     plant = HilPlant(cfg)
     try:
@@ -231,18 +232,6 @@ def test_hil_an_autopilot_that_stops_answering_is_named_and_lockstep_does_not_ha
             os.kill(sitl[0].pid, signal.SIGCONT)
     finally:
         plant.close()
-
-
-def test_hil_an_autopilot_that_never_becomes_healthy_is_named_within_the_timeout(sitl, tmp_path: Path) -> None:
-    first = free_instances(1)
-    # no position aiding (GPS fusion off and no vision): PX4 runs and answers, but never has a local position
-    cfg = hil_one_vehicle(first, connect_timeout_s=15.0, parameters={"EKF2_GPS_CTRL": 0})
-    start_px4(cfg, tmp_path, sitl)
-    t0 = time.monotonic()
-    with pytest.raises(Px4Error, match=rf"vehicle 1 \(udpin://0\.0\.0\.0:{14540 + first}, PX4 SITL instance "
-                                       rf"{first}\).*not armable with a valid local position within 15\.0 s"):
-        HilPlant(cfg)
-    assert time.monotonic() - t0 < 15.0 + 15.0
 
 
 def test_hil_paper_scenario_flies_on_five_px4_autopilots_in_lockstep(cli, tmp_path: Path) -> None:
@@ -270,7 +259,7 @@ def test_hil_paper_scenario_flies_on_five_px4_autopilots_in_lockstep(cli, tmp_pa
     assert est["position_error_rms_m"] < 0.15 and est["position_error_max_m"] < 0.5, est
 
 
-def test_an_agent_killed_in_a_px4_run_stops_it_and_every_autopilot(cli, tmp_path: Path) -> None:
+def test_hil_an_agent_killed_mid_flight_is_landed_by_px4s_failsafe_and_the_run_stops(cli, tmp_path: Path) -> None:
     first = free_instances(5)
     run_dir = tmp_path / "kill"
     up = cli("up", "--plant", "px4", "--px4-sitl", str(BUILD), "--duration", "60", "--quiet",
