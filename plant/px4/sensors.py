@@ -132,12 +132,9 @@ class SensorConfig:
 # 1e-7 deg, 1.1 cm; float32 fields) and what keeps its covariances well conditioned. Told EKF2_GYR_NOISE = 1e-4 and
 # bias noises of 1e-6 for the perfect preset, EKF2 diverged: 2.9 m of position error, [-0.42, +3.39] m of distance
 # error (paper, seed 0), against 0.14 m and [-0.14, +0.30] m with the typical preset's noise.
-# The GNSS floors are above the RTK receiver's 2 cm: told 2 cm, EKF2's innovation gate (5 sigma) rejected the fixes
-# for 7 s after take-off in two of eleven runs (test ratios 10-28, innovations of 0.6-3 m) while its estimate drifted
-# 2.8-3.5 m from the truth on dead reckoning (ULog: estimator_aid_src_gnss_pos).
 EKF2_NOISE_FLOOR = {"EKF2_ACC_NOISE": 0.03, "EKF2_GYR_NOISE": 0.005, "EKF2_ACC_B_NOISE": 0.003,
                     "EKF2_GYR_B_NOISE": 4e-5, "EKF2_BARO_NOISE": 0.05, "EKF2_MAG_NOISE": 0.001,
-                    "EKF2_GPS_P_NOISE": 0.1, "EKF2_GPS_V_NOISE": 0.1}
+                    "EKF2_GPS_P_NOISE": 0.02, "EKF2_GPS_V_NOISE": 0.05}
 
 
 def ekf2_parameters(s: SensorConfig) -> dict[str, int | float]:
@@ -159,7 +156,6 @@ def ekf2_parameters(s: SensorConfig) -> dict[str, int | float]:
     out["EKF2_GPS_P_NOISE"] = max(s.gps_sigma_h_m, f["EKF2_GPS_P_NOISE"])
     out["EKF2_GPS_V_NOISE"] = max(s.gps_vel_noise_mps, f["EKF2_GPS_V_NOISE"])
     out.update({"EKF2_GPS_CTRL": 7, "EKF2_HGT_REF": 1})  # GNSS position, altitude and velocity; height from GNSS
-    out["SENS_GPS0_DELAY"] = 0  # (ms, an integer) the model's fixes have no latency (px4-rc.mavlinksim sets 10 ms)
     return out
 
 
