@@ -99,8 +99,8 @@ class Px4Config:
         setpoint_lead_s: the prediction is sampled this far ahead of the wall-clock time, against PX4's own
             tracking lag (s).
         telemetry_timeout_s: a vehicle whose telemetry is older than this fails the run (s, wall clock).
-        parameters: PX4 parameters set at start-up over those of ``plant/px4_params.toml`` and the SIH vehicle
-            derived from the airframe (name = value; integers are set as INT32, numbers with a point as FLOAT).
+        parameters: PX4 parameters set at start-up over those of ``plant/px4/hil_params.toml`` or ``sih_params.toml``
+            and the airframe-derived ones (name = value; integers are set as INT32, numbers with a point as FLOAT).
         sitl_dir: a PX4 SITL build folder (``bin/px4``, ``etc/``) from which ``up`` starts one autopilot per
             vehicle ("": connect to autopilots that run already; ``up --px4-sitl DIR`` sets it).
     """
