@@ -178,13 +178,16 @@ def main(opts: ProcessOptions, sitl: Path, work: Path) -> int:
         except (ConfigError, wire.WireError) as exc:
             log.error("bad configuration: %s", exc)
             return EXIT_CONFIG
-        # when the plant has let go of its vehicles the autopilot is done; the orchestrator's token is the
-        # fallback (a plant that never came), with the same grace as every process of the run
+        # when the plant has let go of its vehicles the autopilot is done (the hil plant lands them through it after
+        # the orchestrator may have left); the orchestrator's token is the fallback for a plant that never came,
+        # with the same grace as every process of the run
         gone_at: dict[str, float] = {}
+        seen: set[str] = set()
 
         def on_token(role: str) -> Callable[[str, bool], None]:
             def on_change(_key: str, alive: bool) -> None:
                 if alive:
+                    seen.add(role)
                     gone_at.pop(role, None)
                 else:
                     gone_at.setdefault(role, time.monotonic())
@@ -211,7 +214,8 @@ def main(opts: ProcessOptions, sitl: Path, work: Path) -> int:
                 if "plant" in gone_at:
                     log.info("the plant has gone; stopping PX4")
                     return EXIT_OK
-                if time.monotonic() - gone_at.get("orchestrator", float("inf")) > opts.orphan_grace_s:
+                if "plant" not in seen and time.monotonic() - gone_at.get("orchestrator", float("inf")) \
+                        > opts.orphan_grace_s:
                     log.error("the orchestrator is gone; stopping PX4")
                     return EXIT_FAILED
         finally:
