@@ -39,7 +39,7 @@ def hover_state(yaw: float = 0.0) -> np.ndarray:
 
 def test_perfect_imu_at_hover_reads_gravity_in_frd_and_no_rotation() -> None:
     m = SensorModel(SensorConfig(preset="perfect"), AF, seed=0, vehicle=1)
-    s = m.imu(hover_state(), np.zeros(3), with_mag=True, with_baro=True)
+    s = m.imu(hover_state(), np.zeros(12), with_mag=True, with_baro=True)
     np.testing.assert_allclose(s.accel, [0.0, 0.0, -AF.gravity_mps2], atol=1e-12)  # PX4 reads -g on z at rest
     np.testing.assert_allclose(s.gyro, 0.0, atol=1e-12)
     assert s.pressure_hpa == pytest.approx(isa_pressure_hpa(488.0 + 3.0))
@@ -49,24 +49,24 @@ def test_magnetometer_turns_with_the_heading() -> None:
     m = SensorModel(SensorConfig(preset="perfect"), AF, seed=0, vehicle=1)
     field = SensorConfig().magnetic_field.ned()
     # facing north (ENU psi = pi/2) the FRD body is aligned with NED: the body reads the NED field itself
-    np.testing.assert_allclose(m.imu(hover_state(math.pi / 2), np.zeros(3), True, False).mag, field, atol=1e-12)
+    np.testing.assert_allclose(m.imu(hover_state(math.pi / 2), np.zeros(12), True, False).mag, field, atol=1e-12)
     # facing east (psi = 0): body x is east, body y (right) is south
-    east = m.imu(hover_state(0.0), np.zeros(3), True, False).mag
+    east = m.imu(hover_state(0.0), np.zeros(12), True, False).mag
     np.testing.assert_allclose(east, [field[1], -field[0], field[2]], atol=1e-12)
 
 
 def test_body_rates_reach_the_gyro_in_frd() -> None:
     m = SensorModel(SensorConfig(preset="perfect"), AF, seed=0, vehicle=1)
-    x = hover_state()
-    x[[7, 9, 11]] = [0.1, 0.2, 0.3]  # level: Euler rates are body rates (FLU)
-    np.testing.assert_allclose(m.imu(x, np.zeros(3), False, False).gyro, [0.1, -0.2, -0.3], atol=1e-12)
+    x, xd = hover_state(), np.zeros(12)
+    xd[[6, 8, 10]] = [0.1, 0.2, 0.3]  # level: the angles' rates are body rates (FLU)
+    np.testing.assert_allclose(m.imu(x, xd, False, False).gyro, [0.1, -0.2, -0.3], atol=1e-12)
 
 
 def test_typical_noise_has_the_data_sheet_sigma_and_is_seeded() -> None:
     cfg = SensorConfig(preset="typical")
     a, b = (SensorModel(cfg, AF, seed=3, vehicle=2) for _ in range(2))
-    gyro = np.array([a.imu(hover_state(), np.zeros(3), False, False).gyro for _ in range(4000)])
-    again = np.array([b.imu(hover_state(), np.zeros(3), False, False).gyro for _ in range(4000)])
+    gyro = np.array([a.imu(hover_state(), np.zeros(12), False, False).gyro for _ in range(4000)])
+    again = np.array([b.imu(hover_state(), np.zeros(12), False, False).gyro for _ in range(4000)])
     np.testing.assert_array_equal(gyro, again)  # one seeded stream per vehicle
     sigma = cfg.gyro_noise_density * math.sqrt(cfg.imu_rate_hz)
     assert np.std(np.diff(gyro, axis=0)) / math.sqrt(2) == pytest.approx(sigma, rel=0.1)
@@ -80,7 +80,7 @@ def test_gps_round_trip_and_gauss_markov_error() -> None:
     m = SensorModel(cfg, AF, seed=0, vehicle=1)
     x = hover_state()
     errors = np.array([geodetic_to_enu(f.lat_deg, f.lon_deg, f.alt_m, cfg) - x[[0, 2, 4]]
-                       for f in (m.gps(x) for _ in range(3000))])
+                       for f in (m.gps(x, np.zeros(12)) for _ in range(3000))])
     assert 0.3 * cfg.gps_sigma_h_m < np.std(errors[:, 0]) < 3 * cfg.gps_sigma_h_m
     # correlated over the fixes (tau = 60 s at 10 Hz), not white
     assert np.corrcoef(errors[:-1, 0], errors[1:, 0])[0, 1] > 0.9
@@ -176,7 +176,7 @@ def test_the_link_steps_on_until_px4_answers_then_waits_for_each_answer(link) ->
     server, port = link
     px4 = ScriptedPx4(port, answers=40, skip_first=2)
     assert server.accept(5.0) == set()
-    imu = SensorModel(SensorConfig(preset="perfect"), AF, 0, 1).imu(hover_state(), np.zeros(3), False, False)
+    imu = SensorModel(SensorConfig(preset="perfect"), AF, 0, 1).imu(hover_state(), np.zeros(12), False, False)
     got = []
     for t in range(1, 31):
         server.send_sensors(t * 4000, {1: imu})
@@ -194,7 +194,7 @@ def test_a_px4_that_stops_answering_is_named_within_the_timeout(link) -> None:
     server, port = link
     px4 = ScriptedPx4(port, answers=4, skip_first=0)
     assert server.accept(5.0) == set()
-    imu = SensorModel(SensorConfig(preset="perfect"), AF, 0, 1).imu(hover_state(), np.zeros(3), False, False)
+    imu = SensorModel(SensorConfig(preset="perfect"), AF, 0, 1).imu(hover_state(), np.zeros(12), False, False)
     server.send_sensors(4000, {1: imu})
     wait_for(lambda: server.actuators(0.5)[1] is not None, 5, "the scripted PX4's first answer")
     with pytest.raises(AutopilotLost, match=rf"vehicle 1 \(simulator port {port}\).*within 0\.5 s"):

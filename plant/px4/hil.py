@@ -41,7 +41,7 @@ from plant.model import NX, rk4_step
 from plant.px4.frames import ned_to_enu_state, position_setpoint, sample_prediction, unwrap_angle
 from plant.px4.link import Px4Error, describe_health, route_mavsdk_log, unroute_mavsdk_log
 from plant.px4.params import autopilot_parameters, instance_of, validate
-from plant.px4.sensors import SensorModel, acceleration, geodetic_to_enu
+from plant.px4.sensors import SensorModel, geodetic_to_enu, state_derivative
 from plant.px4.simulator import SIMULATOR_PORT_0, AutopilotLost, SimulatorServer
 from plant.sim import Disturbance, gust_acceleration
 
@@ -180,17 +180,17 @@ class HilPlant:
     def _sense(self) -> None:
         """Serve every PX4 the sensors of the current instant and wait for its motor commands (bounded)."""
         t = self.time_usec
-        acc = acceleration(self._x, self._thrust, self.cfg.airframe, self._w)
-        resting = (self._x[4] <= 0.0) & (acc[2] <= 0.0)
-        acc[:, resting] = 0.0  # the ground carries it
+        xd = state_derivative(self._x, self._thrust, self.cfg.airframe, self._w)
+        resting = (self._x[4] <= 0.0) & (xd[5] <= 0.0)
+        xd[:, resting] = 0.0  # the ground carries it: it does not move
         mag, baro = self._tick % self._every["mag"] == 0, self._tick % self._every["baro"] == 0
-        samples = {i: m.imu(self._x[:, n], acc[:, n], mag, baro) for n, (i, m) in enumerate(zip(self.ids, self._models,
+        samples = {i: m.imu(self._x[:, n], xd[:, n], mag, baro) for n, (i, m) in enumerate(zip(self.ids, self._models,
                                                                                                   strict=True))}
         live = [i for i in self.ids if i in self._server.connected]
         self._server.send_sensors(t, {i: samples[i] for i in live})
         if self._tick % self._every["gps"] == 0:
-            self._server.send_gps(t, {i: self._models[self._vehicles[i].index].gps(self._x[:, self._vehicles[i].index])
-                                      for i in live})
+            self._server.send_gps(t, {i: self._models[n].gps(self._x[:, n], xd[:, n])
+                                      for i, n in ((i, self._vehicles[i].index) for i in live)})
         answers = self._server.actuators(self.cfg.px4.autopilot_timeout_s, live)
         fmax = self.cfg.airframe.thrust_max_n
         for i, a in answers.items():

@@ -228,11 +228,13 @@ class SensorModel:
     def _noise(self, sigma: float | np.ndarray, n: int = 3) -> np.ndarray:
         return sigma * self._rng.standard_normal(n) if np.any(np.asarray(sigma) > 0) else np.zeros(n)
 
-    def imu(self, xi: np.ndarray, accel_enu: np.ndarray, with_mag: bool, with_baro: bool) -> ImuSample:
-        """The IMU sample of true state ξ whose acceleration (ENU, everything but gravity included) is given."""
+    def imu(self, xi: np.ndarray, xi_dot: np.ndarray, with_mag: bool, with_baro: bool) -> ImuSample:
+        """The IMU sample of true state ξ moving as ξ̇ (the disturbance included: it moves the vehicle, so the
+        sensors feel it; on the ground, ξ̇ = 0)."""
         r = rotation_zyx(xi[6], xi[8], xi[10])  # body FLU -> world ENU
-        specific = r.T @ (accel_enu + np.array([0.0, 0.0, self.af.gravity_mps2]))
-        rates = euler_to_body_rates(xi[6], xi[8], xi[[7, 9, 11]])
+        specific = r.T @ (xi_dot[[1, 3, 5]] + np.array([0.0, 0.0, self.af.gravity_mps2]))
+        # the angles' actual rates, not the rate states: the paper's ω acts on the angles too (SPEC section 2)
+        rates = euler_to_body_rates(xi[6], xi[8], xi_dot[[6, 8, 10]])
         self._accel_bias += self._noise(self._walk_a)
         self._gyro_bias += self._noise(self._walk_g)
         accel = _FLU_TO_FRD * specific + self._accel_bias + self._noise(self._sigma_a)
@@ -249,20 +251,18 @@ class SensorModel:
             pressure = isa_pressure_hpa(pressure_alt)
         return ImuSample(accel, gyro, mag, pressure, pressure_alt, 15.0 - 0.0065 * alt)
 
-    def gps(self, xi: np.ndarray) -> GpsFix:
-        """A GPS fix of true state ξ (the Gauss–Markov error advances by one fix period)."""
+    def gps(self, xi: np.ndarray, xi_dot: np.ndarray) -> GpsFix:
+        """A GPS fix of true state ξ moving as ξ̇ (the Gauss–Markov error advances by one fix period)."""
         c = self.cfg
         self._gps_error = self._gm_a * self._gps_error + self._gm_sigma * math.sqrt(1 - self._gm_a ** 2) \
             * self._rng.standard_normal(3)
         pos = xi[[0, 2, 4]] + self._gps_error
         lat, lon, alt = enu_to_geodetic(pos, c)
-        v = xi[[1, 3, 5]] + self._noise(c.gps_vel_noise_mps)
+        v = xi_dot[[0, 2, 4]] + self._noise(c.gps_vel_noise_mps)  # the position's actual rate
         return GpsFix(lat, lon, alt, np.array([v[1], v[0], -v[2]]), c.gps_eph_m, c.gps_epv_m)
 
 
-def acceleration(x: np.ndarray, thrust: np.ndarray, af: Airframe, disturbance: np.ndarray | None) -> np.ndarray:
-    """(ẍ, ÿ, z̈) of states ``x`` (12, n) under thrusts (4, n) and the additive disturbance (12, n) (m/s², ENU)."""
-    xd = dynamics(x, thrust, af)
-    if disturbance is not None:
-        xd = xd + disturbance
-    return np.asarray(xd)[[1, 3, 5]]
+def state_derivative(x: np.ndarray, thrust: np.ndarray, af: Airframe, disturbance: np.ndarray | None) -> np.ndarray:
+    """ξ̇ of states ``x`` (12, n) under thrusts (4, n) and the additive disturbance ω (12, n) of (4)."""
+    xd = np.asarray(dynamics(x, thrust, af))
+    return xd if disturbance is None else xd + disturbance
