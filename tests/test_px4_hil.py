@@ -17,6 +17,7 @@ from plant.model import allocation_matrix, hover_linearisation, load_airframe
 from plant.px4.hil import ground_contact, quaternion_to_euler
 from plant.px4.params import hil_airframe_parameters
 from plant.px4.sensors import (
+    EKF2_NOISE_FLOOR,
     SensorConfig,
     SensorModel,
     ekf2_parameters,
@@ -70,7 +71,10 @@ def test_typical_noise_has_the_data_sheet_sigma_and_is_seeded() -> None:
     np.testing.assert_array_equal(gyro, again)  # one seeded stream per vehicle
     sigma = cfg.gyro_noise_density * math.sqrt(cfg.imu_rate_hz)
     assert np.std(np.diff(gyro, axis=0)) / math.sqrt(2) == pytest.approx(sigma, rel=0.1)
-    assert ekf2_parameters(cfg)["EKF2_GYR_NOISE"] == pytest.approx(sigma)
+    # EKF2 is told the noise, never below its floor (PX4's default for the IMU)
+    assert ekf2_parameters(cfg)["EKF2_GYR_NOISE"] == pytest.approx(max(sigma, EKF2_NOISE_FLOOR["EKF2_GYR_NOISE"]))
+    noisy = SensorConfig(preset="typical", gyro_noise_density=0.002)
+    assert ekf2_parameters(noisy)["EKF2_GYR_NOISE"] == pytest.approx(0.002 * math.sqrt(250.0))
 
 
 def test_gps_round_trip_and_gauss_markov_error() -> None:

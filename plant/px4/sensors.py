@@ -129,16 +129,18 @@ class SensorConfig:
 
 
 # EKF2's noise is never told below these: what the HIL messages themselves carry (GPS velocity in cm/s, position in
-# 1e-7 deg, 1.1 cm; float32 fields) and what keeps its covariances well conditioned. Told EKF2_GYR_NOISE = 1e-4 and
-# bias noises of 1e-6 for the perfect preset, EKF2 diverged: 2.9 m of position error, [-0.42, +3.39] m of distance
-# error (paper, seed 0), against 0.14 m and [-0.14, +0.30] m with the typical preset's noise.
-EKF2_NOISE_FLOOR = {"EKF2_ACC_NOISE": 0.03, "EKF2_GYR_NOISE": 0.005, "EKF2_ACC_B_NOISE": 0.003,
-                    "EKF2_GYR_B_NOISE": 4e-5, "EKF2_BARO_NOISE": 0.05, "EKF2_MAG_NOISE": 0.001,
+# 1e-7 deg, 1.1 cm; float32 fields) and what keeps EKF2 robust. The IMU's floors are PX4's own defaults: told the
+# ADIS16448's 0.032 m/s^2 and 0.0054 rad/s, EKF2 rejected one vehicle's GNSS fixes after take-off in 3 of 10 runs
+# (its accelerometer-bias states jumped from -0.017 to -0.09 m/s^2 in 0.5 s, ULog estimator_states) and its estimate
+# drifted 2.6-3.5 m from the truth; with these, at most 0.13 m. What makes the IMU and the fixes disagree at take-off
+# was not found. Told the perfect preset's near-zero noise, EKF2 diverged (2.9 m).
+EKF2_NOISE_FLOOR = {"EKF2_ACC_NOISE": 0.35, "EKF2_GYR_NOISE": 0.015, "EKF2_ACC_B_NOISE": 0.003,
+                    "EKF2_GYR_B_NOISE": 0.001, "EKF2_BARO_NOISE": 0.05, "EKF2_MAG_NOISE": 0.001,
                     "EKF2_GPS_P_NOISE": 0.02, "EKF2_GPS_V_NOISE": 0.05}
 
 
 def ekf2_parameters(s: SensorConfig) -> dict[str, int | float]:
-    """EKF2 told the noise the sensors really have (each at least :data:`EKF2_NOISE_FLOOR`)."""
+    """EKF2 told the noise the sensors have, each at least :data:`EKF2_NOISE_FLOOR` (the IMU's: PX4's defaults)."""
     f = EKF2_NOISE_FLOOR
     imu_sigma_a = s.accel_noise_density * math.sqrt(s.imu_rate_hz)
     imu_sigma_g = s.gyro_noise_density * math.sqrt(s.imu_rate_hz)
