@@ -28,10 +28,11 @@ import pytest
 _CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 PX4_FIVE_REALTIME_FACTOR = 1.0 if _CORES >= 4 else 0.5
 
-# How far two lockstep runs of one seed with PX4 inside (the hil plant, five vehicles, 60 s, typical sensors) lie
-# apart in their keeping-phase distance-error extremes: 0.013 m and 0.007 m measured here (docs/px4.md: PX4's own
-# threads order their work within a sensor period as the machine lets them); a run in containers is the same run.
-PX4_RUN_SPREAD_M = 0.05
+# How far two lockstep runs of one seed with PX4 inside (the hil plant, five vehicles, 60 s) may lie apart in their
+# keeping-phase distance-error extremes: measured here 0.02 and 0.25 m (typical sensors), 0.10 and 0.22 m (perfect):
+# PX4's own threads order their work within a sensor period as the machine lets them, and one follower's excursion
+# in the fly-in comes or not (docs/px4.md). A run in containers is the same run, within that.
+PX4_RUN_SPREAD_M = 0.3
 
 
 def pid_alive(pid: int) -> bool:

@@ -236,9 +236,10 @@ def test_hil_an_autopilot_that_stops_answering_is_named_and_lockstep_does_not_ha
 
 def test_hil_paper_scenario_flies_on_five_px4_autopilots_in_lockstep(cli, tmp_path: Path) -> None:
     """The five-vehicle flight, 60 s, seed 0, typical sensors: lockstep, so no deadline can be missed on any
-    machine. The bounds hold what eight runs reached here (docs/px4.md: keeping-phase extremes from ±0.15 m to
-    [−0.36, +2.38] m, rms 0.05–0.43 m, the spread between runs of one seed); the ±0.30 m target is reported there,
-    not assumed here. A wrong frame, sign or setpoint time sends the followers metres away, past these bounds."""
+    machine. The bounds hold what the runs reached here with margin for the spread between runs of one seed
+    (docs/px4.md: [−0.14, +0.12] and [−0.16, +0.36] m, rms 0.05 m; before the fixes of the start, up to
+    [−0.36, +2.38] m); the paper's band is reported there, not assumed here. A wrong frame, sign or setpoint time
+    sends the followers metres away, past these bounds, and an estimate adrift by metres fails its own bound."""
     first = free_instances(5)
     run_dir = tmp_path / "hil"
     up = cli("up", "--plant", "px4", "--px4-sitl", str(BUILD), "--quiet",
@@ -256,7 +257,7 @@ def test_hil_paper_scenario_flies_on_five_px4_autopilots_in_lockstep(cli, tmp_pa
     assert -1.0 <= f["distance_error_min_m"] and f["distance_error_max_m"] <= 3.0, f
     assert f["distance_error_rms_m"] <= 0.6, f
     est = m["estimation"]  # PX4's EKF against the plant's truth, recorded and scored apart
-    assert est["position_error_rms_m"] < 0.15 and est["position_error_max_m"] < 0.5, est
+    assert est["position_error_rms_m"] < 0.15 and est["position_error_max_m"] < 0.5, est  # 0.05 and 0.19 m seen
 
 
 def test_hil_an_agent_killed_mid_flight_is_landed_by_px4s_failsafe_and_the_run_stops(cli, tmp_path: Path) -> None:
