@@ -194,10 +194,12 @@ def test_hil_one_vehicle_takes_off_holds_and_lands_in_lockstep(sitl, tmp_path: P
         assert x0[4] == 0.0  # on the ground, where the scenario starts it
         assert np.linalg.norm(est0[[0, 2, 4]] - x0[[0, 2, 4]]) < 0.2  # PX4's EKF knows where it is
         target = np.zeros(12)
-        target[[0, 4]] = [1.0, 2.0]  # a plan that holds a point 1 m east, 2 m up
         errors = []
         t_us = plant.time_usec
         for k in range(75):  # 15 s of simulated time
+            # straight up to 2 m, then a point 1 m east (a sideways setpoint at take-off winds PX4's attitude
+            # integrators up against the ground, which holds the vehicle level: it swung by metres, docs/px4.md)
+            target[[0, 4]] = [1.0 if k >= 25 else 0.0, 2.0]
             plant.command(1, k, np.full(4, AF.hover_thrust_n), target[None, :], 0.0)
             plant.apply(k, {})
             if k >= 50:  # after 10 s: holding
