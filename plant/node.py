@@ -182,6 +182,7 @@ class PlantNode:
 
     def _finish(self) -> None:
         self.done = True
+        self.backend.finish()
         self.bus.publish(self.keys.status("plant", 0), wire.encode(self.status()))
         if self._on_done is not None:
             self._on_done()

@@ -42,6 +42,11 @@ class PlantBackend(Protocol):
         """The vehicle's agent is gone (its liveliness token left during the run)."""
         ...
 
+    def finish(self) -> None:
+        """The run's last step is flown, before the plant says it is done (PX4 as simulator: land now, while
+        the autopilots are still served)."""
+        ...
+
     def counters(self) -> dict[str, int]:
         """The backend's own counts for the plant's final status (PX4: setpoints sent and refused)."""
         ...
@@ -108,6 +113,9 @@ class SimPlant:
 
     def agent_lost(self, vehicle: int) -> None:
         """Nothing: the vehicle holds its last control (the node's failsafe acts in realtime)."""
+
+    def finish(self) -> None:
+        """Nothing to bring down."""
 
     def counters(self) -> dict[str, int]:
         """None."""

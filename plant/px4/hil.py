@@ -156,6 +156,7 @@ class HilPlant:
         self._yaw: dict[int, float] = {}
         self.estimate_age_us: dict[int, int] = {}
         self._closed = False
+        self._landed = False
         self._started_at = time.monotonic()
         route_mavsdk_log()
         ports = {v.id: SIMULATOR_PORT_0 + px4.simulator_port_offset + instance_of(v.address)
@@ -469,16 +470,28 @@ class HilPlant:
         out["simulated_us"] = self.time_usec
         return out
 
-    def close(self) -> None:
-        """Land every vehicle in simulated time (bounded), then release PX4's links (idempotent)."""
-        if self._closed:
+    def finish(self) -> None:
+        """The run is flown: land every vehicle now, before the plant says it is done, so that the autopilots
+        are still served however the run's processes are stopped after it (docker compose stops them all)."""
+        self._land_once()
+
+    def _land_once(self) -> None:
+        if self._landed:
             return
-        self._closed = True
+        self._landed = True
         try:
             if self._server.connected and any(self.motors_armed.values()):
                 self._land()
         except Exception as exc:  # closing must not mask why the run ended
             log.warning("px4 hil: landing incomplete: %s", exc)
+
+    def close(self) -> None:
+        """Land every vehicle in simulated time (bounded) if :meth:`finish` did not, then release PX4's links
+        (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._land_once()
         for v in self._vehicles.values():
             if v.mavsdk is not None and not v.link_cut:
                 v.mavsdk.destroy()

@@ -408,6 +408,9 @@ class SihPlant:
     def agent_lost(self, vehicle: int) -> None:
         """Nothing: the streamer holds the newest plan; PX4's offboard loss acts once the plant stops."""
 
+    def finish(self) -> None:
+        """Nothing yet: the vehicles land on the wall clock in :meth:`close`."""
+
     def counters(self) -> dict[str, int]:
         """Setpoints sent and refused per vehicle."""
         out = {}
