@@ -193,10 +193,13 @@ def run_process(opts: ProcessOptions, make_node: Callable[[dict[str, Any], Zenoh
 
 
 def _heartbeat(node: Node, bus: ZenohBus) -> wire.StatusMessage:
-    """``running``: the node's counters so far, and how many callbacks wait in its inbox."""
+    """``running`` (``done`` for a node that has finished its run, the plant: the orchestrator keeps the newest
+    status, and a heartbeat due right after the plant's done, as after the hil plant's landing, hid it): the node's
+    counters so far, and how many callbacks wait in its inbox."""
     st = node.status()
     inbox = bus.inbox.qsize() if bus.inbox is not None else 0
-    return dataclasses.replace(st, state="running", counters={**st.counters, "inbox": inbox})
+    state = "done" if getattr(node, "done", False) else "running"
+    return dataclasses.replace(st, state=state, counters={**st.counters, "inbox": inbox})
 
 
 def _serve(opts: ProcessOptions, node: Node, bus: ZenohBus, keys: KeySpace, stop: _StopFlag) -> int:
