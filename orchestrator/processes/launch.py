@@ -48,6 +48,8 @@ from plant.model import POS
 
 log = logging.getLogger(__name__)
 
+KILL_WAIT_S = 5.0  # how long a killed child may take to be gone (s)
+
 ORCHESTRATOR_LEASE_MS = 3000  # Zenoh's default is 10 s; keep-alives go every quarter of it
 # The recorder reads the run's messages in batches at this interval (ZenohBus poll_s): it takes the CPU of a
 # 2-core machine from the processes that step only 50 times a second, not at every message.
@@ -283,7 +285,14 @@ class _Group:
             child.exit_code = child.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
             child.popen.kill()
-            child.exit_code = child.popen.wait()
+            try:
+                child.exit_code = child.popen.wait(timeout=KILL_WAIT_S)
+            except subprocess.TimeoutExpired:
+                # seen here: a process whose main thread had exited while two of eclipse-zenoh's "Watchdog"
+                # threads, started during its exit, stayed in a futex wait: a zombie that never finishes, which
+                # an unbounded wait would make the orchestrator wait for forever
+                log.warning("%s %d (pid %d) did not finish exiting after SIGKILL; left behind", child.role,
+                            child.id, child.popen.pid)
 
 
 def wait_line(popen: subprocess.Popen[bytes], want: bytes, timeout_s: float) -> bool:
