@@ -215,7 +215,6 @@ class SensorModel:
         self._rng = np.random.default_rng(np.random.SeedSequence([seed, 11, vehicle]))
         self._accel_bias = np.zeros(3)
         self._gyro_bias = np.zeros(3)
-        self._gps_error = np.zeros(3)
         self._mag_ned = cfg.magnetic_field.ned()
         h = 1.0 / cfg.imu_rate_hz
         self._sigma_a = cfg.accel_noise_density * math.sqrt(cfg.imu_rate_hz)
