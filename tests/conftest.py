@@ -22,11 +22,13 @@ import pytest
 # `python -m orchestrator up --plant px4 ...` under psutil; 7 % when the build was made), and the run's own processes
 # about one core more at 1x: the flight cannot keep real time there. Measured at 1x on 2 cores: 420-727 of 750
 # deadlines missed and the formation diverged in 6 of 6 runs, on main and on the commit whose CI flew it the day
-# before. At half speed every step has twice its wall time (16 of 750 missed, within [-0.44, +0.77] m). With 4
-# cores or more, the flights are made at 1x.
+# before. At half speed every step has twice its wall time (16 of 750 missed, within [-0.44, +0.77] m on a quiet
+# machine), but CI once saw the formation lose its shape at half speed (keeping-phase error up to +1.77 m, rms
+# 0.67 m): SIH flies on the wall clock, so a busy machine costs it tracking, not only deadlines. A quarter speed gives
+# every step four times its wall time. With 4 cores or more, the flights are made at 1x.
 # (the cores this process may use; macOS has no sched_getaffinity, so there all of them)
 _CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-PX4_FIVE_REALTIME_FACTOR = 1.0 if _CORES >= 4 else 0.5
+PX4_FIVE_REALTIME_FACTOR = 1.0 if _CORES >= 4 else 0.25
 
 # How far two lockstep runs of one seed with PX4 inside (the hil plant, five vehicles, 60 s) may lie apart in their
 # keeping-phase distance-error extremes: measured here 0.02 and 0.25 m (typical sensors), 0.10 and 0.22 m (perfect):

@@ -181,7 +181,8 @@ def test_sih_paper_scenario_flies_on_five_px4_autopilots_started_by_up(cli, tmp_
     # count, so the bound is the 5 % where a starved run, not a busy one, fails
     assert misses <= 0.05 * 5 * m["steps"], misses
     f = m["formation"]
-    assert -1.0 <= f["distance_error_min_m"] and f["distance_error_max_m"] <= 1.0, f  # t in [20, 30] s
+    # t in [20, 30] s; on failure the per-follower figures and the run's counts say which vehicle and why
+    assert -1.0 <= f["distance_error_min_m"] and f["distance_error_max_m"] <= 1.0, (f, m["totals"])
 
 
 def test_hil_one_vehicle_takes_off_holds_and_lands_in_lockstep(sitl, tmp_path: Path) -> None:
