@@ -205,6 +205,10 @@ class Agent(Controller):
             self._last_broadcast = b = self._broadcast(k, sol, ref)
             broadcast = Broadcast(b.states, b.frames, b.genuine) if cfg.broadcast.enabled and cfg.out_neighbours \
                 else None
+        elif sol.over_budget:
+            # A solve past its wall-clock budget runs the shifted previous plan (11), as a failed one does
+            log.info("agent %d: solve at step %d stopped at its budget (%s); running the shifted plan", cfg.id, k,
+                     sol.status)
         else:
             # A failed solve runs the shifted previous plan (11): counted (by the node, from the account), never raised.
             log.warning("agent %d: solve at step %d failed (%s); running the shifted plan", cfg.id, k, sol.status)
@@ -229,7 +233,8 @@ class Agent(Controller):
             reason=reason,
             solve_ms=sol.solve_ms if sol else 0.0,
             iterations=sol.iterations if sol else 0,
-            solver_failed=bool(sol is not None and not sol.success),
+            solver_failed=bool(sol is not None and not sol.success and not sol.over_budget),
+            over_budget=bool(sol is not None and sol.over_budget),
             consistency_slack=bool(sol is not None and sol.success and sol.consistency_slack > 0),
             terminal_violation=bool(sol is not None and sol.success and sol.terminal_violation),
             plan_age_max=max(ages) if ages else -1,

@@ -65,6 +65,11 @@ class SolverConfig:
         line_search: ``sqp-*`` only: ``sqpmethod``'s backtracking line search on its merit function; off, every
             SQP step is taken whole (from the shifted warm start the Gauss–Newton step needs no shortening, and
             each backtracking trial costs an evaluation of the NLP). A diverging solve still falls back.
+        budget_s: the wall-clock budget of one solve in a realtime run (s); None: the plant's wall-clock step,
+            Δt / ``realtime.factor``. A solve still running at its budget stops at its next iteration (an
+            iteration is not interrupted) and the agent runs its shifted previous plan (11), counted as
+            ``budget_stops``; the IPOPT fallback runs only within what is left of the budget. Lockstep runs
+            solve without one: their time is simulated, and their results must not depend on the machine.
     """
 
     name: SolverName = "ipopt"
@@ -76,9 +81,11 @@ class SolverConfig:
     jit: bool = True
     fallback: Literal["ipopt", "none"] = "ipopt"
     line_search: bool = True
+    budget_s: float | None = None
 
     def __post_init__(self) -> None:
         check(self.max_iter >= 1, "max_iter", f"must be >= 1, got {self.max_iter}")
+        check(self.budget_s is None or self.budget_s > 0, "budget_s", f"must be positive, got {self.budget_s}")
         check(self.tol > 0, "tol", f"must be positive, got {self.tol}")
         check(self.tol_du > 0, "tol_du", f"must be positive, got {self.tol_du}")
         check(not self.rti or self.name.startswith("sqp-"), "rti",

@@ -65,6 +65,7 @@ class AgentNode:
         self._seq = first_seq - 1
         self.rejected = 0
         self.solver_failures = 0
+        self.budget_stops = 0
         self.stepping: tuple[int, float] | None = None  # (k, since when) while the controller's step runs
         self.step_s_total = 0.0  # wall time inside the controller's step, all steps (bench: the rest is ours)
         self.bus = bus
@@ -223,6 +224,8 @@ class AgentNode:
         reference = state if a.reference is None else _array(a.reference, (NX,), "account.reference")
         if a.solver_failed:
             self.solver_failures += 1
+        if a.over_budget:
+            self.budget_stops += 1
         mode = a.mode if a.mode is not None else neighbour_mode(
             k, [self.store.get(n.id) for n in self.ctx.in_neighbours], self._silent_steps)
         control = wire.ControlMessage(
@@ -262,7 +265,7 @@ class AgentNode:
         return wire.StatusMessage(
             id=self.id, seq=0, k=self._k, role="agent", state=state,
             counters={"rejected": self.rejected, "discarded": self.store.discarded,
-                      "solver_failures": self.solver_failures,
+                      "solver_failures": self.solver_failures, "budget_stops": self.budget_stops,
                       "stale_states_skipped": self.stale_states_skipped,
                       "states_queued": len(self._states), "deliveries_held": len(self._named),
                       "plans_held": len(self._held)},

@@ -68,6 +68,7 @@ class OcpSolution:
         status: the solver's return status.
         consistency_slack: slack of (10) used (0 when the constraint held).
         terminal_violation: Ω_ε or the decaying bound violated (soft).
+        over_budget: the solve was stopped at its wall-clock budget (``SolverConfig.budget_s``); not a success.
     """
 
     success: bool
@@ -78,6 +79,7 @@ class OcpSolution:
     status: str
     consistency_slack: float
     terminal_violation: bool
+    over_budget: bool = False
 
 
 @dataclass(frozen=True)
@@ -210,7 +212,8 @@ class LocalOcp:
         warm = guess is not None and self.cfg.solver.warm_start and self._lam_x is not None
         lam = (self._lam_x, self._lam_g) if warm else None
         t0 = time.perf_counter()
-        res = self._solver.solve(w0, p, lam, cold=guess is None)
+        budget = self.cfg.solver.budget_s
+        res = self._solver.solve(w0, p, lam, cold=guess is None, deadline=None if budget is None else t0 + budget)
         solve_ms = (time.perf_counter() - t0) * 1e3
         w = res.w
         success = res.success and bool(np.all(np.isfinite(w)))
@@ -231,6 +234,7 @@ class LocalOcp:
             status=res.status,
             consistency_slack=float(sigma) if sigma > tol else 0.0,
             terminal_violation=bool(s_term > tol or np.any(s_decay > tol)),
+            over_budget=res.over_budget,
         )
 
 
@@ -401,6 +405,7 @@ class SolveResult:
         success: converged (or, for one real-time iteration, the QP step was taken).
         iterations: (SQP or interior-point) iterations.
         status: the solver's return status.
+        over_budget: stopped at the deadline by :class:`SolveBudget`.
     """
 
     w: np.ndarray
@@ -409,6 +414,43 @@ class SolveResult:
     success: bool
     iterations: int
     status: str
+    over_budget: bool = False
+
+
+STOPPED_AT_BUDGET = "User_Requested_Stop"  # what sqpmethod and IPOPT report when the iteration callback stops them
+
+
+class SolveBudget(ca.Callback):
+    """``nlpsol``'s iteration callback: asks the solver to stop once the solve's wall-clock deadline has passed.
+
+    Called after every iteration (an iteration itself is not interrupted), it reads ``deadline``
+    (``time.perf_counter()`` seconds; infinite: no budget), which :meth:`NlpSolver.solve` sets per solve.
+    """
+
+    def __init__(self, pb: StagedProblem) -> None:
+        ca.Callback.__init__(self)
+        self.deadline = float("inf")
+        self._sizes = {"x": len(pb.lbw), "lam_x": len(pb.lbw), "g": len(pb.lbg), "lam_g": len(pb.lbg),
+                       "p": int(pb.nlp["p"].numel()), "lam_p": int(pb.nlp["p"].numel()), "f": 1}
+        self.construct("solve_budget", {})
+
+    def get_n_in(self) -> int:
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i: int) -> str:
+        return "stop"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(self._sizes[ca.nlpsol_out(i)])
+
+    def eval(self, arg: list) -> list:
+        return [1 if time.perf_counter() >= self.deadline else 0]
 
 
 class NlpSolver:
@@ -428,8 +470,10 @@ class NlpSolver:
         if sc.jit and sc.name.startswith("sqp-"):
             jac_fg = compiled_jacobian(pb)
             self.compiled = jac_fg is not None
+        # only a budgeted solver pays for the callback (a Python call per iteration)
+        self.budget = SolveBudget(pb) if sc.budget_s is not None else None
         name = "K_i_" + sc.name.replace("-", "_")
-        plugin, opts = solver_options(sc, pb, jac_fg)
+        plugin, opts = solver_options(sc, pb, jac_fg, self.budget)
         self.function = ca.nlpsol(name, plugin, pb.nlp, opts)
         self.cold = self.function
         # the bounds never change: convert them once (a numpy argument is converted on every call)
@@ -437,24 +481,31 @@ class NlpSolver:
                                                   ("ubg", pb.ubg))}
         if sc.rti:
             full = dataclasses.replace(sc, rti=False)
-            plugin, opts = solver_options(full, pb, jac_fg)
+            plugin, opts = solver_options(full, pb, jac_fg, self.budget)
             self.cold = ca.nlpsol(name + "_cold", plugin, pb.nlp, opts)
 
     def solve(self, w0: np.ndarray, p: np.ndarray, lam: tuple[np.ndarray, np.ndarray] | None,
-              cold: bool = False) -> SolveResult:
+              cold: bool = False, deadline: float | None = None) -> SolveResult:
         """One solve from ``w0`` with parameters ``p`` and, if given, the previous solve's multipliers.
 
         When it fails and ``fallback`` is ``ipopt``, IPOPT solves the same instance from the same start (built
-        on the first failure); the status then reads ``<own status> -> ipopt: <IPOPT's status>``.
+        on the first failure); the status then reads ``<own status> -> ipopt: <IPOPT's status>``. With a
+        ``deadline`` (``time.perf_counter()`` seconds; the solver needs ``budget_s``) the solve stops at the
+        first iteration that ends past it, and the fallback runs only if time is left.
         """
+        if self.budget is not None:
+            self.budget.deadline = float("inf") if deadline is None else deadline
         res = self._solve(w0, p, lam, cold)
-        if res.success or self.sc.fallback == "none" or self.sc.name == "ipopt":
+        if res.success or res.over_budget or self.sc.fallback == "none" or self.sc.name == "ipopt":
             return res
+        if deadline is not None and time.perf_counter() >= deadline:
+            return dataclasses.replace(res, over_budget=True, status=f"{res.status} -> no time left for ipopt")
         if self._fallback is None:
             log.info("%s failed (%s): building the IPOPT fallback", self.sc.name, res.status)
             self._fallback = NlpSolver(SolverConfig(name="ipopt", max_iter=max(self.sc.max_iter, 200),
-                                                    tol=self.sc.tol, warm_start=self.sc.warm_start), self.pb)
-        alt = self._fallback.solve(w0, p, lam)
+                                                    tol=self.sc.tol, warm_start=self.sc.warm_start,
+                                                    budget_s=self.sc.budget_s), self.pb)
+        alt = self._fallback.solve(w0, p, lam, deadline=deadline)
         return dataclasses.replace(alt, iterations=res.iterations + alt.iterations,
                                    status=f"{res.status} -> ipopt: {alt.status}")
 
@@ -486,13 +537,15 @@ class NlpSolver:
             success = self._infeasibility(w, np.array(out["g"]).ravel()) <= 10 * self.sc.tol
         if self.sc.rti and not cold:
             success = status in ("Maximum_Iterations_Exceeded", "Solve_Succeeded")
+        over_budget = status == STOPPED_AT_BUDGET
         return SolveResult(
             w=w,
             lam_x=np.array(out["lam_x"]).ravel(),
             lam_g=np.array(out["lam_g"]).ravel(),
-            success=success,
+            success=success and not over_budget,
             iterations=int(stats.get("iter_count", 0)),
             status=status,
+            over_budget=over_budget,
         )
 
 
@@ -582,11 +635,14 @@ def gauss_newton_hessian(pb: StagedProblem) -> ca.Function:
                        ["hess_gamma_x_x"])
 
 
-def solver_options(sc: SolverConfig, pb: StagedProblem,
-                   jac_fg: ca.Function | None = None) -> tuple[str, dict]:
-    """The ``nlpsol`` plugin and options for a solver configuration (``jac_fg``: a compiled Jacobian)."""
+def solver_options(sc: SolverConfig, pb: StagedProblem, jac_fg: ca.Function | None = None,
+                   budget: SolveBudget | None = None) -> tuple[str, dict]:
+    """The ``nlpsol`` plugin and options for a solver configuration (``jac_fg``: a compiled Jacobian;
+    ``budget``: the iteration callback that stops a solve at its deadline)."""
     structure = {"N": pb.n, "nx": pb.nx, "nu": pb.nu, "ng": pb.ng}
     common = {"expand": True, "print_time": False, "calc_lam_p": False}  # ∂/∂p of the solution: unused
+    if budget is not None:
+        common["iteration_callback"] = budget
     if sc.name == "ipopt":
         ipopt = {"print_level": 0, "sb": "yes", "max_iter": sc.max_iter, "tol": sc.tol,
                  "acceptable_tol": 1e-4, "acceptable_iter": 5}

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from agents.agent import Agent
-from agents.ocp import OcpSolution
+from agents.ocp import LocalOcp, OcpSolution
 from agents.reference import Plan
 from orchestrator.scenarios import load_scenario, resolve
 
@@ -70,6 +70,29 @@ def test_solver_failure_runs_the_shifted_plan_and_is_counted(configs, monkeypatc
     assert out.account.reason is not None and out.account.solver_failed and out.broadcast is None
     np.testing.assert_allclose(out.thrust, stored.thrusts[1])  # (11): the shifted previous plan
     assert np.all(np.isfinite(out.thrust))
+
+
+def test_a_solve_past_its_budget_runs_the_shifted_plan_and_is_not_a_failure(configs) -> None:  # noqa: ANN001
+    cfg = configs["dmpc"][0]
+    leader = Agent(cfg)
+    leader.step(0, np.array(cfg.initial_state))
+    stored = leader._plan
+    assert stored is not None
+    budgeted = dataclasses.replace(cfg.ocp, solver=dataclasses.replace(cfg.ocp.solver, budget_s=1e-9))
+    leader.ocp = LocalOcp(budgeted, cfg.airframe, cfg.dt_s, cfg.rk4_substeps)  # the same OCP, a budget too short
+    out = leader.step(1, stored.states[1] + 0.3)  # off the plan: it triggers
+    assert out.account.reason is not None and out.account.over_budget and not out.account.solver_failed
+    np.testing.assert_allclose(out.thrust, stored.thrusts[1])  # (11): the shifted previous plan
+    assert out.broadcast is None
+
+
+def test_realtime_runs_give_the_solves_a_budget_and_lockstep_runs_none() -> None:
+    realtime = resolve(load_scenario("paper", ["clock=\"realtime\"", "realtime.factor=0.5"]))
+    assert {a.ocp.solver.budget_s for a in realtime.agents} == {0.2 / 0.5}  # the plant's wall-clock step
+    own = resolve(load_scenario("paper", ["clock=\"realtime\"", "ocp.solver.budget_s=0.05"]))
+    assert {a.ocp.solver.budget_s for a in own.agents} == {0.05}
+    lockstep = resolve(load_scenario("paper", ["ocp.solver.budget_s=0.05"]))
+    assert {a.ocp.solver.budget_s for a in lockstep.agents} == {None}
 
 
 def test_decoupled_control_neither_waits_nor_broadcasts(configs) -> None:  # noqa: ANN001

@@ -130,6 +130,28 @@ def test_a_solver_error_is_a_reported_failure_not_an_exception(solver: SolverCon
     assert np.all(np.isfinite(sol.states)) and np.all(np.isfinite(sol.thrusts))
 
 
+@pytest.mark.parametrize("name", ["sqp-hpipm", "ipopt"])
+def test_a_solve_stops_at_its_budget_and_says_so(name: str) -> None:
+    # a budget shorter than one iteration: the solve stops after its first one, and no IPOPT fallback runs
+    ocp = _ocp(SolverConfig(name=name, budget_s=1e-9))
+    sol = ocp.solve(*_instance(), None)
+    assert sol.over_budget and not sol.success
+    assert sol.status == "User_Requested_Stop" and sol.iterations <= 1
+
+
+def test_a_failed_solve_falls_back_to_ipopt_only_within_its_budget(reference: OcpSolution) -> None:
+    # a generous budget: the failure falls back as without one, and IPOPT's solve is the reference's
+    sol = _ocp(SolverConfig(name="sqp-hpipm", max_iter=1, budget_s=60.0)).solve(*_instance(), None)
+    assert sol.success and not sol.over_budget
+    assert sol.status == "Maximum_Iterations_Exceeded -> ipopt: Solve_Succeeded"
+    np.testing.assert_allclose(sol.states, reference.states, atol=1e-6)
+
+
+def test_a_budget_that_is_not_positive_is_a_config_error() -> None:
+    with pytest.raises(ConfigError, match="budget_s"):
+        SolverConfig(name="sqp-hpipm", budget_s=0.0)
+
+
 def test_rti_needs_an_sqp_solver() -> None:
     with pytest.raises(ConfigError):
         SolverConfig(name="ipopt", rti=True)

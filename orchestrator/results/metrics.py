@@ -9,6 +9,8 @@ rounded. Conventions where SPEC leaves room:
 - ``plan_age_steps``, ``reference_padding_fraction`` and ``stale_solves`` are over the agent's solves;
 - ``rejected``/``discarded`` of an agent: the larger of its last telemetry count and its final status counter;
   the network's add the ``rejected``/``discarded`` counters of the network and plant processes;
+- ``budget_stops``: the agent's status counter, solves stopped at their wall-clock budget (realtime; the
+  agent then ran its shifted plan, and the plant usually counts the step's control as a deadline miss);
 - ``deadline_misses``: the agent's status counter ``deadline_misses`` plus the plant's
   ``deadline_misses/<id>``; ``failsafe_steps``: the plant's ``failsafe_steps/<id>``, steps its vehicle flew
   the failsafe (``plant.failsafe_after_steps`` misses in a row, realtime);
@@ -38,8 +40,8 @@ from agents.trigger import REASONS
 from orchestrator.results.record import Recording
 from plant.model import POS
 
-COUNTS = ("solves", "broadcasts", "bytes_sent", "solver_failures", "deadline_misses", "failsafe_steps",
-          "consistency_slack_used", "terminal_violations", "rejected", "discarded", "stale_solves")
+COUNTS = ("solves", "broadcasts", "bytes_sent", "solver_failures", "budget_stops", "deadline_misses",
+          "failsafe_steps", "consistency_slack_used", "terminal_violations", "rejected", "discarded", "stale_solves")
 _EPS = 1e-9
 
 
@@ -150,6 +152,7 @@ def agent_metrics(rec: Recording, vid: int) -> dict[str, Any]:
         "broadcasts": int(np.sum(tel["broadcast_bytes"] > 0)),
         "bytes_sent": int(np.nansum(tel["broadcast_bytes"])),
         "solver_failures": int(np.nansum(tel["solver_failed"])),
+        "budget_stops": rec.counter("agent", vid, "budget_stops"),
         "deadline_misses": rec.counter("agent", vid, "deadline_misses")
         + rec.counter("plant", 0, f"deadline_misses/{vid}"),
         "failsafe_steps": rec.counter("plant", 0, f"failsafe_steps/{vid}"),

@@ -441,6 +441,9 @@ def resolve(sc: Scenario) -> Resolved:
     reference = ReferenceConfig(source=preset.reference, **to_mapping(sc.reference))
     ocp = sc.ocp if preset.disturbance_steps is None else _within(
         "ocp", lambda: dataclasses.replace(sc.ocp, disturbance_steps=preset.disturbance_steps))
+    # a realtime solve stops at its budget, by default the plant's wall-clock step; lockstep solves have none
+    budget = (sc.ocp.solver.budget_s or sc.dt_s / sc.realtime.factor) if sc.clock == "realtime" else None
+    ocp = dataclasses.replace(ocp, solver=dataclasses.replace(ocp.solver, budget_s=budget))
     offsets = {v.id: v.offset_m for v in sc.vehicles}
     agents = []
     for v in sorted(sc.vehicles, key=lambda v: v.id):
