@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import subprocess
 import sys
 import tomllib
@@ -49,6 +50,12 @@ def test_quick_bench_json_has_every_key(cli: Callable[..., object]) -> None:
     assert routers["wall_ratio"] > 0 and routers["placement"] == [[1, 2, 3], [4, 5]]
     assert {t["name"] for t in result["targets"]} >= {"solver median", "RTI median", "peak RSS per agent",
                                                       "two-router wall ratio"}
+    # a progress line as each section starts and ends, and each section's wall time in the result
+    ran = ["solver", "run", "controller", "scaling", "routers", "transport"]  # --quick skips accuracy, secure
+    assert set(result["section_s"]) == set(ran) and result["skipped"] == ["accuracy", "secure"]
+    for name in ran:
+        assert re.search(rf"bench \[\d/{len(ran)}\] {name}: .* \.\.\.", out), name
+        assert re.search(rf"bench \[\d/{len(ran)}\] {name}: done in \d+ s", out), name
 
 
 def _ns(*argv: str) -> argparse.Namespace:
@@ -63,7 +70,7 @@ def test_quick_settings_and_explicit_options() -> None:
     assert cfg.quick and cfg.scaling == (5, 8) and cfg.run_duration_s == 10.0
     assert set(cfg.skip) == {"transport", "accuracy", "secure"} and cfg.routers_repeats == 1
     full = bench.config_from_args(_ns())
-    assert full.scaling == (5, 10, 20, 40, 100) and full.skip == () and full.run_duration_s is None
+    assert full.scaling == () and full.skip == () and full.run_duration_s is None  # scaling only on request
     assert full.scaling_profiles == () and cfg.scaling_profiles == ("none",)
     both = bench.config_from_args(_ns("--scaling-profiles", "none; uniform:min=1,max=8"))
     assert both.scaling_profiles == ("none", "uniform:min=1,max=8")
@@ -91,18 +98,19 @@ def test_fit_exponent() -> None:
 @pytest.mark.unit
 def test_targets_are_reported_met_or_missed() -> None:
     stats = dict.fromkeys(STATS, 1.0)
-    result = {"solver": {**stats, "median_ms": 1.9, "p95_ms": 7.0}, "reference": stats, "speedup": 5.0,
+    result = {"solver": {**stats, "median_ms": 0.9, "p95_ms": 3.0}, "reference": stats, "speedup": 16.0,
               "rti": {**stats, "median_ms": 2.0}, "transport": {"zenoh": {"median_ms": 0.2}},
               "routers": {"wall_ratio": 1.2}}
     marks = {t["name"]: t["met"] for t in bench.targets(result)}
-    assert marks == {"solver median": True, "solver p95": False, "speedup over IPOPT": True,
+    assert marks == {"solver median": True, "solver p95 / median": False, "speedup over IPOPT": True,
                      "RTI median": True, "plan publish->receive median": True, "two-router wall ratio": False}
     row = {"profile": "none", "peak_rss_mb_per_agent": 80.0, "status": "completed"}
     scaled = {"scaling": [{**row, "n": 40, "rtf": 2.5}, {**row, "n": 100, "rtf": 0.4, "status": "failed"},
                           {**row, "n": 100, "rtf": 0.2, "status": "diverged"}],
               "scaling_settings": {"profiles": ["none"]}, "scaling_exponent": 1.5, "memory_mb_total": 7000.0}
     marks = {t["name"]: t["met"] for t in bench.targets(scaled)}
-    assert marks == {"RTF at N = 40 (none)": True, "wall-time exponent in N (none)": False,
+    assert marks == {"RTF at N = 40 (none)": True, "RTF at N = 100 (none)": False,
+                     "wall-time exponent in N (none)": False,
                      "N = 100 runs finished": False, "peak RSS per agent": True,
                      "memory of the largest run (PSS)": True}
     scaled["scaling"][1]["status"] = "completed"  # a diverged run has finished its 60 s all the same
