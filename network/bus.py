@@ -418,6 +418,7 @@ class ZenohBus:
         self._declared: list[Any] = []
         self._alive: set[str] = set()  # tokens this bus's watches hold alive (see alive_keys)
         self._lock = threading.Lock()
+        self._closed = False
 
     def _dispatch(self, callback: Callable[..., None], *args: Any) -> None:
         if self.inbox is not None:
@@ -436,6 +437,8 @@ class ZenohBus:
     def publish(self, key: str, payload: bytes) -> None:
         """Publish through the publisher of ``key``, declared on first use."""
         with self._lock:
+            if self._closed:
+                return  # a callback that outlived close(): nothing goes out any more
             if (publisher := self._publishers.get(key)) is None:
                 publisher = self._publishers[key] = self.session.declare_publisher(
                     key,
@@ -568,12 +571,17 @@ class ZenohBus:
     def close(self) -> None:
         """Undeclare every publisher, subscriber, queryable and token; close the session if owned."""
         with self._lock:
-            entities = [*self._declared, *self._publishers.values()]
+            self._closed = True
+            # subscribers, queryables and tokens first: a callback still running may publish, and a publisher
+            # undeclared under it fails ("Already borrowed", seen in bench's echo)
+            entities = [*reversed(self._declared), *self._publishers.values()]
             self._declared.clear()
             self._publishers.clear()
-        for entity in reversed(entities):
-            with contextlib.suppress(zenoh.ZError):
+        for entity in entities:
+            try:
                 entity.undeclare()
+            except (zenoh.ZError, RuntimeError) as exc:  # closing the session releases it all the same
+                log.debug("undeclare %r: %s", entity, exc)
         if self._owns_session:
             self.session.close()
 
