@@ -88,6 +88,19 @@ def test_bad_values_name_the_field(overrides: tuple[str, ...], field: str) -> No
     assert str(err.value).startswith(field), str(err.value)
 
 
+def test_an_index_into_an_empty_list_says_the_list_is_empty_and_where_one_is() -> None:
+    """The default scenario has no gust: the documented example names paper-gust, and the message says why."""
+    with pytest.raises(ConfigError) as err:
+        load_scenario("paper", ("disturbance.gusts.0.accel_mps2=[3,0,0]",))
+    assert str(err.value).startswith("disturbance.gusts.0.accel_mps2")
+    assert "the list disturbance.gusts is empty" in str(err.value) and "paper-gust" in str(err.value)
+    with pytest.raises(ConfigError) as err:
+        load_scenario("paper-gust", ("disturbance.gusts.3.t0_s=1",))
+    assert "not an index of the list disturbance.gusts (0..0)" in str(err.value)
+    assert load_scenario("paper-gust", ("disturbance.gusts.0.accel_mps2=[3,0,0]",)).disturbance.gusts[0].accel_mps2 \
+        == (3.0, 0.0, 0.0)
+
+
 def test_agents_sit_behind_their_router() -> None:
     """Router 0 by default; a balanced contiguous split with ``deployment.routers``; the placement as written."""
     assert set(router_of(load_scenario("paper")).values()) == {0}

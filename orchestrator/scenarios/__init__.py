@@ -359,8 +359,12 @@ def apply_override(data: dict[str, Any], path: list[str], value: Any) -> None:
     for n, part in enumerate(path):
         last = n == len(path) - 1
         if isinstance(node, list):
+            listed = ".".join(path[:n])
+            check(bool(node), dotted, f"{part!r} is not an index: the list {listed} is empty here (a scenario "
+                                      f"that has one, e.g. --scenario paper-gust for disturbance.gusts, or set the "
+                                      f"whole list: --set {listed}=[...])")
             check(part.isascii() and part.isdigit() and int(part) < len(node), dotted,  # int() fails on "²"
-                  f"{part!r} is not an index of a list of {len(node)}")
+                  f"{part!r} is not an index of the list {listed} (0..{len(node) - 1})")
             if last:
                 node[int(part)] = value
             else:
