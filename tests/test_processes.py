@@ -317,6 +317,8 @@ def test_ctrl_c_stops_the_run_and_keeps_what_was_recorded(cli, tmp_path: Path) -
         (["--set", "disturbance.gusts.4.t0_s=1"], "disturbance.gusts"),
         (["--external", "drone:1"], "--external"),
         (["--external", "agent:²"], "--external"),  # a digit to str.isdigit, not to int()
+        (["--external", "agent:9"], "--external: agent:9 is no process of scenario 'paper' (it has agents 1, 2"),
+        (["--external", "plant:1"], "--external: plant:1 is no process"),
     ],
 )
 def test_bad_input_exits_2_naming_the_field(args: list[str], field: str, tmp_path: Path) -> None:
@@ -324,7 +326,7 @@ def test_bad_input_exits_2_naming_the_field(args: list[str], field: str, tmp_pat
                          capture_output=True, text=True, timeout=60, cwd=tmp_path)
     assert out.returncode == 2, out.stderr
     assert field in out.stderr
-    assert not (tmp_path / "bad" / "manifest.json").exists()
+    assert not (tmp_path / "bad").exists()  # nothing written, not even the folder
 
 
 def test_a_run_folder_that_cannot_be_written_exits_2_before_anything_starts(tmp_path: Path) -> None:

@@ -179,7 +179,15 @@ def _loopback(endpoint: str) -> str:
 
 
 def check_deployment(sc: Scenario, opts: LaunchOptions) -> None:
-    """What several routers (``deployment.routers`` > 1) do not combine with (exit 2 naming ``--routers``)."""
+    """What the run's processes cannot be (exit 2 naming the option, before anything is written): a process
+    started by hand (``--external``) that the scenario has not, or several routers (``deployment.routers`` > 1)
+    with what they do not combine with."""
+    ids = [v.id for v in sc.vehicles]
+    known = {("network", 0), ("plant", 0), *(("agent", i) for i in ids)}
+    for role, id_ in opts.external:
+        if (role, id_) not in known:
+            which = f"agents {', '.join(map(str, ids))}" if role == "agent" else f"one {role}, id 0"
+            raise ConfigError("--external", f"{role}:{id_} is no process of scenario {sc.name!r} (it has {which})")
     if sc.deployment.routers == 1:
         return
     if opts.connect is not None:

@@ -273,14 +273,14 @@ def execute(req: RunRequest) -> RunOutcome:
     """Make one run through the processes and write its folder."""
     sc = req.scenario
     run_dir = req.out or default_run_dir(sc)
-    make_run_dir(run_dir)
     run_id = req.run_id or _run_id(run_dir)
     resolved = resolve(sc)
     opts = LaunchOptions(run_dir=run_dir, run_id=run_id, listen=req.listen, connect=req.connect,
                          external=req.external, quiet=req.quiet,
                          px4_sitl=Path(sc.px4.sitl_dir) if sc.px4.sitl_dir else None, secure=req.secure,
                          restart=req.restart, **req.timeouts)
-    check_deployment(sc, opts)
+    check_deployment(sc, opts)  # a rejected input leaves nothing behind, not even the folder
+    make_run_dir(run_dir)
     manifest = Manifest(run_dir / "manifest.json", sc, run_id, secure=req.secure)
     live = None if req.live_port is None else LiveView(resolved.info, port=req.live_port, name=f"edmpc-sil {run_id}")
     if live is not None:
