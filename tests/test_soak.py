@@ -25,3 +25,20 @@ def test_a_process_gone_before_the_end_has_no_last_minute_reading() -> None:
     rows = [Sample(float(t), "plant", 0, 50.0 if t < 100 else None, {}) for t in range(0, 300, 10)]
     (plant,) = summarise(rows)
     assert plant["rss_mb_last_minute"] is None and plant["flat"] is None
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--duration", "-1"], "--duration: must be > 0 s, got -1"),
+        (["--every", "0"], "--every: must be > 0 s, got 0"),
+        (["--duration", "5", "--", "--set", "trigger.zeta=2"], "trigger.zeta"),  # up's own rejection
+    ],
+)
+def test_a_rejected_input_exits_2_and_writes_nothing(cli, tmp_path, args: list[str], message: str) -> None:
+    out = tmp_path / "soak"
+    run = cli("soak", "--out", str(out), *args)
+    assert run.wait(60) == 2
+    assert message in run.output()
+    assert not out.exists()

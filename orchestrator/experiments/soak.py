@@ -27,8 +27,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from common.config import check
 from network import wire
 from network.bus import KeySpace, ZenohBus, ZenohOptions, free_tcp_port, open_session
+from network.runtime import EXIT_CONFIG
 
 FLAT_MB = 10.0  # the last minute's mean RSS within this of the second minute's: flat (past imports and warm-up)
 QUEUES = ("inbox", "states_queued", "deliveries_held", "controls_held", "in_flight")
@@ -135,9 +137,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(ns: argparse.Namespace) -> int:
     """Run the soak; returns up's exit code."""
+    check(ns.duration > 0, "--duration", f"must be > 0 s, got {ns.duration:g}")
+    check(ns.every > 0, "--every", f"must be > 0 s, got {ns.every:g}")
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-    out = ns.out or Path("runs") / f"{stamp}-soak"
-    out.mkdir(parents=True, exist_ok=True)
+    out = ns.out or Path("runs") / f"{stamp}-soak"  # made by up (out/run), after up has checked its input
     port, run_id = free_tcp_port(), f"soak-{os.getpid()}"
     extra = [a for a in ns.up_args if a != "--"]
     cmd = [sys.executable, "-m", "orchestrator", "up", "--clock", "realtime", "--duration", f"{ns.duration:g}",
@@ -168,7 +171,10 @@ def run(ns: argparse.Namespace) -> int:
     finally:
         if watch is not None:
             watch.close()
+    if up.returncode == EXIT_CONFIG:  # up said which input it rejected, and wrote nothing: nor does the soak
+        return EXIT_CONFIG
     summary = summarise(samples)
+    out.mkdir(parents=True, exist_ok=True)
     write_outputs(out, samples, summary, out / "run")
     print((out / "soak.md").read_text())
     return up.returncode
