@@ -10,6 +10,7 @@ import logging
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from common.config import ConfigError, build, check
 from network.runtime import EXIT_CONFIG, EXIT_FAILED, EXIT_OK
@@ -140,14 +141,44 @@ def _check_plant(sc: Scenario) -> None:
         check_build(Path(sc.px4.sitl_dir))
 
 
+MANIFEST = "manifest.json"
+
+
+def _runs_in(folder: Path) -> list[Path]:
+    """The run folders directly inside ``folder`` (those with a manifest), in name order."""
+    return sorted(p for p in folder.iterdir() if (p / MANIFEST).is_file()) if folder.is_dir() else []
+
+
+def read_manifest(run_dir: Path, option: str) -> dict[str, Any]:
+    """The manifest of a run folder; a folder that is none raises :class:`ConfigError` naming ``option``, saying
+    what the folder is and where run folders are."""
+    if (run_dir / MANIFEST).is_file():
+        try:
+            return json.loads((run_dir / MANIFEST).read_text())
+        except json.JSONDecodeError as exc:
+            raise ConfigError(option, f"{run_dir / MANIFEST} is not valid JSON ({exc.msg})") from None
+    what = "a run folder is what up writes (runs/<UTC time>-<scenario>-<controller>/, with manifest.json)"
+    if not run_dir.exists():
+        raise ConfigError(option, f"{run_dir} does not exist: {what}")
+    if not run_dir.is_dir():
+        raise ConfigError(option, f"{run_dir} is a file, not a run folder: {what}")
+    if (run_dir / "stress.csv").exists():
+        where = f"its runs are the folders in {run_dir / 'runs'}"
+        raise ConfigError(option, f"{run_dir} is a stress sweep's folder (stress.csv), not a run folder: {where}")
+    inside = _runs_in(run_dir)
+    if inside:
+        names = ", ".join(str(p) for p in inside[:3]) + (", ..." if len(inside) > 3 else "")
+        raise ConfigError(option, f"{run_dir} is not a run folder (no {MANIFEST}) but holds run folders: {names}")
+    raise ConfigError(option, f"{run_dir} is not a run folder (no {MANIFEST}): {what}")
+
+
 def cmd_up(ns: argparse.Namespace) -> int:
     """``up``: one run."""
     from orchestrator.processes.run import RunRequest, execute, summary
     from orchestrator.processes.supervision import parse_on_exit
 
     if ns.from_run is not None:
-        manifest = json.loads((ns.from_run / "manifest.json").read_text())
-        sc = build(Scenario, manifest["scenario"])
+        sc = build(Scenario, read_manifest(ns.from_run, "--from")["scenario"])
     else:
         sc = _load(ns, ns.controller)
     _check_plant(sc)
@@ -192,7 +223,9 @@ def cmd_report(ns: argparse.Namespace) -> int:
     from orchestrator.results.report import write_report
     from orchestrator.results.scene import write_mcap
 
-    manifest = json.loads((ns.run_dir / "manifest.json").read_text())
+    if not (ns.run_dir / MANIFEST).exists() and (ns.run_dir / "comparison.md").exists():
+        return _report_comparison(ns.run_dir)
+    manifest = read_manifest(ns.run_dir, "RUN_DIR")
     if manifest.get("status") == "running" and (ns.run_dir / JOURNAL).exists():
         rec, metrics, manifest = recover_run(ns.run_dir)
         note = manifest["recovered"]
@@ -203,6 +236,24 @@ def cmd_report(ns: argparse.Namespace) -> int:
         metrics = compute_metrics(rec)
     print(write_report(ns.run_dir, rec, metrics, manifest))
     print(write_mcap(ns.run_dir, rec, manifest))
+    return EXIT_OK
+
+
+def _report_comparison(folder: Path) -> int:
+    """``report`` of a ``compare`` folder: every run's figures and report, then ``comparison.md`` again."""
+    from orchestrator.results.metrics import compute_metrics
+    from orchestrator.results.record import load_run
+    from orchestrator.results.report import write_comparison, write_report
+
+    runs = {}
+    folders = {run_dir: read_manifest(run_dir, "RUN_DIR") for run_dir in _runs_in(folder)}
+    for run_dir, manifest in sorted(folders.items(), key=lambda item: str(item[1].get("started_at"))):  # as run
+        rec = load_run(run_dir)
+        metrics = compute_metrics(rec)
+        print(write_report(run_dir, rec, metrics, manifest))
+        runs[str(manifest.get("controller", run_dir.name))] = (rec, metrics)
+    check(bool(runs), "RUN_DIR", f"{folder} holds comparison.md but no run folder to rebuild it from")
+    print(write_comparison(folder, runs))
     return EXIT_OK
 
 

@@ -329,6 +329,32 @@ def test_bad_input_exits_2_naming_the_field(args: list[str], field: str, tmp_pat
     assert not (tmp_path / "bad").exists()  # nothing written, not even the folder
 
 
+@pytest.mark.parametrize(
+    ("make", "args", "message"),
+    [
+        (None, ["report", "{d}"], "RUN_DIR: {d} does not exist: a run folder is what up writes"),
+        (None, ["up", "--from", "{d}"], "--from: {d} does not exist: a run folder is what up writes"),
+        ("stress.csv", ["report", "{d}"], "RUN_DIR: {d} is a stress sweep's folder (stress.csv), not a run folder: "
+                                          "its runs are the folders in {d}/runs"),
+        ("a/manifest.json", ["report", "{d}"], "RUN_DIR: {d} is not a run folder (no manifest.json) but holds run "
+                                               "folders: {d}/a"),
+        ("notes.txt", ["up", "--from", "{d}"], "--from: {d} is not a run folder (no manifest.json)"),
+    ],
+)
+def test_a_folder_that_is_no_run_folder_is_named_with_what_it_is(make: str | None, args: list[str], message: str,
+                                                                  tmp_path: Path) -> None:
+    folder = tmp_path / "folder"
+    if make is not None:
+        (folder / make).parent.mkdir(parents=True, exist_ok=True)
+        (folder / make).write_text("{}")
+    argv = [a.format(d=folder) for a in args]
+    out = subprocess.run([sys.executable, "-m", "orchestrator", *argv], capture_output=True, text=True, timeout=60,
+                         cwd=tmp_path)
+    assert out.returncode == 2, out.stderr
+    assert f"error: {message.format(d=folder)}" in out.stderr
+    assert "Errno" not in out.stderr
+
+
 def test_a_run_folder_that_cannot_be_written_exits_2_before_anything_starts(tmp_path: Path) -> None:
     (tmp_path / "a-file").write_text("")
     out = subprocess.run([sys.executable, "-m", "orchestrator", "up", "--out", str(tmp_path / "a-file" / "run")],
