@@ -7,6 +7,7 @@ import dataclasses
 import importlib
 import json
 import logging
+import re
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -14,13 +15,27 @@ from typing import Any
 
 from common.config import ConfigError, build, check
 from network.runtime import EXIT_CONFIG, EXIT_FAILED, EXIT_OK
-from orchestrator.scenarios import CONTROLLERS, Scenario, load_scenario
+from orchestrator.scenarios import (
+    CONTROLLER_HELP,
+    CONTROLLERS,
+    DELAY_PROFILE_HELP,
+    Scenario,
+    load_scenario,
+    scenario_help,
+)
 
 log = logging.getLogger("orchestrator")
 
 
+def plain(doc: str | None) -> str:
+    """A module docstring as terminal text: its reStructuredText marks (````x````, ``:func:`x```, ``::``) taken
+    out; lines and bullets kept as written (the parser formats it raw)."""
+    text = re.sub(r":[a-z]+:`([^`]+)`", r"\1", doc or "")
+    return text.replace("``", "").replace("::\n", ":\n")
+
+
 def _scenario_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", default="paper", help="scenario name or TOML path (default: paper)")
+    p.add_argument("--scenario", default="paper", metavar="NAME|gen:SHAPE:N|FILE.toml", help=scenario_help())
     p.add_argument("--plant", choices=["sim", "px4"], help="plant backend (default: the scenario's, sim)")
     p.add_argument("--clock", choices=["lockstep", "realtime"],
                    help="clock (default: the scenario's, lockstep; realtime with --px4-simulator sih)")
@@ -32,7 +47,7 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
                         "airframe) or sih (PX4's own SIH physics and vehicle, on the wall clock)")
     p.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's, 60)")
     p.add_argument("--seed", type=int, help="seed (default: the scenario's, 0)")
-    p.add_argument("--delay-profile", metavar="LAW[+LOSS]", help="replaces network.profile, e.g. uniform:min=1,max=4")
+    p.add_argument("--delay-profile", metavar="LAW[+PART...]", help=DELAY_PROFILE_HELP)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="dotted.key=VALUE",
                    help="override any scenario field with a TOML literal (repeatable)")
 
@@ -61,7 +76,7 @@ def _parser() -> argparse.ArgumentParser:
     up = sub.add_parser("up", help="run a scenario through the processes and write its run folder")
     _scenario_args(up)
     _run_args(up)
-    up.add_argument("--controller", help="a controller preset of the scenario (default: the scenario's, edmpc)")
+    up.add_argument("--controller", help=f"{CONTROLLER_HELP} (default: the scenario's, edmpc)")
     up.add_argument("--out", type=Path, help="run folder (default: runs/<UTC time>-<scenario>-<controller>)")
     up.add_argument("--from", dest="from_run", type=Path, metavar="RUN_DIR", help="re-run a run folder's manifest")
     up.add_argument("--run-id", help="run id, the key prefix edmpc/<run id> (default: the run folder's name)")
@@ -80,22 +95,27 @@ def _parser() -> argparse.ArgumentParser:
     up.add_argument("--live-rtf", type=float, default=1.0, metavar="X",
                     help="with --live in lockstep: at most X simulated seconds per wall second (1; 0: unpaced)")
 
-    cmp_ = sub.add_parser("compare", help="run EDMPC, DMPC and the decoupled control on the same scenario and seed")
+    cmp_ = sub.add_parser("compare", help=f"run several controllers ({', '.join(CONTROLLERS)}) on the same scenario "
+                                          "and seed; write comparison.md")
     _scenario_args(cmp_)
     _run_args(cmp_)
-    cmp_.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated controllers")
+    cmp_.add_argument("--controllers", default=",".join(CONTROLLERS), metavar="NAME,...",
+                      help=f"comma-separated; each {CONTROLLER_HELP} (default: {','.join(CONTROLLERS)})")
     cmp_.add_argument("--out", type=Path, help="folder of the comparison (default: runs/<UTC time>-compare-<scenario>)")
 
     rep = sub.add_parser("report", help="rebuild the figures, report.md and run.mcap of a run folder (and, for a "
                                         "killed run, its metrics and data from journal.msgpack)")
-    rep.add_argument("run_dir", type=Path)
+    rep.add_argument("run_dir", type=Path, metavar="RUN_DIR",
+                     help="a run folder (the one up wrote, with manifest.json), or a compare folder: its runs' "
+                          "reports and comparison.md")
 
     # stress and bench live in their own modules: each adds its arguments and runs its command
     for name, help_ in (("stress", "sweep delay profiles, loss and any scenario field; write stress.csv/md/png"),
                         ("bench", "measure solver, run, scaling and transport speed against the targets"),
                         ("soak", "a long realtime run watched from outside: memory and queue lengths over time")):
         module = importlib.import_module(f"orchestrator.experiments.{name}")
-        module.add_arguments(sub.add_parser(name, help=help_, description=module.__doc__))
+        module.add_arguments(sub.add_parser(name, help=help_, description=plain(module.__doc__),
+                                            formatter_class=argparse.RawDescriptionHelpFormatter))
     return parser
 
 

@@ -72,7 +72,7 @@ from network import wire
 from network.bus import ZenohOptions, transport_latency
 from network.profiles import parse_profile
 from network.runtime import EXIT_FAILED, EXIT_OK
-from orchestrator.scenarios import DeploymentSection, Scenario, load_scenario, resolve, router_of
+from orchestrator.scenarios import DeploymentSection, Scenario, load_scenario, resolve, router_of, scenario_help
 
 log = logging.getLogger(__name__)
 
@@ -136,7 +136,7 @@ QUICK = {"instance_duration_s": 3.0, "run_duration_s": 10.0, "scaling": (5, 10),
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``bench`` options."""
-    parser.add_argument("--scenario", default="paper", help="scenario name or TOML path (default: paper)")
+    parser.add_argument("--scenario", default="paper", metavar="NAME|gen:SHAPE:N|FILE.toml", help=scenario_help())
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="dotted.key=VALUE",
                         help="override a scenario field, e.g. ocp.solver.name=fatrop (repeatable)")
     parser.add_argument("--quick", action="store_true",

@@ -41,6 +41,29 @@ from plant.model import NX, load_airframe
 
 # compare's default; a scenario may name more presets
 CONTROLLERS = ("edmpc", "dmpc", "decoupled", "edmpc-measured", "consensus")
+
+
+def scenario_names() -> list[str]:
+    """The scenarios that come with the package (``orchestrator/scenarios/*.toml``), by name."""
+    folder = resources.files("orchestrator") / "scenarios"
+    return sorted(p.name.removesuffix(".toml") for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def scenario_help() -> str:
+    """The ``--scenario`` help of every command: the choices, generated formations, a file, the default."""
+    from orchestrator.scenarios.generate import SHAPES
+
+    return (f"one of {', '.join(scenario_names())}; gen:SHAPE:N[:key=value,...] for a generated formation of N "
+            f"vehicles (SHAPE {' or '.join(SHAPES)}, e.g. gen:v:40); or a path to a .toml file (default: paper)")
+
+
+CONTROLLER_HELP = (f"a controller preset of the scenario: {', '.join(CONTROLLERS)}, or one its file adds under "
+                   "[controllers.NAME]")
+DELAY_PROFILE_HELP = ("replaces the scenario's network.profile: one delay law (none, constant:tau=T, "
+                      "uniform:min=A,max=B, spikes:base=B,max=M,p=P, reorder:min=A,max=B) joined by + with any loss "
+                      "laws (loss:p=P, burst:p_gb=P,p_bg=Q), one jitter law (jitter:ms=M, realtime only) and "
+                      "partitions (partition:from=S,to=S[,links=1->2;1->3]); e.g. uniform:min=1,max=4+loss:p=0.1 "
+                      "(docs/stress.md)")
 T = TypeVar("T")
 
 
@@ -308,10 +331,8 @@ def _scenario_text(name_or_path: str) -> tuple[str, str]:
         return path.read_text(), str(path)
     res = resources.files("orchestrator") / "scenarios" / f"{name_or_path}.toml"
     if not res.is_file():
-        folder = resources.files("orchestrator") / "scenarios"
-        available = sorted(p.name.removesuffix(".toml") for p in folder.iterdir() if p.name.endswith(".toml"))
-        raise ConfigError("scenario",
-                          f"no scenario {name_or_path!r} (available: {', '.join(available)}, or a .toml path)")
+        raise ConfigError("scenario", f"no scenario {name_or_path!r} (available: {', '.join(scenario_names())}, "
+                                      "or a .toml path)")
     return res.read_text(), f"orchestrator/scenarios/{name_or_path}.toml"
 
 

@@ -42,12 +42,13 @@ from orchestrator.experiments.stress.grid import (
 from orchestrator.experiments.stress.plots import write_plot
 from orchestrator.experiments.stress.tables import Row, write_csv, write_markdown
 from orchestrator.results.progress import Display, SweepStatus, eta_s, format_sweep
+from orchestrator.scenarios import CONTROLLER_HELP, scenario_help
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``stress`` options (their defaults are the full sweep of the README)."""
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    parser.add_argument("--scenario", default="paper", help="scenario name or TOML path (default: paper)")
+    parser.add_argument("--scenario", default="paper", metavar="NAME|gen:SHAPE:N|FILE.toml", help=scenario_help())
     parser.add_argument("--profiles", default=DEFAULT_PROFILES, metavar="LAW[:k=v][+PART],...",
                         help="delay laws instantiated with each τ̄, e.g. uniform,spikes:p=0.1,reorder "
                              f"(default: {DEFAULT_PROFILES}; ';' also separates items)")
@@ -62,7 +63,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="dotted.key=VALUE",
                         help="override a scenario field in every run (repeatable)")
     parser.add_argument("--controllers", default=DEFAULT_CONTROLLERS,
-                        help=f"comma-separated controllers (default: {DEFAULT_CONTROLLERS})")
+                        help=f"comma-separated; each {CONTROLLER_HELP} (default: {DEFAULT_CONTROLLERS})")
     parser.add_argument("--seeds", type=int, default=DEFAULT_SEEDS, metavar="N",
                         help=f"seeds 0 … N−1 (default: {DEFAULT_SEEDS})")
     parser.add_argument("--jobs", type=int, metavar="J",
