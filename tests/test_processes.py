@@ -28,7 +28,7 @@ from tests.conftest import harness_run, pid_alive, wait_for, without_timing
 pytestmark = pytest.mark.integration
 
 ROLES = ["router", "network", "plant", "agent", "agent", "agent", "agent", "agent"]
-STATUS_LINE = re.compile(r"t = +[\d.]+ s  step +(?P<k>\d+)/(?P<steps>\d+)  formation \|error\| +(?:[\d.]+|nan) m  "
+STATUS_LINE = re.compile(r"t = +[\d.]+ s  step +(?P<k>\d+)/(?P<steps>\d+)  formation \|error\| +(?:[\d.]+|n/a) m  "
                          r"solves +\d+  broadcasts +\d+  wall +(?P<wall>[\d.]+) s  in flight +\d+")
 
 

@@ -23,6 +23,7 @@ from orchestrator.results.progress import (
     SweepStatus,
     eta_s,
     format_run,
+    format_run_short,
     format_sweep,
     render_bar,
 )
@@ -61,7 +62,10 @@ def test_run_status_text() -> None:
     assert format_run(STATUS) == ("t =  12.4 s  step  62/300  formation |error|  0.034 m  solves   120  "
                                   "broadcasts   80  wall   3.1 s  in flight   3")
     assert STATUS.fraction == pytest.approx(62 / 300)
-    assert "formation |error|    nan m" in format_run(RunStatus(0, 300, 0.0, 0.0, 0, 0, math.nan, 0))
+    assert "formation |error|    n/a m" in format_run(RunStatus(0, 300, 0.0, 0.0, 0, 0, math.nan, 0))  # not nan
+    assert format_run_short(STATUS) == (" 62/300   12.4 s  err 0.034 m  solves  120  bcast   80  wall   3 s  "
+                                        "in flight  3")
+    assert "err   n/a m" in format_run_short(RunStatus(0, 300, 0.0, 0.0, 0, 0, math.nan, 0))
 
 
 def test_sweep_status_text() -> None:
@@ -93,6 +97,10 @@ def test_the_bar_fills_the_line_but_its_last_column() -> None:
     assert narrow == "[" + "-" * 10 + "] " + "x" * 16  # 10 cells at least; the text is cut
     assert render_bar("aaa  bbb  ccc", 0.0, 24) == "[" + "-" * 10 + "] aaa  bbb  "  # whole fields dropped
     assert render_bar(format_run(STATUS), 0.0, 80).rstrip().endswith("formation |error|  0.034 m")
+    # with its short text, an 80-column bar keeps the solves, broadcasts and wall time
+    at_80 = render_bar(format_run(STATUS), 0.0, 80, short=format_run_short(STATUS))
+    assert len(at_80) == 79 and at_80.rstrip().endswith("solves  120  bcast   80  wall   3 s")
+    assert render_bar(format_run(STATUS), 0.0, 200, short="short").rstrip().endswith("in flight   3")  # room: all
 
 
 # ----------------------------------------------------------------------------------------------- the modes

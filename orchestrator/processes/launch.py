@@ -41,7 +41,7 @@ from orchestrator.processes import secure
 from orchestrator.processes.harness import attach_recorder, record_timing
 from orchestrator.processes.supervision import RestartPolicy, Supervisor
 from orchestrator.results.journal import JOURNAL, Journal
-from orchestrator.results.progress import Display, RunStatus, format_run
+from orchestrator.results.progress import Display, RunStatus, format_run, format_run_short
 from orchestrator.results.record import Recording
 from orchestrator.scenarios import Resolved, Scenario, router_of
 from plant.model import POS
@@ -355,7 +355,7 @@ class _Progress:
         if self.quiet:
             return
         status = run_status(self.rec, time.monotonic() - self.t0)
-        self.display.status(format_run(status), status.fraction, final)
+        self.display.status(format_run(status), status.fraction, final, short=format_run_short(status))
         if final:
             self.display.close()
 

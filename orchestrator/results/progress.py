@@ -8,6 +8,7 @@ pure functions of typed inputs (:func:`format_run`, :func:`format_sweep`).
 
 from __future__ import annotations
 
+import math
 import shutil
 import sys
 import time
@@ -79,14 +80,29 @@ class SweepStatus:
         return self.done / self.total if self.total else 1.0
 
 
+def _error(error_m: float, width: int) -> str:
+    """The formation error right-aligned in ``width``; ``n/a`` before a step has one (not ``nan``)."""
+    return f"{error_m:{width}.3f}" if math.isfinite(error_m) else "n/a".rjust(width)
+
+
 def format_run(s: RunStatus) -> str:
     """``t =  12.4 s  step  62/300  formation |error|  0.034 m  solves   120  broadcasts   80  wall   3.1 s ...``.
 
     Fixed widths keep a redrawn bar from jumping; the most telling first, as a narrow terminal cuts the end.
     """
     width = len(str(s.total_steps))
-    return (f"t = {s.sim_s:5.1f} s  step {s.steps:{width}d}/{s.total_steps}  formation |error| {s.error_m:6.3f} m  "
-            f"solves {s.solves:5d}  broadcasts {s.broadcasts:4d}  wall {s.wall_s:5.1f} s  in flight {s.in_flight:3d}")
+    return (f"t = {s.sim_s:5.1f} s  step {s.steps:{width}d}/{s.total_steps}  "
+            f"formation |error| {_error(s.error_m, 6)} m  solves {s.solves:5d}  broadcasts {s.broadcasts:4d}  "
+            f"wall {s.wall_s:5.1f} s  in flight {s.in_flight:3d}")
+
+
+def format_run_short(s: RunStatus) -> str:
+    """The bar's text on a narrow terminal: ``  62/300   12.4 s  err 0.034 m  solves  120  bcast   80  wall   3 s
+    ...``, the same fields in 66 characters for the paper's 300 steps, so an 80-column bar keeps all but the
+    messages in flight."""
+    width = len(str(s.total_steps))
+    return (f"{s.steps:{width}d}/{s.total_steps}  {s.sim_s:5.1f} s  err {_error(s.error_m, 5)} m  "
+            f"solves {s.solves:4d}  bcast {s.broadcasts:4d}  wall {s.wall_s:3.0f} s  in flight {s.in_flight:2d}")
 
 
 def format_sweep(s: SweepStatus) -> str:
@@ -116,13 +132,16 @@ def eta_s(durations: Sequence[float], running: int, waiting: int, jobs: int) -> 
     return mean * (waiting + running / 2) / min(jobs, left)
 
 
-def render_bar(text: str, fraction: float, width: int) -> str:
+def render_bar(text: str, fraction: float, width: int, short: str | None = None) -> str:
     """``[#####-----] text``, exactly ``width - 1`` characters (writing the last column wraps some terminals).
 
-    The bar takes what the text leaves, within :data:`BAR_CELLS`; where the line is too narrow, the text loses
-    its last fields (each two spaces and a letter after the one before), or is cut if no field fits.
+    The bar takes what the text leaves, within :data:`BAR_CELLS`; where the line is too narrow for ``text``, the
+    ``short`` text is shown instead if given, and the text loses its last fields (each two spaces and a letter
+    after the one before), or is cut if no field fits.
     """
     room = width - 1
+    if short is not None and len(text) + BAR_CELLS[0] + 3 > room:
+        text = short
     lo, hi = BAR_CELLS
     cells = max(lo, min(hi, room - len(text) - 3))
     filled = int(cells * min(max(fraction, 0.0), 1.0))  # full only when done
@@ -148,12 +167,13 @@ class Display:
         self.interactive = self.stream.isatty() if interactive is None else interactive
         self.clock = clock
         self._shown: float | None = None  # when the status was last shown
-        self._bar: tuple[str, float] | None = None  # the bar on the current line, until closed
+        self._bar: tuple[str, float, str | None] | None = None  # the bar on the current line, until closed
 
-    def status(self, text: str, fraction: float, final: bool = False) -> None:
+    def status(self, text: str, fraction: float, final: bool = False, short: str | None = None) -> None:
         """Show the status (``fraction`` of the work done), unless it was shown less than the mode's interval ago.
 
-        ``final`` shows it whatever the time: the last status of a run is always seen.
+        ``final`` shows it whatever the time: the last status of a run is always seen. ``short``: the bar's text
+        where ``text`` does not fit the terminal (plain lines are always ``text``).
         """
         now = self.clock()
         every = BAR_EVERY_S if self.interactive else PLAIN_EVERY_S
@@ -161,8 +181,8 @@ class Display:
             return
         self._shown = now
         if self.interactive:
-            self._bar = (text, fraction)
-            self._write("\r" + render_bar(text, fraction, _columns()))
+            self._bar = (text, fraction, short)
+            self._write("\r" + render_bar(text, fraction, _columns(), short))
         else:
             self._write(text + "\n")
 
@@ -172,7 +192,8 @@ class Display:
             self._write(text + "\n")
         else:
             columns = _columns()
-            self._write("\r" + text.ljust(columns - 1) + "\n" + render_bar(*self._bar, columns))
+            bar, fraction, short = self._bar
+            self._write("\r" + text.ljust(columns - 1) + "\n" + render_bar(bar, fraction, columns, short))
 
     def close(self) -> None:
         """End the bar's line, so what is printed next starts on its own line (nothing without a bar)."""
@@ -189,4 +210,5 @@ def _columns() -> int:
     return shutil.get_terminal_size().columns
 
 
-__all__ = ["Display", "RunStatus", "SweepStatus", "eta_s", "format_run", "format_sweep", "render_bar"]
+__all__ = ["Display", "RunStatus", "SweepStatus", "eta_s", "format_run", "format_run_short", "format_sweep",
+           "render_bar"]
