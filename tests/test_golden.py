@@ -1,7 +1,7 @@
-"""EDMPC and its presets reproduce, exactly, the metrics they had before the controller interface (issue 19).
+"""EDMPC and its presets reproduce, exactly, the metrics they had before the controller interface (controllers/).
 
 The golden files (metrics.json minus ``timing``) were written by ``python -m tests.golden.make`` from the code
-before the refactoring; the in-memory harness gives the same metrics as the processes (SPEC section 4).
+before the refactoring; the in-memory harness gives the same metrics as the processes (docs/processes.md).
 """
 
 from __future__ import annotations

@@ -291,6 +291,13 @@ def test_plots_and_reports(tmp_path: Path) -> None:
     text = report.read_text()
     for name, (title, _) in FIGURES.items():
         assert f"]({name})" in text and title in text
+    # the network's counts add up (the messages in flight at the end have a column), the agents' columns are said
+    n = metrics["network"]
+    assert n["sent"] == n["delivered"] + n["dropped"] + n["in_flight"]
+    assert "| sent | delivered | dropped | in flight at the end |" in text
+    for column in ("- inter-event:", "- plan age:", "- padding:", "- slack used:", "- terminal violations:"):
+        assert column in text
+    assert metrics["formation"]["keeping_from_s"] == rec.info.keeping_from_s
     dmpc = build(make_info(steps=20, ids=(1, 2)), formation_states(20, (1, 2)),
                  triggered=np.ones((20, 2), dtype=bool), broadcast_bytes=np.full((20, 2), 100))
     runs = {"edmpc": (rec, metrics), "dmpc": (dmpc, compute_metrics(dmpc))}
@@ -318,3 +325,20 @@ def test_the_summary_names_the_way_out_when_a_realtime_run_misses_its_deadlines(
     text = summary(RunOutcome(0, Path("run"), "completed", metrics, Recording(info), None))
     assert info.steps * 5 == 1500 and ("deadlines missed" in text) is hinted, text
     assert ("--set realtime.factor=0.5" in text) is hinted
+
+
+def test_the_summary_says_the_keeping_phase_and_accounts_for_the_wall_time() -> None:
+    """The keeping phase with its start; start-up, stepping, stopping and writing the folder add up to up's run."""
+    from orchestrator.processes.run import RunOutcome, summary
+    from orchestrator.scenarios import load_scenario, resolve
+
+    info = resolve(load_scenario("paper", duration_s=60.0)).info
+    keep = {"distance_error_min_m": -0.1, "distance_error_max_m": 0.1, "distance_error_rms_m": 0.05,
+            "shape_error_max_m": 0.1}
+    metrics = {"steps": info.steps, "formation": keep, "min_separation_m": 1.0,
+               "timing": {"startup_s": 1.1, "wall_s": 3.1},
+               "totals": {"solves": 1, "broadcasts": 1, "bytes_sent": 1, "solver_failures": 0, "deadline_misses": 0}}
+    text = summary(RunOutcome(0, Path("run"), "completed", metrics, Recording(info), None, run_s=4.6, written_s=3.8))
+    assert "formation distance error (keeping phase, t >= 20 s): [-0.100, +0.100] m" in text
+    assert ("wall clock: start-up 1.1 s, stepping 3.1 s, stopping 0.4 s, writing the run folder (figures, report, "
+            "run.mcap) 3.8 s") in text

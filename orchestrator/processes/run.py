@@ -10,6 +10,7 @@ import logging
 import re
 import signal
 import subprocess
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -76,6 +77,8 @@ class RunOutcome:
         metrics: metrics.json's content (empty when nothing was recorded).
         recording: the recording.
         failure: what failed, if anything.
+        run_s: wall time of the processes' part: start-up, stepping and stopping them (s).
+        written_s: wall time of writing the run folder after them: metrics, data, figures, report, run.mcap (s).
     """
 
     exit_code: int
@@ -84,6 +87,8 @@ class RunOutcome:
     metrics: dict[str, Any]
     recording: Recording | None
     failure: str = ""
+    run_s: float = 0.0
+    written_s: float = 0.0
 
 
 def default_run_dir(scenario: Scenario, root: Path = Path("runs")) -> Path:
@@ -281,6 +286,7 @@ def execute(req: RunRequest) -> RunOutcome:
                          restart=req.restart, **req.timeouts)
     check_deployment(sc, opts)  # a rejected input leaves nothing behind, not even the folder
     make_run_dir(run_dir)
+    t0 = time.monotonic()
     manifest = Manifest(run_dir / "manifest.json", sc, run_id, secure=req.secure)
     live = None if req.live_port is None else LiveView(resolved.info, port=req.live_port, name=f"edmpc-sil {run_id}")
     if live is not None:
@@ -293,6 +299,7 @@ def execute(req: RunRequest) -> RunOutcome:
     finally:
         if live is not None:
             live.close()
+    t_ran = time.monotonic()
     with _sigterm_deferred():
         manifest.processes(result.processes, result.endpoints)
         metrics: dict[str, Any] = {}
@@ -309,7 +316,8 @@ def execute(req: RunRequest) -> RunOutcome:
         # all it holds is in the folder now: it is there for a killed orchestrator, and the folder stays as before
         (run_dir / JOURNAL).unlink(missing_ok=True)
     code = {"completed": EXIT_OK, "diverged": EXIT_DIVERGED, "interrupted": EXIT_INTERRUPTED}.get(status, EXIT_FAILED)
-    return RunOutcome(code, run_dir, status, metrics, result.recording, result.failure)
+    return RunOutcome(code, run_dir, status, metrics, result.recording, result.failure, run_s=t_ran - t0,
+                      written_s=time.monotonic() - t_ran)
 
 
 MISSED_DEADLINES_HINT = 0.05  # realtime: beyond this share of missed deadlines the summary names the way out
@@ -322,7 +330,8 @@ def summary(outcome: RunOutcome) -> str:
     if m:
         keep = m["formation"]
         lines.append(
-            f"  formation distance error (t >= keeping phase): [{_fmt(keep['distance_error_min_m'])}, "
+            f"  formation distance error (keeping phase, t >= {outcome.recording.info.keeping_from_s:g} s): "
+            f"[{_fmt(keep['distance_error_min_m'])}, "
             f"{_fmt(keep['distance_error_max_m'])}] m, rms {_fmt(keep['distance_error_rms_m'])} m; "
             f"shape error max {_fmt(keep['shape_error_max_m'])} m"
         )
@@ -330,8 +339,11 @@ def summary(outcome: RunOutcome) -> str:
         lines.append(f"  solves {t['solves']}, broadcasts {t['broadcasts']}, bytes {t['bytes_sent']}, "
                      f"solver failures {t['solver_failures']}, min separation {_fmt(m['min_separation_m'])} m")
         timing = m["timing"]
-        lines.append(f"  wall {timing.get('wall_s') or 0:.1f} s, start-up {timing.get('startup_s') or 0:.1f} s; "
-                     f"report: {outcome.run_dir / 'report.md'}")
+        startup, stepping = timing.get("startup_s") or 0.0, timing.get("wall_s") or 0.0
+        stopping = max(outcome.run_s - startup - stepping, 0.0)
+        lines.append(f"  wall clock: start-up {startup:.1f} s, stepping {stepping:.1f} s, stopping {stopping:.1f} s, "
+                     f"writing the run folder (figures, report, run.mcap) {outcome.written_s:.1f} s")
+        lines.append(f"  report: {outcome.run_dir / 'report.md'}")
         deadlines = m.get("steps", 0) * len(outcome.recording.info.vehicle_ids)
         if outcome.recording.info.clock == "realtime" and t["deadline_misses"] > MISSED_DEADLINES_HINT * deadlines:
             # the usual cause on a small machine (five PX4 SIH instances take a core of two): say the way out

@@ -4,7 +4,8 @@ Only the object ``timing`` holds wall-clock figures. Statistics without samples 
 rounded. Conventions where SPEC leaves room:
 
 - the data end at ``steps_recorded`` (n): states 0..n, controls 0..n−1; missing samples are skipped;
-- ``per_follower`` is over the keeping phase, like the top-level formation keys;
+- the keys of ``formation`` itself are over the keeping phase, t ≥ ``formation.keeping_from_s`` (the scenario's
+  ``keeping_from_s``, 20 s for the paper), like ``per_follower``; ``whole_run`` is over every step;
 - ``bytes_sent`` sums the encoded size of each broadcast (published once; the network fans it out);
 - ``plan_age_steps``, ``reference_padding_fraction`` and ``stale_solves`` are over the agent's solves;
 - ``rejected``/``discarded`` of an agent: the larger of its last telemetry count and its final status counter;
@@ -111,10 +112,11 @@ def _error_stats(distance: np.ndarray, shape: np.ndarray) -> dict[str, float | N
 
 
 def formation_metrics(rec: Recording, fe: FormationErrors) -> dict[str, Any]:
-    """The ``formation`` object: keeping phase, ``whole_run`` and ``per_follower`` (keeping phase)."""
+    """The ``formation`` object: keeping phase (its start ``keeping_from_s`` said), ``whole_run`` and
+    ``per_follower`` (keeping phase)."""
     k0 = first_step(rec, rec.info.keeping_from_s)
     d, s = fe.distance_error_m[k0:], fe.shape_error_m[k0:]
-    out: dict[str, Any] = _error_stats(d, s)
+    out: dict[str, Any] = {"keeping_from_s": float(rec.info.keeping_from_s), **_error_stats(d, s)}
     out["whole_run"] = _error_stats(fe.distance_error_m, fe.shape_error_m)
     out["per_follower"] = {str(f): _error_stats(d[:, i], s[:, i]) for i, f in enumerate(fe.followers)}
     return out

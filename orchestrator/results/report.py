@@ -49,6 +49,27 @@ def _formation(rec: Recording, m: dict[str, Any]) -> list[str]:
     return ["## Formation", "", *_table(["", *ERROR_COLUMNS.values()], rows)]
 
 
+AGENT_COLUMNS = [
+    "What the columns count (per agent; steps are sampling periods of the scenario's Δt):",
+    "",
+    "- bytes: the encoded size of its broadcasts, each counted once (the network fans it out to the out-neighbours).",
+    "- triggers: its solves by reason: initial (its first solve, at step 0), first_plan (a follower's first solve, "
+    "once every in-neighbour's first plan has come), deviation (the measured state left the stored prediction by "
+    "more than the trigger level: O of (7), or edmpc-measured's measured level), neighbour (edmpc-measured: a newer "
+    "in-neighbour plan moved the reference), max_interval (H_max steps since the last solve, or the plan ran out: "
+    "(8)), periodic (DMPC: every step).",
+    "- inter-event: steps between two of its solves.",
+    "- plan age: at each solve, how many steps old the newest plan held from each in-neighbour is.",
+    "- padding: at each solve, the share (0–1) of its horizon's reference samples that came from a neighbour plan's "
+    "padding (the held terminal point beyond its prediction) rather than its prediction; stale solves: solves "
+    "with that share above one half.",
+    "- slack used: solves whose consistency constraint (10) had to be relaxed (a counted slack) to be feasible.",
+    "- terminal violations: solves whose soft terminal constraints (the set Ω_ε and the bound ‖e(s)‖ ≤ εT/(s − t_k)) "
+    "were violated (their exact L1 penalty was active).",
+    "- rejected / discarded: messages it dropped as invalid / as not newer than the plan it held from that sender.",
+]
+
+
 def _agents(m: dict[str, Any]) -> list[str]:
     header = ["agent", "solves", "broadcasts", "bytes", "triggers", "inter-event min / median / max",
               "plan age mean / max", "padding mean / max", "stale solves", "solver failures", "slack used",
@@ -65,15 +86,17 @@ def _agents(m: dict[str, Any]) -> list[str]:
             a["stale_solves"], a["solver_failures"], a["consistency_slack_used"], a["terminal_violations"],
             f"{a['rejected']} / {a['discarded']}",
         ])
-    return ["## Agents", "", *_table(header, rows)]
+    return ["## Agents", "", *_table(header, rows), *AGENT_COLUMNS, ""]
 
 
 def _network(m: dict[str, Any]) -> list[str]:
     n = m["network"]
-    rows = [[n["sent"], n["delivered"], n["dropped"], n["rejected"], n["discarded"],
+    rows = [[n["sent"], n["delivered"], n["dropped"], n.get("in_flight", 0), n["rejected"], n["discarded"],
              _slash(n["delay_steps"], ("min", "mean", "max"))]]
-    lines = ["## Network", "", *_table(["sent", "delivered", "dropped", "rejected", "discarded",
-                                         "delay min / mean / max (steps)"], rows)]
+    lines = ["## Network", "", *_table(["sent", "delivered", "dropped", "in flight at the end", "rejected",
+                                         "discarded", "delay min / mean / max (steps)"], rows),
+             "Sent counts link messages (one per broadcast per out-neighbour): sent = delivered + dropped + in "
+             "flight at the end (sent in the last steps, due after the run's end).", ""]
     aoi = [[link, s["mean"], s["max"], n["silent_links"].get(link)]
            for link, s in n["age_of_information_steps"].items()]
     header = ["link", "age of information mean (steps)", "max (steps)", "longest silence (s)"]

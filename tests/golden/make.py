@@ -1,7 +1,9 @@
 """Write the golden metrics (metrics.json minus ``timing``) of the MPC presets: ``python -m tests.golden.make``.
 
-Made once from the code before the controller interface (issue 19) and committed; ``tests/test_golden.py`` checks
-that every later commit reproduces them exactly. Rerun only on purpose (a change of the algorithm's results).
+Made once from the code before the controller interface (``controllers/``: EDMPC moved behind it) and committed;
+``tests/test_golden.py`` checks that every later commit reproduces them exactly. Rerun only on purpose (a change of
+the algorithm's results). One key was added to the files since, by hand, without a change of any value:
+``formation.keeping_from_s`` (20.0, the keeping phase's start that the formation keys are over).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ def golden_path(case: str, controller: str) -> Path:
 
 
 def golden_metrics(scenario: str, profile: str | None, controller: str) -> dict:
-    """The metrics of an in-memory run (the same as through the processes: SPEC section 4), without ``timing``."""
+    """The metrics of an in-memory run (the same as through the processes, docs/processes.md), without ``timing``."""
     from orchestrator.processes.harness import run_in_memory
     from orchestrator.results.metrics import compute_metrics
     from orchestrator.scenarios import load_scenario, resolve
