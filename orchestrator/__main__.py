@@ -267,13 +267,15 @@ def _report_comparison(folder: Path) -> int:
 
     runs = {}
     folders = {run_dir: read_manifest(run_dir, "RUN_DIR") for run_dir in _runs_in(folder)}
+    scenario = None
     for run_dir, manifest in sorted(folders.items(), key=lambda item: str(item[1].get("started_at"))):  # as run
+        scenario = scenario or manifest.get("scenario")
         rec = load_run(run_dir)
         metrics = compute_metrics(rec)
         print(write_report(run_dir, rec, metrics, manifest))
         runs[str(manifest.get("controller", run_dir.name))] = (rec, metrics)
     check(bool(runs), "RUN_DIR", f"{folder} holds comparison.md but no run folder to rebuild it from")
-    print(write_comparison(folder, runs))
+    print(write_comparison(folder, runs, scenario))
     return EXIT_OK
 
 

@@ -301,8 +301,17 @@ def test_plots_and_reports(tmp_path: Path) -> None:
     dmpc = build(make_info(steps=20, ids=(1, 2)), formation_states(20, (1, 2)),
                  triggered=np.ones((20, 2), dtype=bool), broadcast_bytes=np.full((20, 2), 100))
     runs = {"edmpc": (rec, metrics), "dmpc": (dmpc, compute_metrics(dmpc))}
-    comparison = write_comparison(tmp_path / "cmp", runs).read_text()
+    from orchestrator.scenarios import load_scenario, scenario_mapping
+
+    scenario = scenario_mapping(load_scenario("paper", seed=3))
+    comparison = write_comparison(tmp_path / "cmp", runs, scenario).read_text()
     assert "12.5% of DMPC's (5 / 40)" in comparison
+    # it says what was run, and its rows are words, not metrics.json's keys
+    assert comparison.startswith("# Comparison\n\nscenario paper, seed 3, 4 s, delay profile uniform:min=1,max=4, "
+                                 "plant sim, clock lockstep; controllers edmpc, dmpc. Errors are over the keeping "
+                                 "phase, t ≥ 20 s")
+    assert "| bytes broadcast (all agents) |" in comparison and "| near misses (pairs closer" in comparison
+    assert "bytes_sent" not in comparison and "near_misses" not in comparison
     for name in COMPARISON_FIGURES:
         assert f"]({name})" in comparison and (tmp_path / "cmp" / name).stat().st_size > 1000
     assert len(overlay_plots({"a": rec}, tmp_path / "one")) == 3
@@ -342,3 +351,65 @@ def test_the_summary_says_the_keeping_phase_and_accounts_for_the_wall_time() -> 
     assert "formation distance error (keeping phase, t >= 20 s): [-0.100, +0.100] m" in text
     assert ("wall clock: start-up 1.1 s, stepping 3.1 s, stopping 0.4 s, writing the run folder (figures, report, "
             "run.mcap) 3.8 s") in text
+
+
+# ------------------------------------------------------------------------------------ figures, as matplotlib sees them
+def fly_in_run(keeping_error_m: float, steps: int = 150) -> Recording:
+    """Five vehicles, the followers flying in from 7 m off and then off their place by ``keeping_error_m``
+    (radially) in the keeping phase; the leader solves at 0 (initial) and every 7 steps, the followers first
+    at step 2 (first_plan), then on deviation."""
+    ids = (1, 2, 3, 4, 5)
+    states = formation_states(steps, ids)
+    t = np.arange(steps + 1) * DT
+    for v in range(1, len(ids)):
+        rel = relative(states, v)
+        unit = rel / np.linalg.norm(rel, axis=1, keepdims=True)
+        out = 7.0 * np.exp(-t / 2.0) + keeping_error_m * (t >= 10.0) * np.sin(t + v)
+        states[:, v, list(POS)] += unit * out[:, None]
+    tel = {"triggered": np.zeros((steps, 5), dtype=bool), "reason": np.full((steps, 5), "", dtype=object),
+           "solve_ms": np.full((steps, 5), 8.0)}
+    for k in range(0, steps, 7):
+        tel["triggered"][k, 0], tel["reason"][k, 0] = True, "initial" if k == 0 else "max_interval"
+    tel["triggered"][2, 1:], tel["reason"][2, 1:] = True, "first_plan"
+    for k in range(9, steps, 5):
+        tel["triggered"][k, 1:], tel["reason"][k, 1:] = True, "deviation"
+    return build(make_info(steps=steps, ids=ids), states, **tel)
+
+
+def _legend_beside(fig, ax) -> tuple[list[str], bool]:
+    """The legend's entries, and whether it lies right of the axes (covering none of the data)."""
+    fig.canvas.draw()
+    legend = ax.get_legend()
+    return [t.get_text() for t in legend.get_texts()], legend.get_window_extent().x0 >= ax.get_window_extent().x1
+
+
+def test_the_comparison_figure_has_a_keeping_phase_panel_scaled_to_it() -> None:
+    from orchestrator.results.plots import plot_compare_distance, plot_compare_shape
+
+    runs = {"calm": fly_in_run(0.05), "loose": fly_in_run(0.4)}
+    fig = plot_compare_distance(runs)
+    whole, keep = fig.axes[:2]
+    assert whole.get_ylim()[1] > 5.0  # the fly-in
+    assert keep.get_xlim() == pytest.approx((20.0, 30.0))  # the keeping phase alone
+    lo, hi = keep.get_ylim()
+    assert -1.0 < lo < -0.4 and 0.4 < hi < 1.0  # scaled to it: the 0.4 m errors and the paper's range, not 7 m
+    assert _legend_beside(fig, keep) == (["calm", "loose", "paper's range"], True)
+    assert "keeping phase from 20 s" in _legend_beside(fig, whole)[0]
+    shape = plot_compare_shape(runs)
+    assert shape.axes[1].get_ylim()[1] < 1.0 and shape.axes[1].get_legend().get_title().get_text() == "controller"
+
+
+def test_the_trigger_figure_keys_every_reason_and_the_agents_beside_the_rows() -> None:
+    from orchestrator.results.plots import plot_top_view, plot_triggers
+
+    rec = fly_in_run(0.05)
+    fig = plot_triggers(rec)
+    solves, times = fig.axes[:2]
+    assert _legend_beside(fig, solves) == (["initial", "first_plan", "deviation", "max_interval"], True)
+    assert solves.get_legend().get_title().get_text() == "trigger reason"
+    assert solves.get_ylim() == (-0.5, 4.5)  # every agent's row, 5 the top one
+    assert _legend_beside(fig, times) == (["1", "2", "3", "4", "5"], True)
+    assert times.get_legend().get_title().get_text() == "agent"
+    top = plot_top_view(rec)
+    entries, beside = _legend_beside(top, top.axes[0])
+    assert beside and entries[-1] == "leader reference"  # off the vehicles' starts

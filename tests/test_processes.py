@@ -366,8 +366,11 @@ def test_a_run_folder_that_cannot_be_written_exits_2_before_anything_starts(tmp_
 def test_compare_report_and_rerun_from_a_manifest(cli, tmp_path: Path) -> None:
     out = tmp_path / "cmp"
     run = cli("compare", "--duration", "20", "--quiet", out=out)
-    assert run.wait(600) == 0, run.output()
+    assert run.wait(600) == 0
+    printed = run.output()
+    assert f"compare 1/5: edmpc on paper (seed 0) -> {out / 'edmpc'}" in printed, printed  # which one it runs
     table = (out / "comparison.md").read_text()
+    assert table.startswith("# Comparison\n\nscenario paper, seed 0, 20 s, delay profile uniform:min=1,max=4")
     for controller in ("edmpc", "dmpc", "decoupled"):
         assert controller in table
         _check_completed_run(out / controller)
@@ -380,6 +383,13 @@ def test_compare_report_and_rerun_from_a_manifest(cli, tmp_path: Path) -> None:
     rep = cli("report", str(out / "edmpc"))
     assert rep.wait(120) == 0, rep.output()
     assert (out / "edmpc" / "report.md").exists() and (out / "edmpc" / "top_view.png").exists()
+    # report of the compare folder rebuilds every run's report and comparison.md, the same table
+    (out / "compare_distance_error.png").unlink()
+    (out / "dmpc" / "report.md").unlink()
+    rep = cli("report", str(out))
+    assert rep.wait(300) == 0, rep.output()
+    assert (out / "comparison.md").read_text() == table and (out / "compare_distance_error.png").exists()
+    assert (out / "dmpc" / "report.md").exists()
     # up --from re-runs the manifest: the same scenario, seed and controller give the same metrics
     again = cli("up", "--from", str(out / "dmpc"), "--quiet", out=tmp_path / "again")
     assert again.wait(600) == 0, again.output()

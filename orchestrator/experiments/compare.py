@@ -7,7 +7,7 @@ from pathlib import Path
 
 from orchestrator.processes.run import RunRequest, execute, summary
 from orchestrator.results.report import write_comparison
-from orchestrator.scenarios import Scenario
+from orchestrator.scenarios import Scenario, scenario_mapping
 
 
 def compare(scenarios: dict[str, Scenario], out: Path | None, quiet: bool = False, listen: str | None = None,
@@ -19,7 +19,9 @@ def compare(scenarios: dict[str, Scenario], out: Path | None, quiet: bool = Fals
     out.mkdir(parents=True, exist_ok=True)
     runs = {}
     worst = 0
-    for controller, sc in scenarios.items():
+    for n, (controller, sc) in enumerate(scenarios.items(), 1):
+        print(f"compare {n}/{len(scenarios)}: {controller} on {sc.name} (seed {sc.seed}) -> {out / controller}",
+              flush=True)
         outcome = execute(RunRequest(scenario=sc, out=out / controller, quiet=quiet, listen=listen, connect=connect,
                                      timeouts={"ready_timeout_s": ready_timeout_s}, secure=secure))
         print(summary(outcome))
@@ -27,5 +29,5 @@ def compare(scenarios: dict[str, Scenario], out: Path | None, quiet: bool = Fals
             runs[controller] = (outcome.recording, outcome.metrics)
         worst = max(worst, 3 if outcome.exit_code not in (0, 1) else 0)
     if runs:
-        print(write_comparison(out, runs))
+        print(write_comparison(out, runs, scenario_mapping(first)))
     return worst

@@ -60,9 +60,15 @@ FIGURES: dict[str, tuple[str, str]] = {
 COMPARISON_FIGURES: dict[str, tuple[str, str]] = {
     "compare_distance_error.png": (
         "Formation distance error",
-        "per controller the band between the smallest and the largest follower error.",
+        "per controller the band between the smallest and the largest follower error; top: the whole run, the "
+        "fly-in included; bottom: the keeping phase alone (after the vertical line), scaled to it, each band's "
+        "edges drawn, dotted the paper's [−0.21, 0.19] m.",
     ),
-    "compare_shape_error.png": ("Shape error", "per controller the largest follower shape error over time."),
+    "compare_shape_error.png": (
+        "Shape error",
+        "per controller the largest follower shape error over time; top: the whole run; bottom: the keeping phase, "
+        "scaled to it.",
+    ),
     "compare_top_view.png": ("Top views", "x-y paths of every vehicle, one panel per controller."),
 }
 
@@ -94,6 +100,11 @@ def _top_view(rec: Recording, ax: Axes) -> None:
     ax.set(xlabel="x (m)", ylabel="y (m)", aspect="equal")
 
 
+def _legend_outside(ax: Axes, **kwargs: object) -> None:
+    """The legend to the right of the axes, where it covers no data (the starts of the vehicles, say)."""
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0, fontsize="small", **kwargs)
+
+
 def plot_trajectories_3d(rec: Recording) -> Figure:
     """Fig. 2: the vehicles' paths in space and the leader's reference path."""
     fig, _ = _figure(0, 0, (8.0, 7.0))
@@ -112,7 +123,7 @@ def plot_top_view(rec: Recording) -> Figure:
     """Fig. 3: the x-y paths of all vehicles and the leader's reference path."""
     fig, axes = _figure(size=(8.0, 7.0))
     _top_view(rec, axes[0, 0])
-    axes[0, 0].legend(fontsize="small")
+    _legend_outside(axes[0, 0])
     axes[0, 0].set_title("Top view")
     return fig
 
@@ -156,6 +167,17 @@ def _band(ax: Axes, t: np.ndarray, values: np.ndarray, colour: str, label: str |
         ax.fill_between(t, lo, hi, color=colour, alpha=0.3, lw=0, label=label)
 
 
+def _scale_to(ax: Axes, values: np.ndarray, also: tuple[float, ...] = ()) -> None:
+    """The y-limits of ``ax`` around the finite ``values`` (and ``also``), with a fifth of their span either side:
+    a panel scaled to the keeping phase, not to the fly-in."""
+    v = np.concatenate([np.asarray(also, dtype=float), np.ravel(values)])
+    v = v[np.isfinite(v)]
+    if v.size:
+        lo, hi = float(v.min()), float(v.max())
+        pad = 0.2 * (hi - lo) or 0.05
+        ax.set_ylim(lo - pad, hi + pad)
+
+
 def plot_formation_distance(rec: Recording) -> Figure:
     """Fig. 6: follower-to-leader distances with the desired ones, and the distance error band."""
     fe = formation_errors(rec)
@@ -170,10 +192,7 @@ def plot_formation_distance(rec: Recording) -> Figure:
         axes[1, 0].axhline(bound, color="k", ls=":", lw=0.8)
     for ax in axes[:, 0]:
         ax.axvline(rec.info.keeping_from_s, color="k", lw=0.6)
-    keeping = fe.distance_error_m[fe.t_s >= rec.info.keeping_from_s].ravel()
-    shown = np.concatenate([PAPER_BAND_M, keeping[np.isfinite(keeping)]])
-    lo, hi = shown.min(), shown.max()
-    axes[1, 0].set_ylim(lo - 0.2 * (hi - lo), hi + 0.2 * (hi - lo))
+    _scale_to(axes[1, 0], fe.distance_error_m[fe.t_s >= rec.info.keeping_from_s], PAPER_BAND_M)
     axes[0, 0].set(ylabel="‖p_i − p_leader‖ (m)", title="Formation distances")
     axes[1, 0].set(ylabel="distance error (m)", xlabel="t (s)")
     axes[0, 0].legend(title="follower", fontsize="small")
@@ -197,18 +216,25 @@ def plot_triggers(rec: Recording) -> Figure:
     fig, axes = _figure(2, 1, (9.0, 6.0))
     n, ids = rec.steps_recorded, rec.info.vehicle_ids
     t = np.arange(n) * rec.info.dt_s
+    labelled: set[str] = set()
     for v, vid in enumerate(ids):
         solved = rec.triggered[:n, v] & rec.telemetry_seen[:n, v]
         for reason in sorted(set(rec.reasons[:n, v][solved])):
             mask = solved & (rec.reasons[:n, v] == reason)
             axes[0, 0].scatter(t[mask], np.full(mask.sum(), v), marker="|", s=80,
-                               color=REASON_COLOURS.get(reason, "k"), label=reason if v == 0 else None)
+                               color=REASON_COLOURS.get(reason, "k"), label=None if reason in labelled else reason)
+            labelled.add(reason)  # each reason in the key once, whichever agent has it first (first_plan: none of
+            # the leader's)
         axes[1, 0].plot(t[solved], rec.telemetry["solve_ms"][:n, v][solved], ".", ms=3, color=f"C{v}",
                         label=f"{vid}")
     handles = {h.get_label(): h for h in axes[0, 0].collections if not h.get_label().startswith("_")}
-    if handles:
-        axes[0, 0].legend(handles.values(), handles.keys(), fontsize="small", ncol=5)
-    axes[0, 0].set(yticks=range(len(ids)), yticklabels=[str(i) for i in ids], ylabel="agent", title="Solves")
+    ordered = {r: handles[r] for r in REASONS if r in handles}  # the key in REASONS' order
+    if ordered:
+        _legend_outside(axes[0, 0], handles=list(ordered.values()), labels=list(ordered), title="trigger reason")
+    if axes[1, 0].lines:
+        _legend_outside(axes[1, 0], title="agent", markerscale=3)
+    axes[0, 0].set(yticks=range(len(ids)), yticklabels=[str(i) for i in ids], ylabel="agent", title="Solves",
+                   ylim=(-0.5, len(ids) - 0.5))
     axes[1, 0].set(xlabel="t (s)", ylabel="solve time (ms)")
     return fig
 
@@ -237,24 +263,85 @@ def plot_all(rec: Recording, out_dir: Path) -> list[Path]:
     return [_save(plot(rec), out_dir / name) for name, plot in PLOTTERS.items()]
 
 
+def _edged_band(ax: Axes, t: np.ndarray, values: np.ndarray, colour: str, label: str) -> None:
+    """The band between the smallest and the largest of ``values`` (per row), lightly filled, its edges drawn:
+    solid the largest, dashed the smallest (overlapping bands stay apart)."""
+    lo, hi = np.fmin.reduce(values, axis=1), np.fmax.reduce(values, axis=1)
+    ax.fill_between(t, lo, hi, color=colour, alpha=0.15, lw=0)
+    ax.plot(t, hi, color=colour, lw=0.9, label=label)
+    ax.plot(t, lo, color=colour, ls="--", lw=0.9)
+
+
+def plot_compare_distance(recordings: dict[str, Recording]) -> Figure:
+    """Per controller the band of the follower distance errors: the whole run, and the keeping phase alone."""
+    fig, axes = _figure(2, 1, (9.0, 7.5))
+    whole, keep = axes[0, 0], axes[1, 0]
+    kept: list[np.ndarray] = []
+    start, end = 0.0, 0.0
+    for c, (name, rec) in enumerate(recordings.items()):
+        fe = formation_errors(rec)
+        start, end = rec.info.keeping_from_s, max(end, float(fe.t_s[-1]) if fe.t_s.size else 0.0)
+        inside = fe.t_s >= start
+        if fe.followers:
+            _edged_band(whole, fe.t_s, fe.distance_error_m, f"C{c}", name)
+            _edged_band(keep, fe.t_s[inside], fe.distance_error_m[inside], f"C{c}", name)
+            kept.append(fe.distance_error_m[inside])
+    for bound in PAPER_BAND_M:
+        keep.axhline(bound, color="k", ls=":", lw=0.8, label="paper's range" if bound == PAPER_BAND_M[0] else None)
+    whole.axvline(start, color="k", lw=0.6, label=f"keeping phase from {start:g} s")
+    keep.set_xlim(start, max(end, start + 1e-9))
+    _scale_to(keep, np.concatenate([k.ravel() for k in kept]) if kept else np.empty(0), PAPER_BAND_M)
+    whole.set(ylabel="distance error (m)",
+              title="Formation distance error, whole run: solid the largest, dashed the smallest follower error")
+    keep.set(xlabel="t (s)", ylabel="distance error (m)", title=f"Keeping phase (t ≥ {start:g} s)")
+    _legend_outside(whole)
+    _legend_outside(keep, title="controller")
+    return fig
+
+
+def plot_compare_shape(recordings: dict[str, Recording]) -> Figure:
+    """Per controller the largest follower shape error: the whole run, and the keeping phase scaled to it."""
+    fig, axes = _figure(2, 1, (9.0, 7.0))
+    kept: list[np.ndarray] = []
+    start = 0.0
+    for c, (name, rec) in enumerate(recordings.items()):
+        fe = formation_errors(rec)
+        start = rec.info.keeping_from_s
+        if fe.followers:
+            worst = np.fmax.reduce(fe.shape_error_m, axis=1)
+            axes[0, 0].plot(fe.t_s, worst, color=f"C{c}", label=name)
+            inside = fe.t_s >= start
+            axes[1, 0].plot(fe.t_s[inside], worst[inside], color=f"C{c}", label=name)
+            kept.append(worst[inside])
+    axes[0, 0].axvline(start, color="k", lw=0.6, label=f"keeping phase from {start:g} s")
+    _scale_to(axes[1, 0], np.concatenate(kept) if kept else np.empty(0), (0.0,))
+    axes[0, 0].set(ylabel="largest shape error (m)", title="Shape error: whole run")
+    axes[1, 0].set(xlabel="t (s)", ylabel="largest shape error (m)", title=f"Keeping phase (t ≥ {start:g} s)")
+    _legend_outside(axes[0, 0])
+    _legend_outside(axes[1, 0], title="controller")
+    return fig
+
+
+def plot_compare_top_views(recordings: dict[str, Recording]) -> Figure:
+    """The x-y paths of every vehicle, one panel per controller."""
+    fig, axes = _figure(1, max(1, len(recordings)), (5.0 * max(1, len(recordings)), 5.5))
+    for c, (name, rec) in enumerate(recordings.items()):
+        _top_view(rec, axes[0, c])
+        axes[0, c].set_title(name)
+    if recordings:
+        _legend_outside(axes[0, -1])
+    return fig
+
+
+COMPARISON_PLOTTERS: dict[str, Callable[[dict[str, Recording]], Figure]] = {
+    "compare_distance_error.png": plot_compare_distance,
+    "compare_shape_error.png": plot_compare_shape,
+    "compare_top_view.png": plot_compare_top_views,
+}
+
+
 def overlay_plots(recordings: dict[str, Recording], out_dir: Path) -> list[Path]:
     """Write the figures of :data:`COMPARISON_FIGURES` for several controllers' runs into ``out_dir``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    dist, dist_axes = _figure()
-    shape, shape_axes = _figure()
-    tops, top_axes = _figure(1, max(1, len(recordings)), (5.0 * max(1, len(recordings)), 5.5))
-    for c, (name, rec) in enumerate(recordings.items()):
-        fe = formation_errors(rec)
-        _band(dist_axes[0, 0], fe.t_s, fe.distance_error_m, f"C{c}", name)
-        if fe.followers:
-            shape_axes[0, 0].plot(fe.t_s, np.fmax.reduce(fe.shape_error_m, axis=1), color=f"C{c}", label=name)
-        _top_view(rec, top_axes[0, c])
-        top_axes[0, c].set_title(name)
-    top_axes[0, 0].legend(fontsize="small")
-    dist_axes[0, 0].set(xlabel="t (s)", ylabel="distance error (m)", title="Formation distance error")
-    shape_axes[0, 0].set(xlabel="t (s)", ylabel="largest shape error (m)", title="Shape error")
-    for ax in (dist_axes[0, 0], shape_axes[0, 0]):
-        ax.legend(fontsize="small")
-    figures = (dist, shape, tops)
-    return [_save(fig, out_dir / name) for fig, name in zip(figures, COMPARISON_FIGURES, strict=True)]
+    return [_save(plot(recordings), out_dir / name) for name, plot in COMPARISON_PLOTTERS.items()]

@@ -173,18 +173,37 @@ def _fraction(runs: dict[str, tuple[Recording, dict[str, Any]]]) -> list[str]:
     return [f"EDMPC against DMPC: {', '.join(parts)}.", ""] if parts else []
 
 
-def write_comparison(out_dir: Path, runs: dict[str, tuple[Recording, dict[str, Any]]]) -> Path:
-    """Write ``comparison.md`` (side-by-side table and overlaid plots) for controllers run on one scenario."""
+TOTAL_ROWS = {"solves": "solves (all agents)", "broadcasts": "broadcasts (all agents)",
+              "bytes_sent": "bytes broadcast (all agents)"}
+RUN_ROWS = {"min_separation_m": "min separation (m)", "near_misses": "near misses (pairs closer than the collision "
+            "distance)", "diverged": "diverged (keeping-phase error past divergence_m)"}
+
+
+def _comparison_header(scenario: dict[str, Any] | None, runs: dict[str, tuple[Recording, dict[str, Any]]]) -> list[str]:
+    """What the controllers were run on: the scenario, seed, duration, delay profile, plant and clock."""
+    rec, m = next(iter(runs.values()))
+    sc = scenario or {}
+    facts = [f"scenario {sc.get('name', '–')}", f"seed {sc.get('seed', '–')}", f"{m['duration_s']:g} s",
+             f"delay profile {sc.get('network', {}).get('profile', '–')}", f"plant {sc.get('plant', '–')}",
+             f"clock {sc.get('clock', '–')}"]
+    return ["# Comparison", "", f"{', '.join(facts)}; controllers {', '.join(runs)}. Errors are over the keeping "
+            f"phase, t ≥ {rec.info.keeping_from_s:g} s; each run's own report.md is in its folder.", ""]
+
+
+def write_comparison(out_dir: Path, runs: dict[str, tuple[Recording, dict[str, Any]]],
+                     scenario: dict[str, Any] | None = None) -> Path:
+    """Write ``comparison.md`` (what was run, a side-by-side table, overlaid plots) for controllers run on one
+    scenario; ``scenario``: its resolved mapping, as the runs' manifests hold it."""
     out_dir = Path(out_dir)
     overlay_plots({name: rec for name, (rec, _) in runs.items()}, out_dir)
     metrics = {name: m for name, (_, m) in runs.items()}
     rows = [[f"{label}, keeping", *(m["formation"][key] for m in metrics.values())]
             for key, label in ERROR_COLUMNS.items()]
-    for key in ("solves", "broadcasts", "bytes_sent"):
-        rows.append([key, *(m["totals"][key] for m in metrics.values())])
-    for key in ("min_separation_m", "near_misses", "diverged"):
-        rows.append([key, *(m[key] for m in metrics.values())])
-    lines = ["# Comparison", "", *_table(["", *metrics], rows), *_fraction(runs),
+    for key, label in TOTAL_ROWS.items():
+        rows.append([label, *(m["totals"][key] for m in metrics.values())])
+    for key, label in RUN_ROWS.items():
+        rows.append([label, *(m[key] for m in metrics.values())])
+    lines = [*_comparison_header(scenario, runs), *_table(["", *metrics], rows), *_fraction(runs),
              *_figures(COMPARISON_FIGURES)]
     path = out_dir / "comparison.md"
     path.write_text("\n".join(lines))
