@@ -172,6 +172,35 @@ def test_outputs_and_exit_3_naming_the_failed_run(tmp_path: Path, monkeypatch: p
     assert (out / "stress.png").stat().st_size > 10_000
 
 
+@pytest.mark.unit
+def test_a_sweep_that_never_broke_says_so_and_counts_in_words(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    """One job, one seed, every run within the tolerance: stress.md says "1 job", "seed 0" and that where the
+    formation breaks is beyond the largest τ̄ tried; stress.png draws the tolerance it judges by."""
+    from orchestrator.experiments.stress.plots import plot_stress
+
+    def fake_runs(tasks: Sequence[pool.RunTask], jobs: int,
+                  on_result: Callable[[pool.RunResult], None]) -> list[pool.RunResult]:
+        out = [pool.RunResult(t.index, "completed", "", fake_fields(0.05), 1.0) for t in tasks]
+        for r in out:
+            on_result(r)
+        return out
+
+    monkeypatch.setattr(pool, "run_tasks", fake_runs)
+    out = tmp_path / "s"
+    assert main(["stress", "--out", str(out), "--max-delay", "1,4", "--loss", "0", "--seeds", "1", "--jobs", "1",
+                 "--controllers", "edmpc", "--tolerance", "0.3", "--quiet"]) == 0
+    md = (out / "stress.md").read_text()
+    assert "2 grid points, 2 runs (2 completed" in md and "with 1 job at a time." in md and "; seed 0;" in md
+    assert ("- edmpc, loss 0: holds (max |e| ≤ 0.3 m) at every τ̄ tried, up to 4 (the largest: where it breaks "
+            "is not known)") in md
+    rows = [tables.Row(grid.GridPoint("uniform", tau, 0.0, (), "edmpc", 0, f"uniform:min=1,max={tau}"),
+                       "completed", tmp_path / f"r{tau}", "", fake_fields(0.05 * tau)) for tau in (1, 4)]
+    ax_err = plot_stress(rows, divergence_m=5.0, tolerance_m=0.3).axes[0]
+    assert [t.get_text() for t in ax_err.get_legend().get_texts()][-2:] == ["divergence_m", "--tolerance 0.3 m"]
+    assert [tuple(line.get_ydata()) for line in ax_err.lines][-1] == (0.3, 0.3)
+
+
 # ------------------------------------------------------------------------------ the reduced sweep (CI)
 @pytest.mark.stress
 def test_reduced_sweep_through_real_processes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -194,7 +194,7 @@ def _sweep(cfg: StressConfig, run_tasks: pool.Runner) -> tuple[list[Row], int]:
     paths = [write_csv(out / "stress.csv", final, cfg.sweep_keys),
              write_markdown(out / "stress.md", cfg, final, time.monotonic() - progress.t0)]
     if final:
-        paths.append(write_plot(out / "stress.png", final, divergence))
+        paths.append(write_plot(out / "stress.png", final, divergence, cfg.tolerance_m))
     if not cfg.quiet:
         print("\n".join(str(p) for p in paths), flush=True)
     if interrupted:

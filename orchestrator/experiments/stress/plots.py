@@ -13,7 +13,8 @@ from matplotlib.figure import Figure
 from orchestrator.experiments.stress.tables import Row, by_cell, by_group, mean_of
 
 
-def _plot_group(ax_err: Axes, ax_load: Axes, rows: Sequence[Row], divergence_m: float | None) -> None:
+def _plot_group(ax_err: Axes, ax_load: Axes, rows: Sequence[Row], divergence_m: float | None,
+                tolerance_m: float | None) -> None:
     cells = by_cell(rows)
     controllers = list(dict.fromkeys(r.point.controller for r in rows))
     losses = sorted({r.point.loss for r in rows})
@@ -36,6 +37,8 @@ def _plot_group(ax_err: Axes, ax_load: Axes, rows: Sequence[Row], divergence_m: 
             ax_load.plot(xs, [v for v in load if v is not None], label=f"{controller}, loss {p:g}", **style)
     if divergence_m is not None:
         ax_err.axhline(divergence_m, color="C3", linewidth=0.8, linestyle=":", label="divergence_m")
+    if tolerance_m is not None:  # what stress.md's "where the formation breaks" judges by
+        ax_err.axhline(tolerance_m, color="k", linewidth=0.8, linestyle="--", label=f"--tolerance {tolerance_m:g} m")
     ax_err.set_yscale("log")
     ax_err.set_xlabel("τ̄ (steps)")
     ax_err.set_ylabel("keeping-phase max |distance error| (m)")
@@ -49,19 +52,26 @@ def _plot_group(ax_err: Axes, ax_load: Axes, rows: Sequence[Row], divergence_m: 
         ax.legend(fontsize=7)
 
 
-def write_plot(path: Path, rows: Sequence[Row], divergence_m: float | None = None) -> Path:
-    """Write ``stress.png``: per profile and sweep value, error band and broadcasts against τ̄.
+def plot_stress(rows: Sequence[Row], divergence_m: float | None = None, tolerance_m: float | None = None) -> Figure:
+    """``stress.png``'s figure: per profile and sweep value, error band and broadcasts against τ̄.
 
-    The band is the min–max over seeds around the median; one colour per controller, one line style per loss.
+    The band is the min–max over seeds around the median; one colour per controller, one line style per loss;
+    dotted ``divergence_m``, dashed the ``--tolerance`` that stress.md judges by.
     """
     groups = by_group(rows)
     fig = Figure(figsize=(11, 4 * len(groups)), layout="constrained")
     axes = fig.subplots(len(groups), 2, squeeze=False)
     for (profile, sweep), (ax_err, ax_load) in zip(groups, axes, strict=True):
         title = f"{profile}" + "".join(f", {k}={v}" for k, v in sweep)
-        _plot_group(ax_err, ax_load, groups[(profile, sweep)], divergence_m)
+        _plot_group(ax_err, ax_load, groups[(profile, sweep)], divergence_m, tolerance_m)
         ax_err.set_title(f"{title}: formation error")
         ax_load.set_title(f"{title}: communication load")
-    FigureCanvasAgg(fig).print_png(str(path))
+    return fig
+
+
+def write_plot(path: Path, rows: Sequence[Row], divergence_m: float | None = None,
+               tolerance_m: float | None = None) -> Path:
+    """Write ``stress.png`` (:func:`plot_stress`)."""
+    FigureCanvasAgg(plot_stress(rows, divergence_m, tolerance_m)).print_png(str(path))
     return path
 

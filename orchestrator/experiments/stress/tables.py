@@ -164,8 +164,8 @@ def _breaks(rows: Sequence[Row], tolerance_m: float) -> list[str]:
     taus = sorted({r.point.max_delay_steps for r in rows})
     for (controller, p), tau in breaks_at(rows, tolerance_m).items():
         if tau is None:
-            lines.append(f"- {controller}, loss {p:g}: holds (max |e| ≤ {tolerance_m:g} m) "
-                         f"up to τ̄ = {taus[-1]}")
+            lines.append(f"- {controller}, loss {p:g}: holds (max |e| ≤ {tolerance_m:g} m) at every τ̄ tried, "
+                         f"up to {taus[-1]} (the largest: where it breaks is not known)")
         else:
             held = [t for t in taus if t < tau]
             upto = f"holds up to τ̄ = {held[-1]}, " if held else ""
@@ -193,18 +193,23 @@ PIVOTS: tuple[tuple[str, Callable[[Sequence[Row]], str]], ...] = (
 )
 
 
+def _plural(n: int, noun: str) -> str:
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
 def write_markdown(path: Path, cfg: StressConfig, rows: Sequence[Row], seconds: float) -> Path:
     """Write ``stress.md``: the grid, then per profile and sweep value the pivot tables τ̄ × loss."""
     counts = {s: sum(r.status == s for r in rows) for s in STATUSES}
     runs = len({r.run_dir for r in rows})
     lines = [
         f"# Stress sweep: scenario {cfg.scenario}", "",
-        f"{len(rows)} grid points, {runs} runs ({counts['completed']} completed, "
+        f"{_plural(len(rows), 'grid point')}, {_plural(runs, 'run')} ({counts['completed']} completed, "
         f"{counts['diverged']} diverged, {counts['failed']} failed"
         + (f", {counts['interrupted']} interrupted" if counts["interrupted"] else "")
         + f") in {seconds / 60:.1f} min "
-        f"with {cfg.jobs} jobs" + (f" on the Dask cluster at {cfg.scheduler}" if cfg.scheduler else "") + ". "
-        f"Controllers {', '.join(cfg.controllers)}; seeds 0–{cfg.seeds - 1}; "
+        f"with {_plural(cfg.jobs, 'job')} at a time"
+        + (f" on the Dask cluster at {cfg.scheduler}" if cfg.scheduler else "") + ". "
+        f"Controllers {', '.join(cfg.controllers)}; {'seed 0' if cfg.seeds == 1 else f'seeds 0–{cfg.seeds - 1}'}; "
         f"duration {'the scenario’s' if cfg.duration_s is None else f'{cfg.duration_s:g} s'}"
         + (f"; --set {' '.join(cfg.overrides)}" if cfg.overrides else "") + ".", "",
         "Cells: keeping-phase max |distance error| (m), worst over seeds; **bold ✗** marks a diverged run "
