@@ -1,7 +1,7 @@
 # The SIL run with PX4: five PX4 SITL instances (headless, the plant as their simulator: the hil plant, in
 # lockstep), the EDMPC processes, a Zenoh router, all from the one image of docker/Dockerfile; PX4 itself comes
 # from a PX4 SITL build folder (bin/px4, etc/), mounted read-only: EDMPC_PX4_SITL, default ../shared/px4-sitl
-# beside the repository.
+# beside the repository, where this project's own machines keep it (docs/px4.md: how to make one).
 #
 #   EDMPC_PX4_SITL=/path/to/px4-sitl docker compose -f docker/compose.yaml up --build --exit-code-from orchestrator
 #
