@@ -1,6 +1,6 @@
 """EDMPC: Algorithm 1 of the paper, one step at a time, as a :class:`controllers.Controller` (no transport).
 
-EDMPC, periodic DMPC and the decoupled control are this one class under different settings (SPEC section 2):
+EDMPC, periodic DMPC and the decoupled control are this one class under different settings (docs/method.md):
 DMPC triggers every step and drops the consistency constraint; the decoupled control takes its reference from
 the preloaded path and broadcasts nothing. The agent node (``agents/node.py``) numbers and sends its broadcasts
 and its control.

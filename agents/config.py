@@ -174,7 +174,8 @@ class TriggerConfig:
     Attributes:
         kind: ``event`` (7)-(8), or ``periodic`` (solve every step: the DMPC baseline).
         zeta: ζ ∈ (0, 1), the adjustment parameter of the trigger level.
-        lipschitz: L_p of Assumption 3 (1/s); the paper gives none, SPEC derives it from Δ_i = O L_p^(T−ζT).
+        lipschitz: L_p of Assumption 3 (1/s); the paper gives none; derived from Δ_i = O L_p^(T−ζT)
+            (docs/method.md, the event trigger).
         disturbance_bound: ω̄, the bound of ‖ω‖ assumed by the trigger.
         min_interval_steps: the paper's "minimum interval time" between two solves (steps).
         max_interval_steps: H_max, the longest open-loop run on a stored plan (steps); at most N.

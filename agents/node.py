@@ -1,6 +1,7 @@
 """The agent node: one controller over a bus. It waits, in lockstep, for its state (in the plant's clock message)
-and the network's deliveries of the step (SPEC section 4), then steps the :class:`controllers.Controller` and
-publishes its plan and its control, which carries the controller's account of the step.
+and the network's deliveries of the step (lockstep, docs/processes.md), then steps the
+:class:`controllers.Controller` and publishes its plan and its control, which carries the controller's account of
+the step.
 
 The node owns everything of the wire: it decodes and validates what comes (rejecting what fails), discards plans
 not newer than those held, numbers the broadcasts, checks what the controller returns and builds the messages.
@@ -76,7 +77,7 @@ class AgentNode:
         self._rejoining = rejoin
         self.id = ctx.id
         self._states: dict[int, np.ndarray] = {}  # step -> ξ_i(k), from the plant's step messages
-        # step -> the plans the network delivered for it; nothing is due at step 0 (τ ≥ 1, SPEC section 4)
+        # step -> the plans the network delivered for it; nothing is due at step 0 (τ ≥ 1, docs/method.md)
         self._named: dict[int, set[tuple[int, int]]] = {0: set()} if lockstep else {}
         # lockstep: (sender, seq) -> a delivered plan, in arrival order, held until the step that names it: the
         # network closes step k from its senders' controls of k − 1, so a receiver still at k − 1 can be handed

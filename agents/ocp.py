@@ -4,7 +4,7 @@ Multiple shooting over N steps of Δt with the plant's own RK4 model (``plant.mo
 every solver (``SolverConfig.name``): the variables and constraints are laid out stage by stage, the way the
 structure-exploiting solvers (fatrop, hpipm) want them, and IPOPT solves the very same NLP.
 
-- stage cost ‖ξ − ξ_r‖²_Q + ‖F − m g / 4‖²_P (SPEC section 2: a cost on raw thrust pulls the vehicle below
+- stage cost ‖ξ − ξ_r‖²_Q + ‖F − m g / 4‖²_P (docs/method.md: a cost on raw thrust pulls the vehicle below
   its reference), terminal cost ‖ξ_N − ξ_r,N‖²_{P_f};
 - 0 ≤ F ≤ 15 N (Section 5);
 - the consistency constraint (10) ‖p(s|t_k) − p^b(s|t_(k−1))‖ ≤ Δ_i on the positions of the agent's own

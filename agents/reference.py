@@ -41,7 +41,7 @@ def leader_path_state(t_s: np.ndarray | float, path: LeaderPath) -> np.ndarray:
 
 
 def frame_from_velocity(velocity: np.ndarray, previous: np.ndarray, min_speed_mps: float) -> np.ndarray:
-    """Formation frame R = [T N B] from a velocity (SPEC section 2).
+    """Formation frame R = [T N B] from a velocity (docs/method.md, the reference).
 
     T is the unit velocity, N the horizontal left normal ẑ × T (normalised), B = T × N. Frenet–Serret is
     undefined on straight pieces, so the normal is taken horizontal; below ``min_speed_mps`` of horizontal
@@ -239,7 +239,7 @@ def formation_reference(
     min_speed_mps: float,
     previous_frame: np.ndarray,
 ) -> Reference:
-    """ξ_i,r(s) = ξ_j^b(s) + R(s)(e_i − e_j) of (6), averaged over the in-neighbours j (SPEC section 2).
+    """ξ_i,r(s) = ξ_j^b(s) + R(s)(e_i − e_j) of (6), averaged over the in-neighbours j (docs/method.md).
 
     Args:
         plans: the in-neighbours' held plans with their offsets e_j.

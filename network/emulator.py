@@ -2,11 +2,11 @@
 
 In ``lockstep`` the senders' controls of step k − 1 name the plans they broadcast then (or none); once the node
 holds every sender's control and exactly the plans named, it hands them to the :class:`DelayScheduler`, forwards
-the deliveries due at k on ``rx/<dst>/<src>`` and closes step k with a deliveries message naming them (SPEC
-section 4). It learns this from the controls, not from the plant's next step message, so step k's deliveries go
-out while the plant integrates, not one hop after it. In ``realtime``
-each delivery is released after τ Δt (plus jitter) of wall time. Every delivery and drop is published as a
-link record for the message log. Malformed traffic is dropped and counted, never raised.
+the deliveries due at k on ``rx/<dst>/<src>`` and closes step k with a deliveries message naming them (lockstep,
+docs/processes.md). It learns this from the controls, not from the plant's next step message, so step k's
+deliveries go out while the plant integrates, not one hop after it. In ``realtime`` each delivery is released after
+τ Δt (plus jitter) of wall time. Every delivery and drop is published as a link record for the message log.
+Malformed traffic is dropped and counted, never raised.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ class LinkSpec:
     """A directed link src → dst with its delay profile.
 
     Attributes:
-        src: sender id. dst: receiver id. profile: ``LAW[+LOSS]`` (SPEC section 3).
+        src: sender id. dst: receiver id. profile: ``LAW[+PART...]`` (``network.profiles``).
     """
 
     src: int

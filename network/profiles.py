@@ -1,6 +1,6 @@
 """Delay profiles: the laws the network emulator draws each link message's delay, loss and jitter from.
 
-Syntax (``--delay-profile`` and ``network.profile``, SPEC section 3)::
+Syntax (``--delay-profile`` and ``network.profile``; docs/stress.md)::
 
     PROFILE := PART ("+" PART)*          PART := NAME [":" KEY "=" VALUE ("," KEY "=" VALUE)*]
 

@@ -1,9 +1,9 @@
 """The process shell every testbed process shares: join Zenoh, fetch the config slice, run a node, stop.
 
-A process started by hand needs only ``--connect``, ``--run`` and its role and id (SPEC section 5): it asks
-the orchestrator for its resolved slice of the scenario over a Zenoh query, builds its node, declares its
-liveliness token and pumps its bus until a stop message, SIGINT/SIGTERM, or the orchestrator's token is gone
-for longer than the grace period (so no process outlives a killed orchestrator).
+A process started by hand needs only ``--connect``, ``--run`` and its role and id (docs/processes.md, "Across
+machines"): it asks the orchestrator for its resolved slice of the scenario over a Zenoh query, builds its node,
+declares its liveliness token and pumps its bus until a stop message, SIGINT/SIGTERM, or the orchestrator's token
+is gone for longer than the grace period (so no process outlives a killed orchestrator).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The network emulator's pure logic: per-link loss, delay and FIFO scheduling of broadcast plans, in steps.
 
 No transport: the emulator process hands each broadcast to :meth:`DelayScheduler.submit` and publishes
-:meth:`DelayScheduler.due` for each step (lockstep, SPEC §4: at step k it first submits the plans broadcast at
+:meth:`DelayScheduler.due` for each step (lockstep, docs/processes.md: at step k it first submits the plans broadcast at
 k − 1, then publishes ``due(k)``; every delay is ≥ 1 step, so nothing is delivered in the step it was sent).
 In realtime runs a message is due ``delay_s(record, dt_s)`` seconds of wall time after it was sent.
 

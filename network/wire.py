@@ -1,4 +1,4 @@
-"""The wire schema: every message of the testbed, its msgpack encoding, and its validation (SPEC section 5).
+"""The wire schema: every message of the testbed, its msgpack encoding, and its validation (docs/processes.md).
 
 Each message is one msgpack map with the schema version ``v``, the message type ``t``, the sender ``id``, a
 per-sender ``seq`` and the step ``k``; arrays travel as raw little-endian float64 (or int64) bytes with their
@@ -81,8 +81,8 @@ class PlanMessage(Message):
 
 @dataclass(frozen=True, kw_only=True)
 class ClockMessage(Message):
-    """The plant's one message of step k, its clock: every vehicle's measured state ξ_i(k) (SPEC section 4). One
-    message a step, not one per vehicle: on a busy machine a put costs far more than its bytes.
+    """The plant's one message of step k, its clock: every vehicle's measured state ξ_i(k) (lockstep,
+    docs/processes.md). One message a step, not one per vehicle: on a busy machine a put costs far more than its bytes.
 
     Attributes:
         vehicles: (n,) the vehicle ids, in the plant's order.

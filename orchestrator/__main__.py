@@ -1,4 +1,4 @@
-"""``python -m orchestrator up|compare|report|stress|bench``: the testbed's command line (SPEC section 3)."""
+"""``python -m orchestrator up|compare|report|stress|bench|soak``: the testbed's command line (docs/processes.md)."""
 
 from __future__ import annotations
 

@@ -131,7 +131,8 @@ def autopilots(folder: Path, run_dir: Path, plant: PlantConfig) -> list[Autopilo
 
 
 def default_build(project_root: Path) -> Path | None:
-    """The PX4 build the tests fly: ``$EDMPC_PX4_SITL``, else ``../shared/px4-sitl`` beside the project."""
+    """The PX4 build the tests fly: ``$EDMPC_PX4_SITL``, else ``../shared/px4-sitl`` beside the project (where this
+    project's own machines keep theirs; docs/px4.md says how to make one)."""
     env = os.environ.get("EDMPC_PX4_SITL")
     candidate = Path(env) if env else project_root.parent / "shared" / "px4-sitl"
     return candidate if (candidate / "bin" / "px4").is_file() else None

@@ -1,4 +1,4 @@
-"""The one quadrotor dynamics definition: (1)-(2) of the paper in the ENU reading of SPEC section 2.
+"""The one quadrotor dynamics definition: (1)-(2) of the paper in the ENU reading of docs/method.md.
 
 The same function body yields a CasADi expression (for the agents' OCP) and a numeric NumPy step (for the sim
 plant): :func:`dynamics` is written against a tiny math backend, so the two cannot drift apart
@@ -86,7 +86,7 @@ def load_airframe(name_or_path: str) -> Airframe:
 
 
 def allocation_matrix(af: Airframe) -> np.ndarray:
-    """The 4x4 map F -> U of (2), with the yaw row corrected to κ(−F1 + F2 − F3 + F4) (SPEC section 2).
+    """The 4x4 map F -> U of (2), with the yaw row corrected to κ(−F1 + F2 − F3 + F4) (docs/method.md).
 
     As printed, (2) gives the yaw row the roll row's sign pattern, which makes the matrix singular.
     """
@@ -162,7 +162,7 @@ def dynamics(xi: Any, thrust: Any, af: Airframe, mathlib: Any = _NumpyMath) -> A
 
 def failsafe_thrust(xi: np.ndarray, af: Airframe) -> np.ndarray:
     """Motor thrusts that level the vehicle and stop its climb or sink, as a flight controller does when its
-    commands stop (SPEC: the plant's failsafe): attitude to level and rates damped (ω_n = 4 rad/s, ζ = 1 on
+    commands stop (the plant's failsafe, docs/faults.md): attitude to level and rates damped (ω_n = 4 rad/s, ζ = 1 on
     roll and pitch, yaw rate damped), vertical speed to zero with the collective tilted up by 1/(cos φ cos θ).
     Horizontal drift is not stopped: that needs a position, which a failsafe does not have."""
     phi, p, theta, q, r, zd = xi[6], xi[7], xi[8], xi[9], xi[11], xi[5]

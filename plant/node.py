@@ -1,10 +1,10 @@
-"""The plant node: owns the vehicles and, in lockstep, the time (SPEC section 4).
+"""The plant node: owns the vehicles and, in lockstep, the time (docs/processes.md).
 
 Lockstep: publish step k, every vehicle's state in one clock message; once every agent's control for k is in,
 integrate to k + 1. Realtime: publish on a wall-clock tick, hand every control to
 the backend the moment it arrives (PX4 flies it at once), and a control that has not arrived by its deadline is a
 counted deadline miss, the last received control held. Nothing here waits on an agent or an autopilot: the
-backend's calls return at once (SPEC section 4).
+backend's calls return at once (docs/processes.md).
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ class PlantNode:
         self.stopping = False  # the run was told to stop: agents leaving now are not lost
         if wait_for_start:
             bus.subscribe(keys.stop(), self._on_stop)
-            # The orchestrator says "start" once every process of the run is ready (SPEC section 4).
+            # The orchestrator says "start" once every process of the run is ready (docs/processes.md).
             bus.subscribe(keys.status("orchestrator", 0), self._on_orchestrator)
             # A restarted agent (orchestrator.processes.supervision) comes back after its step's state was sent
             bus.watch_liveliness(keys.alive("agent", "*"), self._on_agent_token)  # type: ignore[attr-defined]
@@ -105,8 +105,8 @@ class PlantNode:
             self._finish()
 
     def _publish_states(self) -> None:
-        """Step k in one message, every state (SPEC section 4). The final state (k = steps) is published too, for
-        the recording; nobody steps on it."""
+        """Step k in one message, every state (lockstep, docs/processes.md). The final state (k = steps) is
+        published too, for the recording; nobody steps on it."""
         states, measured = self.backend.states(), self.backend.measured()
         clock = wire.ClockMessage(id=0, seq=self.k, k=self.k, vehicles=np.array(self.ids, dtype=np.int64),
                                   states=np.stack([states[i] for i in self.ids]),

@@ -14,7 +14,7 @@ class PlantBackend(Protocol):
     """What the plant process drives: the sim integrator, or PX4 SITL through MAVSDK."""
 
     def states(self) -> dict[int, np.ndarray]:
-        """The current state ξ of every vehicle (ENU, SPEC section 2)."""
+        """The current state ξ of every vehicle (ENU, docs/method.md)."""
         ...
 
     def command(self, vehicle: int, k: int, thrust: np.ndarray, prediction: np.ndarray, t0: float) -> None:

@@ -1,6 +1,6 @@
 """The lockstep deliveries, on an in-memory bus: the network node closes step k from the senders' controls of
-step k − 1 and the plans they name (SPEC section 4), and a receiver holds what it is handed for step k until it
-steps k."""
+step k − 1 and the plans they name (lockstep, docs/processes.md), and a receiver holds what it is handed for step k
+until it steps k."""
 
 from __future__ import annotations
 

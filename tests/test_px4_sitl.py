@@ -2,9 +2,10 @@
 hold and landing, an autopilot that never becomes healthy, the paper run and a killed agent; the sih plant (PX4's
 own physics, wall clock) through start-up, setpoints, a frozen autopilot, landing and the paper run.
 
-The PX4 build is found at ``../shared/px4-sitl`` beside the project (or ``$EDMPC_PX4_SITL``); the tests skip only
-where there is none, saying so. Every PX4 instance runs in a process group of its test and is ended through it;
-each test takes a block of PX4 instances whose MAVLink ports are free, so runs do not cross-talk.
+The PX4 build is found at ``$EDMPC_PX4_SITL``, else ``../shared/px4-sitl`` beside the project (docs/px4.md says how
+to make one); the tests skip only where there is none, saying so. Every PX4 instance runs in a process group of its
+test and is ended through it; each test takes a block of PX4 instances whose MAVLink ports are free, so runs do not
+cross-talk.
 """
 
 from __future__ import annotations
@@ -176,9 +177,9 @@ def test_sih_paper_scenario_flies_on_five_px4_autopilots_started_by_up(cli, tmp_
     assert m["steps"] == 150
     assert m["totals"]["solver_failures"] == 0
     misses = m["totals"]["deadline_misses"]
-    # the issue's 1 % is met by the 60 s runs on a quiet machine (README: 1 of 1500); 30 s holds the fly-in's
-    # slow first solves at a larger share, and a loaded machine misses more (13 and 16 of 750 seen): a realtime
-    # count, so the bound is the 5 % where a starved run, not a busy one, fails
+    # the 1 % of missed deadlines aimed at is met by the 60 s runs on a quiet machine (docs/px4.md: 1 of 1500);
+    # 30 s holds the fly-in's slow first solves at a larger share, and a loaded machine misses more (13 and 16 of
+    # 750 seen): a realtime count, so the bound is the 5 % where a starved run, not a busy one, fails
     assert misses <= 0.05 * 5 * m["steps"], misses
     f = m["formation"]
     assert -1.0 <= f["distance_error_min_m"] and f["distance_error_max_m"] <= 1.0, f  # t in [20, 30] s

@@ -41,8 +41,8 @@ Sections (each can be skipped with ``--skip``):
   (``--routers-repeats`` of each); ``wall_ratio`` is the two-router median wall time of the stepping phase over
   the one-router median, ``metrics_equal`` whether every run computed the same metrics (``timing`` aside).
 
-Targets (the speed and the scale issues) are reported, never asserted: the exit code is 0 when every section ran,
-3 when a run failed, 2 on a bad option.
+Targets (the project's speed targets, docs/speed.md has them) are reported, never asserted: the exit code is 0
+when every section ran, 3 when a run failed, 2 on a bad option.
 """
 
 from __future__ import annotations
@@ -381,7 +381,7 @@ def bench_runs(sc: Scenario, duration_s: float | None, root: Path) -> dict[str, 
     return {"duration_s": e["duration_s"], "wall_s": time.perf_counter() - t0, "rtf_edmpc": e["rtf"],
             "rtf_dmpc": d["rtf"], "transport_ms_per_step": e["transport_ms_per_step"],
             "transport_ms_per_step_dmpc": d["transport_ms_per_step"],
-            # the same figure under the name of the scale issue: the stepping wall time not spent on the
+            # the same figure under the name docs/speed.md's targets give it: the stepping wall time not spent on the
             # slowest solve of each step, per step (orchestrator.processes.harness.record_timing)
             "overhead_ms_per_step": e["transport_ms_per_step"],
             "overhead_ms_per_step_dmpc": d["transport_ms_per_step"], "startup_s": e["startup_s"],
@@ -623,7 +623,7 @@ FINISHED = ("completed", "diverged")  # run statuses of a run that stepped to it
 
 
 def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
-    """The issue's targets against the measured values (those measured in this bench)."""
+    """The speed targets (docs/speed.md) against the measured values (those measured in this bench)."""
     out = []
     if "solver" in result:
         out += [_target("solver median", result["solver"]["median_ms"], "<=", 2, " ms"),
@@ -653,7 +653,7 @@ def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
         peaks = [row["peak_rss_mb_per_agent"] for row in rows if row["peak_rss_mb_per_agent"] is not None]
         out += [_target(f"RTF at N = 40 ({first})", at_40[0]["rtf"] if at_40 else None, ">=", 2, ""),
                 _target(f"wall-time exponent in N ({first})", result.get("scaling_exponent"), "<=", 1.2, ""),
-                # the issue's "finish a 60 s run": a run that lost its formation (diverged) has finished too
+                # the target "finish a 60 s run": a run that lost its formation (diverged) has finished too
                 _target(f"N = {big['n']} runs finished", float(all(row["status"] in FINISHED for row in rows
                                                                     if row["n"] == big["n"])), ">=", 1, ""),
                 _target("peak RSS per agent", max(peaks) if peaks else None, "<=", 250, " MB"),

@@ -1,5 +1,6 @@
 """One run end to end: the run folder, the manifest (written at start, completed at the end), the processes,
-the metrics, the time series, the message log, the plans, the figures, the report and run.mcap (SPEC section 3);
+the metrics, the time series, the message log, the plans, the figures, the report and run.mcap (the run folder
+of docs/processes.md);
 and the rebuild of a folder whose orchestrator was killed, from its journal."""
 
 from __future__ import annotations
@@ -71,7 +72,7 @@ class RunOutcome:
     """What a run left behind.
 
     Attributes:
-        exit_code: the ``up`` exit code (SPEC section 3).
+        exit_code: the ``up`` exit code (docs/processes.md: 0 completed, 1 diverged, 2 bad input, 3 failed, 130).
         run_dir: the run folder.
         status: the manifest status.
         metrics: metrics.json's content (empty when nothing was recorded).

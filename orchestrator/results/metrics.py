@@ -1,7 +1,7 @@
-"""The metrics of a run (``metrics.json``, SPEC section 3), a deterministic function of a :class:`Recording`.
+"""The metrics of a run (``metrics.json``, docs/processes.md), a deterministic function of a :class:`Recording`.
 
 Only the object ``timing`` holds wall-clock figures. Statistics without samples are ``None``; nothing is
-rounded. Conventions where SPEC leaves room:
+rounded. Conventions (the keys are described where the run folder is, docs/processes.md):
 
 - the data end at ``steps_recorded`` (n): states 0..n, controls 0..n−1; missing samples are skipped;
 - the keys of ``formation`` itself are over the keeping phase, t ≥ ``formation.keeping_from_s`` (the scenario's
@@ -279,7 +279,7 @@ def estimation_metrics(rec: Recording) -> dict[str, Any] | None:
 
 
 def compute_metrics(rec: Recording) -> dict[str, Any]:
-    """The ``metrics.json`` object of SPEC section 3 (see the module docstring for the conventions)."""
+    """The ``metrics.json`` object (docs/processes.md; see the module docstring for the conventions)."""
     info, n = rec.info, rec.steps_recorded
     fe = formation_errors(rec)
     per_agent = {str(vid): agent_metrics(rec, vid) for vid in info.vehicle_ids}

@@ -114,7 +114,7 @@ class BroadcastSection:
     """Broadcast parameters.
 
     Attributes:
-        padding: ``hold`` | ``velocity`` | ``path`` (SPEC section 2).
+        padding: ``hold`` | ``velocity`` | ``path`` (docs/method.md, the broadcast (5)).
     """
 
     padding: Padding = "hold"
@@ -199,7 +199,8 @@ class ControllerPreset:
         padding: the broadcast's padding past t_k + T for this preset (None: the scenario's ``broadcast.padding``).
         measured_level: the trigger level calibrated to the disturbance seen (None: the paper's O of (7)).
         bridged_losses: how many lost broadcasts in a row the padding bridges: a plan covers
-            [t_k, t_k + (1 + bridged_losses) H_max + τ̄] (0: up to the next broadcast's arrival, SPEC 2).
+            [t_k, t_k + (1 + bridged_losses) H_max + τ̄] (0: up to the next broadcast's arrival, as (5)
+            reads).
         disturbance_steps: the OCP's ``disturbance_steps`` for this preset (None: the scenario's ``ocp``).
     """
 

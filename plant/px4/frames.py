@@ -1,4 +1,4 @@
-"""Frames and setpoints at the PX4 boundary (SPEC section 2: ENU inside, NED only here), pure functions.
+"""Frames and setpoints at the PX4 boundary (docs/method.md: ENU inside, NED only here), pure functions.
 
 World: x_ENU = east = y_NED, y_ENU = north = x_NED, z_ENU = −z_NED; velocities alike. Body: ours is FLU (x forward,
 y left, z up), PX4's is FRD. With the Z-Y-X Euler angles of both, R_ENU←FLU = T R_NED←FRD S (T the world swap,
@@ -66,7 +66,7 @@ def euler_to_body_rates(roll_rad: float, pitch_rad: float, euler_rates: Sequence
 def ned_to_enu_state(pos_ned: Sequence[float], vel_ned: Sequence[float], euler_ned_deg: Sequence[float],
                      rates_body_frd: Sequence[float],
                      origin_enu: Sequence[float] = (0.0, 0.0, 0.0)) -> np.ndarray:
-    """Our 12-state ξ (ENU, SPEC section 2) from PX4's telemetry.
+    """Our 12-state ξ (ENU, docs/method.md) from PX4's telemetry.
 
     Args:
         pos_ned: local position (north, east, down) relative to the vehicle's EKF origin (m).

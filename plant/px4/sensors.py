@@ -234,7 +234,7 @@ class SensorModel:
         sensors feel it; on the ground, ξ̇ = 0)."""
         r = rotation_zyx(xi[6], xi[8], xi[10])  # body FLU -> world ENU
         specific = r.T @ (xi_dot[[1, 3, 5]] + np.array([0.0, 0.0, self.af.gravity_mps2]))
-        # the angles' actual rates, not the rate states: the paper's ω acts on the angles too (SPEC section 2)
+        # the angles' actual rates, not the rate states: the paper's ω acts on the angles too (docs/method.md)
         rates = euler_to_body_rates(xi[6], xi[8], xi_dot[[6, 8, 10]])
         self._accel_bias += self._noise(self._walk_a)
         self._gyro_bias += self._noise(self._walk_g)
