@@ -251,7 +251,7 @@ PLOTTERS: dict[str, Callable[[Recording], Figure]] = {
 
 
 def _save(fig: Figure, path: Path) -> Path:
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")  # the legends beside the axes included
     logger.debug("wrote %s", path)
     return path
 
