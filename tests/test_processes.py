@@ -355,6 +355,15 @@ def test_a_folder_that_is_no_run_folder_is_named_with_what_it_is(make: str | Non
     assert "Errno" not in out.stderr
 
 
+def test_a_compare_whose_input_is_rejected_writes_nothing(tmp_path: Path) -> None:
+    out = subprocess.run([sys.executable, "-m", "orchestrator", "compare", "--routers", "2", "--connect",
+                          "tcp/127.0.0.1:1", "--controllers", "edmpc", "--out", str(tmp_path / "cmp")],
+                         capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert out.returncode == 2, out.stderr
+    assert "--routers: --connect joins an existing router" in out.stderr
+    assert not (tmp_path / "cmp").exists()
+
+
 def test_a_run_folder_that_cannot_be_written_exits_2_before_anything_starts(tmp_path: Path) -> None:
     (tmp_path / "a-file").write_text("")
     out = subprocess.run([sys.executable, "-m", "orchestrator", "up", "--out", str(tmp_path / "a-file" / "run")],

@@ -15,8 +15,7 @@ def compare(scenarios: dict[str, Scenario], out: Path | None, quiet: bool = Fals
     """Run each controller's scenario through the processes, one after the other; 3 if a run failed."""
     first = next(iter(scenarios.values()))
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
-    out = out or Path("runs") / f"{stamp}-compare-{first.name}"
-    out.mkdir(parents=True, exist_ok=True)
+    out = out or Path("runs") / f"{stamp}-compare-{first.name}"  # made by the first run: a rejected one leaves none
     runs = {}
     worst = 0
     for n, (controller, sc) in enumerate(scenarios.items(), 1):
