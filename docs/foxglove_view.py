@@ -1,6 +1,6 @@
 """Draw what orchestrator/results/foxglove-layout.json shows of a run.mcap at one moment, with matplotlib.
 
-Foxglove's app is not reachable from the machines this was made on, so the README's picture is this rendering of
+Foxglove's app is not reachable from the machines this was made on, so docs/processes.md's picture is this rendering of
 the same channels, read back from the MCAP file (not from the run's CSV files): the 3D panel (vehicles, each one's
 latest plan fading with its age, the leader's reference trail), the two error plots up to that moment, and the
 last link messages of the table.

@@ -77,7 +77,7 @@ def test_agents_behind_a_second_router_compute_the_one_router_run(cli, tmp_path:
 
 
 def test_the_two_host_command_lines_on_one_machine(cli, tmp_path: Path) -> None:
-    """README's two-host form on loopback: host A runs up with agents 4 and 5 external; host B runs its own
+    """docs/processes.md's two-host form on loopback: host A runs up with agents 4 and 5 external; host B runs its own
     router linked with A's and the two agents connected to B's router. The run equals the one-router run, and
     B's router ends by itself once the run is over."""
     port_a, port_b = free_tcp_port(), free_tcp_port()

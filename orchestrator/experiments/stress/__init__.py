@@ -46,7 +46,7 @@ from orchestrator.scenarios import CONTROLLER_HELP, scenario_help
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add the ``stress`` options (their defaults are the full sweep of the README)."""
+    """Add the ``stress`` options (their defaults are the full sweep of docs/stress.md)."""
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.add_argument("--scenario", default="paper", metavar="NAME|gen:SHAPE:N|FILE.toml", help=scenario_help())
     parser.add_argument("--profiles", default=DEFAULT_PROFILES, metavar="LAW[:k=v][+PART],...",
