@@ -104,7 +104,8 @@ def _parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--out", type=Path, help="folder of the comparison (default: runs/<UTC time>-compare-<scenario>)")
 
     rep = sub.add_parser("report", help="rebuild the figures, report.md and run.mcap of a run folder (and, for a "
-                                        "killed run, its metrics and data from journal.msgpack)")
+                                        "killed run, its metrics and data from journal.msgpack), or a compare "
+                                        "folder's reports and comparison.md")
     rep.add_argument("run_dir", type=Path, metavar="RUN_DIR",
                      help="a run folder (the one up wrote, with manifest.json), or a compare folder: its runs' "
                           "reports and comparison.md")
@@ -269,6 +270,8 @@ def _report_comparison(folder: Path) -> int:
     folders = {run_dir: read_manifest(run_dir, "RUN_DIR") for run_dir in _runs_in(folder)}
     scenario = None
     for run_dir, manifest in sorted(folders.items(), key=lambda item: str(item[1].get("started_at"))):  # as run
+        if not (run_dir / "recording.json").exists():
+            continue  # a run that recorded nothing: compare left it out of the table too
         scenario = scenario or manifest.get("scenario")
         rec = load_run(run_dir)
         metrics = compute_metrics(rec)
