@@ -1,4 +1,4 @@
-"""``python -m orchestrator up|compare|report|stress|bench``: the testbed's command line (SPEC section 3)."""
+"""``python -m orchestrator up|compare|report|stress|bench|soak``: the testbed's command line (docs/processes.md)."""
 
 from __future__ import annotations
 
@@ -7,19 +7,35 @@ import dataclasses
 import importlib
 import json
 import logging
+import re
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from common.config import ConfigError, build, check
 from network.runtime import EXIT_CONFIG, EXIT_FAILED, EXIT_OK
-from orchestrator.scenarios import CONTROLLERS, Scenario, load_scenario
+from orchestrator.scenarios import (
+    CONTROLLER_HELP,
+    CONTROLLERS,
+    DELAY_PROFILE_HELP,
+    Scenario,
+    load_scenario,
+    scenario_help,
+)
 
 log = logging.getLogger("orchestrator")
 
 
+def plain(doc: str | None) -> str:
+    """A module docstring as terminal text: its reStructuredText marks (````x````, ``:func:`x```, ``::``) taken
+    out; lines and bullets kept as written (the parser formats it raw)."""
+    text = re.sub(r":[a-z]+:`([^`]+)`", r"\1", doc or "")
+    return text.replace("``", "").replace("::\n", ":\n")
+
+
 def _scenario_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", default="paper", help="scenario name or TOML path (default: paper)")
+    p.add_argument("--scenario", default="paper", metavar="NAME|gen:SHAPE:N|FILE.toml", help=scenario_help())
     p.add_argument("--plant", choices=["sim", "px4"], help="plant backend (default: the scenario's, sim)")
     p.add_argument("--clock", choices=["lockstep", "realtime"],
                    help="clock (default: the scenario's, lockstep; realtime with --px4-simulator sih)")
@@ -31,7 +47,7 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
                         "airframe) or sih (PX4's own SIH physics and vehicle, on the wall clock)")
     p.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's, 60)")
     p.add_argument("--seed", type=int, help="seed (default: the scenario's, 0)")
-    p.add_argument("--delay-profile", metavar="LAW[+LOSS]", help="replaces network.profile, e.g. uniform:min=1,max=4")
+    p.add_argument("--delay-profile", metavar="LAW[+PART...]", help=DELAY_PROFILE_HELP)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="dotted.key=VALUE",
                    help="override any scenario field with a TOML literal (repeatable)")
 
@@ -60,7 +76,7 @@ def _parser() -> argparse.ArgumentParser:
     up = sub.add_parser("up", help="run a scenario through the processes and write its run folder")
     _scenario_args(up)
     _run_args(up)
-    up.add_argument("--controller", help="a controller preset of the scenario (default: the scenario's, edmpc)")
+    up.add_argument("--controller", help=f"{CONTROLLER_HELP} (default: the scenario's, edmpc)")
     up.add_argument("--out", type=Path, help="run folder (default: runs/<UTC time>-<scenario>-<controller>)")
     up.add_argument("--from", dest="from_run", type=Path, metavar="RUN_DIR", help="re-run a run folder's manifest")
     up.add_argument("--run-id", help="run id, the key prefix edmpc/<run id> (default: the run folder's name)")
@@ -79,22 +95,28 @@ def _parser() -> argparse.ArgumentParser:
     up.add_argument("--live-rtf", type=float, default=1.0, metavar="X",
                     help="with --live in lockstep: at most X simulated seconds per wall second (1; 0: unpaced)")
 
-    cmp_ = sub.add_parser("compare", help="run EDMPC, DMPC and the decoupled control on the same scenario and seed")
+    cmp_ = sub.add_parser("compare", help=f"run several controllers ({', '.join(CONTROLLERS)}) on the same scenario "
+                                          "and seed; write comparison.md")
     _scenario_args(cmp_)
     _run_args(cmp_)
-    cmp_.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated controllers")
+    cmp_.add_argument("--controllers", default=",".join(CONTROLLERS), metavar="NAME,...",
+                      help=f"comma-separated; each {CONTROLLER_HELP} (default: {','.join(CONTROLLERS)})")
     cmp_.add_argument("--out", type=Path, help="folder of the comparison (default: runs/<UTC time>-compare-<scenario>)")
 
     rep = sub.add_parser("report", help="rebuild the figures, report.md and run.mcap of a run folder (and, for a "
-                                        "killed run, its metrics and data from journal.msgpack)")
-    rep.add_argument("run_dir", type=Path)
+                                        "killed run, its metrics and data from journal.msgpack), or a compare "
+                                        "folder's reports and comparison.md")
+    rep.add_argument("run_dir", type=Path, metavar="RUN_DIR",
+                     help="a run folder (the one up wrote, with manifest.json), or a compare folder: its runs' "
+                          "reports and comparison.md")
 
     # stress and bench live in their own modules: each adds its arguments and runs its command
     for name, help_ in (("stress", "sweep delay profiles, loss and any scenario field; write stress.csv/md/png"),
                         ("bench", "measure solver, run, scaling and transport speed against the targets"),
                         ("soak", "a long realtime run watched from outside: memory and queue lengths over time")):
         module = importlib.import_module(f"orchestrator.experiments.{name}")
-        module.add_arguments(sub.add_parser(name, help=help_, description=module.__doc__))
+        module.add_arguments(sub.add_parser(name, help=help_, description=plain(module.__doc__),
+                                            formatter_class=argparse.RawDescriptionHelpFormatter))
     return parser
 
 
@@ -140,14 +162,44 @@ def _check_plant(sc: Scenario) -> None:
         check_build(Path(sc.px4.sitl_dir))
 
 
+MANIFEST = "manifest.json"
+
+
+def _runs_in(folder: Path) -> list[Path]:
+    """The run folders directly inside ``folder`` (those with a manifest), in name order."""
+    return sorted(p for p in folder.iterdir() if (p / MANIFEST).is_file()) if folder.is_dir() else []
+
+
+def read_manifest(run_dir: Path, option: str) -> dict[str, Any]:
+    """The manifest of a run folder; a folder that is none raises :class:`ConfigError` naming ``option``, saying
+    what the folder is and where run folders are."""
+    if (run_dir / MANIFEST).is_file():
+        try:
+            return json.loads((run_dir / MANIFEST).read_text())
+        except json.JSONDecodeError as exc:
+            raise ConfigError(option, f"{run_dir / MANIFEST} is not valid JSON ({exc.msg})") from None
+    what = "a run folder is what up writes (runs/<UTC time>-<scenario>-<controller>/, with manifest.json)"
+    if not run_dir.exists():
+        raise ConfigError(option, f"{run_dir} does not exist: {what}")
+    if not run_dir.is_dir():
+        raise ConfigError(option, f"{run_dir} is a file, not a run folder: {what}")
+    if (run_dir / "stress.csv").exists():
+        where = f"its runs are the folders in {run_dir / 'runs'}"
+        raise ConfigError(option, f"{run_dir} is a stress sweep's folder (stress.csv), not a run folder: {where}")
+    inside = _runs_in(run_dir)
+    if inside:
+        names = ", ".join(str(p) for p in inside[:3]) + (", ..." if len(inside) > 3 else "")
+        raise ConfigError(option, f"{run_dir} is not a run folder (no {MANIFEST}) but holds run folders: {names}")
+    raise ConfigError(option, f"{run_dir} is not a run folder (no {MANIFEST}): {what}")
+
+
 def cmd_up(ns: argparse.Namespace) -> int:
     """``up``: one run."""
     from orchestrator.processes.run import RunRequest, execute, summary
     from orchestrator.processes.supervision import parse_on_exit
 
     if ns.from_run is not None:
-        manifest = json.loads((ns.from_run / "manifest.json").read_text())
-        sc = build(Scenario, manifest["scenario"])
+        sc = build(Scenario, read_manifest(ns.from_run, "--from")["scenario"])
     else:
         sc = _load(ns, ns.controller)
     _check_plant(sc)
@@ -192,7 +244,9 @@ def cmd_report(ns: argparse.Namespace) -> int:
     from orchestrator.results.report import write_report
     from orchestrator.results.scene import write_mcap
 
-    manifest = json.loads((ns.run_dir / "manifest.json").read_text())
+    if not (ns.run_dir / MANIFEST).exists() and (ns.run_dir / "comparison.md").exists():
+        return _report_comparison(ns.run_dir)
+    manifest = read_manifest(ns.run_dir, "RUN_DIR")
     if manifest.get("status") == "running" and (ns.run_dir / JOURNAL).exists():
         rec, metrics, manifest = recover_run(ns.run_dir)
         note = manifest["recovered"]
@@ -203,6 +257,28 @@ def cmd_report(ns: argparse.Namespace) -> int:
         metrics = compute_metrics(rec)
     print(write_report(ns.run_dir, rec, metrics, manifest))
     print(write_mcap(ns.run_dir, rec, manifest))
+    return EXIT_OK
+
+
+def _report_comparison(folder: Path) -> int:
+    """``report`` of a ``compare`` folder: every run's figures and report, then ``comparison.md`` again."""
+    from orchestrator.results.metrics import compute_metrics
+    from orchestrator.results.record import load_run
+    from orchestrator.results.report import write_comparison, write_report
+
+    runs = {}
+    folders = {run_dir: read_manifest(run_dir, "RUN_DIR") for run_dir in _runs_in(folder)}
+    scenario = None
+    for run_dir, manifest in sorted(folders.items(), key=lambda item: str(item[1].get("started_at"))):  # as run
+        if not (run_dir / "recording.json").exists():
+            continue  # a run that recorded nothing: compare left it out of the table too
+        scenario = scenario or manifest.get("scenario")
+        rec = load_run(run_dir)
+        metrics = compute_metrics(rec)
+        print(write_report(run_dir, rec, metrics, manifest))
+        runs[str(manifest.get("controller", run_dir.name))] = (rec, metrics)
+    check(bool(runs), "RUN_DIR", f"{folder} holds comparison.md but no run folder to rebuild it from")
+    print(write_comparison(folder, runs, scenario))
     return EXIT_OK
 
 

@@ -28,7 +28,7 @@ from tests.conftest import harness_run, pid_alive, wait_for, without_timing
 pytestmark = pytest.mark.integration
 
 ROLES = ["router", "network", "plant", "agent", "agent", "agent", "agent", "agent"]
-STATUS_LINE = re.compile(r"t = +[\d.]+ s  step +(?P<k>\d+)/(?P<steps>\d+)  formation \|error\| +(?:[\d.]+|nan) m  "
+STATUS_LINE = re.compile(r"t = +[\d.]+ s  step +(?P<k>\d+)/(?P<steps>\d+)  formation \|error\| +(?:[\d.]+|n/a) m  "
                          r"solves +\d+  broadcasts +\d+  wall +(?P<wall>[\d.]+) s  in flight +\d+")
 
 
@@ -317,6 +317,8 @@ def test_ctrl_c_stops_the_run_and_keeps_what_was_recorded(cli, tmp_path: Path) -
         (["--set", "disturbance.gusts.4.t0_s=1"], "disturbance.gusts"),
         (["--external", "drone:1"], "--external"),
         (["--external", "agent:²"], "--external"),  # a digit to str.isdigit, not to int()
+        (["--external", "agent:9"], "--external: agent:9 is no process of scenario 'paper' (it has agents 1, 2"),
+        (["--external", "plant:1"], "--external: plant:1 is no process"),
     ],
 )
 def test_bad_input_exits_2_naming_the_field(args: list[str], field: str, tmp_path: Path) -> None:
@@ -324,7 +326,42 @@ def test_bad_input_exits_2_naming_the_field(args: list[str], field: str, tmp_pat
                          capture_output=True, text=True, timeout=60, cwd=tmp_path)
     assert out.returncode == 2, out.stderr
     assert field in out.stderr
-    assert not (tmp_path / "bad" / "manifest.json").exists()
+    assert not (tmp_path / "bad").exists()  # nothing written, not even the folder
+
+
+@pytest.mark.parametrize(
+    ("make", "args", "message"),
+    [
+        (None, ["report", "{d}"], "RUN_DIR: {d} does not exist: a run folder is what up writes"),
+        (None, ["up", "--from", "{d}"], "--from: {d} does not exist: a run folder is what up writes"),
+        ("stress.csv", ["report", "{d}"], "RUN_DIR: {d} is a stress sweep's folder (stress.csv), not a run folder: "
+                                          "its runs are the folders in {d}/runs"),
+        ("a/manifest.json", ["report", "{d}"], "RUN_DIR: {d} is not a run folder (no manifest.json) but holds run "
+                                               "folders: {d}/a"),
+        ("notes.txt", ["up", "--from", "{d}"], "--from: {d} is not a run folder (no manifest.json)"),
+    ],
+)
+def test_a_folder_that_is_no_run_folder_is_named_with_what_it_is(make: str | None, args: list[str], message: str,
+                                                                  tmp_path: Path) -> None:
+    folder = tmp_path / "folder"
+    if make is not None:
+        (folder / make).parent.mkdir(parents=True, exist_ok=True)
+        (folder / make).write_text("{}")
+    argv = [a.format(d=folder) for a in args]
+    out = subprocess.run([sys.executable, "-m", "orchestrator", *argv], capture_output=True, text=True, timeout=60,
+                         cwd=tmp_path)
+    assert out.returncode == 2, out.stderr
+    assert f"error: {message.format(d=folder)}" in out.stderr
+    assert "Errno" not in out.stderr
+
+
+def test_a_compare_whose_input_is_rejected_writes_nothing(tmp_path: Path) -> None:
+    out = subprocess.run([sys.executable, "-m", "orchestrator", "compare", "--routers", "2", "--connect",
+                          "tcp/127.0.0.1:1", "--controllers", "edmpc", "--out", str(tmp_path / "cmp")],
+                         capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert out.returncode == 2, out.stderr
+    assert "--routers: --connect joins an existing router" in out.stderr
+    assert not (tmp_path / "cmp").exists()
 
 
 def test_a_run_folder_that_cannot_be_written_exits_2_before_anything_starts(tmp_path: Path) -> None:
@@ -338,8 +375,11 @@ def test_a_run_folder_that_cannot_be_written_exits_2_before_anything_starts(tmp_
 def test_compare_report_and_rerun_from_a_manifest(cli, tmp_path: Path) -> None:
     out = tmp_path / "cmp"
     run = cli("compare", "--duration", "20", "--quiet", out=out)
-    assert run.wait(600) == 0, run.output()
+    assert run.wait(600) == 0
+    printed = run.output()
+    assert f"compare 1/5: edmpc on paper (seed 0) -> {out / 'edmpc'}" in printed, printed  # which one it runs
     table = (out / "comparison.md").read_text()
+    assert table.startswith("# Comparison\n\nscenario paper, seed 0, 20 s, delay profile uniform:min=1,max=4")
     for controller in ("edmpc", "dmpc", "decoupled"):
         assert controller in table
         _check_completed_run(out / controller)
@@ -352,6 +392,13 @@ def test_compare_report_and_rerun_from_a_manifest(cli, tmp_path: Path) -> None:
     rep = cli("report", str(out / "edmpc"))
     assert rep.wait(120) == 0, rep.output()
     assert (out / "edmpc" / "report.md").exists() and (out / "edmpc" / "top_view.png").exists()
+    # report of the compare folder rebuilds every run's report and comparison.md, the same table
+    (out / "compare_distance_error.png").unlink()
+    (out / "dmpc" / "report.md").unlink()
+    rep = cli("report", str(out))
+    assert rep.wait(300) == 0, rep.output()
+    assert (out / "comparison.md").read_text() == table and (out / "compare_distance_error.png").exists()
+    assert (out / "dmpc" / "report.md").exists()
     # up --from re-runs the manifest: the same scenario, seed and controller give the same metrics
     again = cli("up", "--from", str(out / "dmpc"), "--quiet", out=tmp_path / "again")
     assert again.wait(600) == 0, again.output()

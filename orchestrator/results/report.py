@@ -49,6 +49,27 @@ def _formation(rec: Recording, m: dict[str, Any]) -> list[str]:
     return ["## Formation", "", *_table(["", *ERROR_COLUMNS.values()], rows)]
 
 
+AGENT_COLUMNS = [
+    "What the columns count (per agent; steps are sampling periods of the scenario's Δt):",
+    "",
+    "- bytes: the encoded size of its broadcasts, each counted once (the network fans it out to the out-neighbours).",
+    "- triggers: its solves by reason: initial (its first solve, at step 0), first_plan (a follower's first solve, "
+    "once every in-neighbour's first plan has come), deviation (the measured state left the stored prediction by "
+    "more than the trigger level: O of (7), or edmpc-measured's measured level), neighbour (edmpc-measured: a newer "
+    "in-neighbour plan moved the reference), max_interval (H_max steps since the last solve, or the plan ran out: "
+    "(8)), periodic (DMPC: every step).",
+    "- inter-event: steps between two of its solves.",
+    "- plan age: at each solve, how many steps old the newest plan held from each in-neighbour is.",
+    "- padding: at each solve, the share (0–1) of its horizon's reference samples that came from a neighbour plan's "
+    "padding (the held terminal point beyond its prediction) rather than its prediction; stale solves: solves "
+    "with that share above one half.",
+    "- slack used: solves whose consistency constraint (10) had to be relaxed (a counted slack) to be feasible.",
+    "- terminal violations: solves whose soft terminal constraints (the set Ω_ε and the bound ‖e(s)‖ ≤ εT/(s − t_k)) "
+    "were violated (their exact L1 penalty was active).",
+    "- rejected / discarded: messages it dropped as invalid / as not newer than the plan it held from that sender.",
+]
+
+
 def _agents(m: dict[str, Any]) -> list[str]:
     header = ["agent", "solves", "broadcasts", "bytes", "triggers", "inter-event min / median / max",
               "plan age mean / max", "padding mean / max", "stale solves", "solver failures", "slack used",
@@ -65,15 +86,17 @@ def _agents(m: dict[str, Any]) -> list[str]:
             a["stale_solves"], a["solver_failures"], a["consistency_slack_used"], a["terminal_violations"],
             f"{a['rejected']} / {a['discarded']}",
         ])
-    return ["## Agents", "", *_table(header, rows)]
+    return ["## Agents", "", *_table(header, rows), *AGENT_COLUMNS, ""]
 
 
 def _network(m: dict[str, Any]) -> list[str]:
     n = m["network"]
-    rows = [[n["sent"], n["delivered"], n["dropped"], n["rejected"], n["discarded"],
+    rows = [[n["sent"], n["delivered"], n["dropped"], n.get("in_flight", 0), n["rejected"], n["discarded"],
              _slash(n["delay_steps"], ("min", "mean", "max"))]]
-    lines = ["## Network", "", *_table(["sent", "delivered", "dropped", "rejected", "discarded",
-                                         "delay min / mean / max (steps)"], rows)]
+    lines = ["## Network", "", *_table(["sent", "delivered", "dropped", "in flight at the end", "rejected",
+                                         "discarded", "delay min / mean / max (steps)"], rows),
+             "Sent counts link messages (one per broadcast per out-neighbour): sent = delivered + dropped + in "
+             "flight at the end (sent in the last steps, due after the run's end).", ""]
     aoi = [[link, s["mean"], s["max"], n["silent_links"].get(link)]
            for link, s in n["age_of_information_steps"].items()]
     header = ["link", "age of information mean (steps)", "max (steps)", "longest silence (s)"]
@@ -150,18 +173,37 @@ def _fraction(runs: dict[str, tuple[Recording, dict[str, Any]]]) -> list[str]:
     return [f"EDMPC against DMPC: {', '.join(parts)}.", ""] if parts else []
 
 
-def write_comparison(out_dir: Path, runs: dict[str, tuple[Recording, dict[str, Any]]]) -> Path:
-    """Write ``comparison.md`` (side-by-side table and overlaid plots) for controllers run on one scenario."""
+TOTAL_ROWS = {"solves": "solves (all agents)", "broadcasts": "broadcasts (all agents)",
+              "bytes_sent": "bytes broadcast (all agents)"}
+RUN_ROWS = {"min_separation_m": "min separation (m)", "near_misses": "near misses (pairs closer than the collision "
+            "distance)", "diverged": "diverged (keeping-phase error past divergence_m)"}
+
+
+def _comparison_header(scenario: dict[str, Any] | None, runs: dict[str, tuple[Recording, dict[str, Any]]]) -> list[str]:
+    """What the controllers were run on: the scenario, seed, duration, delay profile, plant and clock."""
+    rec, m = next(iter(runs.values()))
+    sc = scenario or {}
+    facts = [f"scenario {sc.get('name', '–')}", f"seed {sc.get('seed', '–')}", f"{m['duration_s']:g} s",
+             f"delay profile {sc.get('network', {}).get('profile', '–')}", f"plant {sc.get('plant', '–')}",
+             f"clock {sc.get('clock', '–')}"]
+    return ["# Comparison", "", f"{', '.join(facts)}; controllers {', '.join(runs)}. Errors are over the keeping "
+            f"phase, t ≥ {rec.info.keeping_from_s:g} s; each run's own report.md is in its folder.", ""]
+
+
+def write_comparison(out_dir: Path, runs: dict[str, tuple[Recording, dict[str, Any]]],
+                     scenario: dict[str, Any] | None = None) -> Path:
+    """Write ``comparison.md`` (what was run, a side-by-side table, overlaid plots) for controllers run on one
+    scenario; ``scenario``: its resolved mapping, as the runs' manifests hold it."""
     out_dir = Path(out_dir)
     overlay_plots({name: rec for name, (rec, _) in runs.items()}, out_dir)
     metrics = {name: m for name, (_, m) in runs.items()}
     rows = [[f"{label}, keeping", *(m["formation"][key] for m in metrics.values())]
             for key, label in ERROR_COLUMNS.items()]
-    for key in ("solves", "broadcasts", "bytes_sent"):
-        rows.append([key, *(m["totals"][key] for m in metrics.values())])
-    for key in ("min_separation_m", "near_misses", "diverged"):
-        rows.append([key, *(m[key] for m in metrics.values())])
-    lines = ["# Comparison", "", *_table(["", *metrics], rows), *_fraction(runs),
+    for key, label in TOTAL_ROWS.items():
+        rows.append([label, *(m["totals"][key] for m in metrics.values())])
+    for key, label in RUN_ROWS.items():
+        rows.append([label, *(m[key] for m in metrics.values())])
+    lines = [*_comparison_header(scenario, runs), *_table(["", *metrics], rows), *_fraction(runs),
              *_figures(COMPARISON_FIGURES)]
     path = out_dir / "comparison.md"
     path.write_text("\n".join(lines))

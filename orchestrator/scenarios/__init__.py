@@ -41,6 +41,29 @@ from plant.model import NX, load_airframe
 
 # compare's default; a scenario may name more presets
 CONTROLLERS = ("edmpc", "dmpc", "decoupled", "edmpc-measured", "consensus")
+
+
+def scenario_names() -> list[str]:
+    """The scenarios that come with the package (``orchestrator/scenarios/*.toml``), by name."""
+    folder = resources.files("orchestrator") / "scenarios"
+    return sorted(p.name.removesuffix(".toml") for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def scenario_help() -> str:
+    """The ``--scenario`` help of every command: the choices, generated formations, a file, the default."""
+    from orchestrator.scenarios.generate import SHAPES
+
+    return (f"one of {', '.join(scenario_names())}; gen:SHAPE:N[:key=value,...] for a generated formation of N "
+            f"vehicles (SHAPE {' or '.join(SHAPES)}, e.g. gen:v:40); or a path to a .toml file (default: paper)")
+
+
+CONTROLLER_HELP = (f"a controller preset of the scenario: {', '.join(CONTROLLERS)}, or one its file adds under "
+                   "[controllers.NAME]")
+DELAY_PROFILE_HELP = ("replaces the scenario's network.profile: one delay law (none, constant:tau=T, "
+                      "uniform:min=A,max=B, spikes:base=B,max=M,p=P, reorder:min=A,max=B) joined by + with any loss "
+                      "laws (loss:p=P, burst:p_gb=P,p_bg=Q), one jitter law (jitter:ms=M, realtime only) and "
+                      "partitions (partition:from=S,to=S[,links=1->2;1->3]); e.g. uniform:min=1,max=4+loss:p=0.1 "
+                      "(docs/stress.md)")
 T = TypeVar("T")
 
 
@@ -91,7 +114,7 @@ class BroadcastSection:
     """Broadcast parameters.
 
     Attributes:
-        padding: ``hold`` | ``velocity`` | ``path`` (SPEC section 2).
+        padding: ``hold`` | ``velocity`` | ``path`` (docs/method.md, the broadcast (5)).
     """
 
     padding: Padding = "hold"
@@ -176,7 +199,8 @@ class ControllerPreset:
         padding: the broadcast's padding past t_k + T for this preset (None: the scenario's ``broadcast.padding``).
         measured_level: the trigger level calibrated to the disturbance seen (None: the paper's O of (7)).
         bridged_losses: how many lost broadcasts in a row the padding bridges: a plan covers
-            [t_k, t_k + (1 + bridged_losses) H_max + τ̄] (0: up to the next broadcast's arrival, SPEC 2).
+            [t_k, t_k + (1 + bridged_losses) H_max + τ̄] (0: up to the next broadcast's arrival, as (5)
+            reads).
         disturbance_steps: the OCP's ``disturbance_steps`` for this preset (None: the scenario's ``ocp``).
     """
 
@@ -308,10 +332,8 @@ def _scenario_text(name_or_path: str) -> tuple[str, str]:
         return path.read_text(), str(path)
     res = resources.files("orchestrator") / "scenarios" / f"{name_or_path}.toml"
     if not res.is_file():
-        folder = resources.files("orchestrator") / "scenarios"
-        available = sorted(p.name.removesuffix(".toml") for p in folder.iterdir() if p.name.endswith(".toml"))
-        raise ConfigError("scenario",
-                          f"no scenario {name_or_path!r} (available: {', '.join(available)}, or a .toml path)")
+        raise ConfigError("scenario", f"no scenario {name_or_path!r} (available: {', '.join(scenario_names())}, "
+                                      "or a .toml path)")
     return res.read_text(), f"orchestrator/scenarios/{name_or_path}.toml"
 
 
@@ -359,8 +381,12 @@ def apply_override(data: dict[str, Any], path: list[str], value: Any) -> None:
     for n, part in enumerate(path):
         last = n == len(path) - 1
         if isinstance(node, list):
+            listed = ".".join(path[:n])
+            check(bool(node), dotted, f"{part!r} is not an index: the list {listed} is empty here (a scenario "
+                                      f"that has one, e.g. --scenario paper-gust for disturbance.gusts, or set the "
+                                      f"whole list: --set {listed}=[...])")
             check(part.isascii() and part.isdigit() and int(part) < len(node), dotted,  # int() fails on "²"
-                  f"{part!r} is not an index of a list of {len(node)}")
+                  f"{part!r} is not an index of the list {listed} (0..{len(node) - 1})")
             if last:
                 node[int(part)] = value
             else:

@@ -41,8 +41,9 @@ Sections (each can be skipped with ``--skip``):
   (``--routers-repeats`` of each); ``wall_ratio`` is the two-router median wall time of the stepping phase over
   the one-router median, ``metrics_equal`` whether every run computed the same metrics (``timing`` aside).
 
-Targets (the speed and the scale issues) are reported, never asserted: the exit code is 0 when every section ran,
-3 when a run failed, 2 on a bad option.
+Targets (the project's speed targets, docs/speed.md has them) are reported, never asserted: the exit code is 0
+when every section ran, 3 when a run failed, 2 on a bad option. A progress line goes to stderr as each section
+starts and ends; ``section_s`` holds their wall times.
 """
 
 from __future__ import annotations

@@ -10,6 +10,7 @@ from typing import Any
 
 from common.config import ConfigError, check
 from network.profiles import parse_profile
+from orchestrator.scenarios import scenario_help
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +76,7 @@ QUICK = {"instance_duration_s": 3.0, "run_duration_s": 10.0, "scaling": (5, 10),
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``bench`` options."""
-    parser.add_argument("--scenario", default="paper", help="scenario name or TOML path (default: paper)")
+    parser.add_argument("--scenario", default="paper", metavar="NAME|gen:SHAPE:N|FILE.toml", help=scenario_help())
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="dotted.key=VALUE",
                         help="override a scenario field, e.g. ocp.solver.name=fatrop (repeatable)")
     parser.add_argument("--quick", action="store_true",

@@ -19,8 +19,7 @@ FINISHED = ("completed", "diverged")  # run statuses of a run that stepped to it
 
 
 def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
-    """The issues' targets against the measured values (those measured in this bench): the speed issue's
-    (solver, accuracy, DMPC's speed, N = 40 and 100) where it set them, the scale issue's elsewhere."""
+    """The speed targets (docs/speed.md) against the measured values (those measured in this bench)."""
     out = []
     if "solver" in result:
         s = result["solver"]
@@ -54,7 +53,7 @@ def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
         out += [_target(f"RTF at N = 40 ({first})", at_40[0]["rtf"] if at_40 else None, ">=", 2, ""),
                 _target(f"RTF at N = 100 ({first})", at_100[0]["rtf"] if at_100 else None, ">=", 0.5, ""),
                 _target(f"wall-time exponent in N ({first})", result.get("scaling_exponent"), "<=", 1.2, ""),
-                # the issue's "finish a 60 s run": a run that lost its formation (diverged) has finished too
+                # the target "finish a 60 s run": a run that lost its formation (diverged) has finished too
                 _target(f"N = {big['n']} runs finished", float(all(row["status"] in FINISHED for row in rows
                                                                     if row["n"] == big["n"])), ">=", 1, ""),
                 _target("peak RSS per agent", max(peaks) if peaks else None, "<=", 250, " MB"),

@@ -122,7 +122,7 @@ def bench_runs(sc: Scenario, duration_s: float | None, root: Path) -> dict[str, 
     return {"duration_s": e["duration_s"], "wall_s": time.perf_counter() - t0, "rtf_edmpc": e["rtf"],
             "rtf_dmpc": d["rtf"], "transport_ms_per_step": e["transport_ms_per_step"],
             "transport_ms_per_step_dmpc": d["transport_ms_per_step"],
-            # the same figure under the name of the scale issue: the stepping wall time not spent on the
+            # the same figure under the name docs/speed.md's targets give it: the stepping wall time not spent on the
             # slowest solve of each step, per step (orchestrator.processes.harness.record_timing)
             "overhead_ms_per_step": e["transport_ms_per_step"],
             "overhead_ms_per_step_dmpc": d["transport_ms_per_step"], "startup_s": e["startup_s"],
