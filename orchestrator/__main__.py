@@ -112,7 +112,8 @@ def _parser() -> argparse.ArgumentParser:
 
     # stress and bench live in their own modules: each adds its arguments and runs its command
     for name, help_ in (("stress", "sweep delay profiles, loss and any scenario field; write stress.csv/md/png"),
-                        ("bench", "measure solver, run, scaling and transport speed against the targets"),
+                        ("bench", "measure the solver, full runs, secure mode, routers and transport against the "
+                                  "speed targets (the scaling section with --scaling)"),
                         ("soak", "a long realtime run watched from outside: memory and queue lengths over time")):
         module = importlib.import_module(f"orchestrator.experiments.{name}")
         module.add_arguments(sub.add_parser(name, help=help_, description=plain(module.__doc__),
