@@ -22,11 +22,12 @@ Sections (each can be skipped with ``--skip``):
   over the formation's agents); and the same ``consensus`` run through the processes, whose step is its whole
   account (``solve_ms``), so its ``transport_ms_per_step`` is what Zenoh and the processes add per step on the
   critical path;
-- ``scaling`` (only with ``--scaling N,N,...``: the long one): EDMPC runs of generated formations
-  (``gen:SHAPE:N``) through the processes, each size with every delay profile of ``--scaling-profiles`` (τ = 1
-  and the scenario's): wall time per simulated second, peak RSS of the agent processes (VmHWM from ``/proc``), the memory of all the run's processes
-  (``memory_mb_total``: the largest sum of their PSS seen; the orchestrator is the bench's own process and not
-  counted), the distance error, and per profile the exponent of a power law fitted to wall time against N;
+- ``scaling`` (only with ``--scaling N,N,...``: the long one): EDMPC runs of generated formations (``gen:SHAPE:N``)
+  through the processes, each size with every delay profile of ``--scaling-profiles`` (τ = 1 and the scenario's):
+  wall time per simulated second, peak RSS of the agent processes (VmHWM from ``/proc``), the memory of all the
+  run's processes (``memory_mb_total``: the largest sum of their PSS seen; the orchestrator is the bench's own
+  process and not counted), the distance error, and per profile the exponent of a power law fitted to wall time
+  against N;
 - ``transport``: msgpack encode + decode of a plan message, and Zenoh publish → receive (half the measured
   round trip through a router on loopback);
 - ``startup_s``: time from ``up`` to the first step of the EDMPC run, with warm caches (the solver section,
