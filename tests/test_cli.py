@@ -67,4 +67,4 @@ def test_descriptions_are_plain_text_with_their_bullets_on_their_own_lines(comma
     text = sub.choices[command].format_help()
     assert "``" not in text and ":func:" not in text
     if command == "bench":
-        assert "\n- solver: OCP instances" in text and "\n- scaling: EDMPC runs" in text
+        assert "\n- solver: OCP instances" in text and "\n- scaling (only with --scaling" in text
