@@ -35,6 +35,82 @@ class LeaderPath:
     altitude_amplitude_m: float = 1.0
 
 
+@dataclass(frozen=True)
+class SeparationConfig:
+    """Separation constraints on the other agents' held plans in K_i(t_k) (issue 20, docs/safety.md).
+
+    For each other agent j whose plan is held (in-neighbour or safety-graph neighbour), at the stages
+    s = 1 … ``steps`` the predicted position must keep clear of j's plan: n_js·(p(s) − q_j(s)) ≥ r_j(s) − σ_s,
+    the half-plane through q_j(s) + r_j(s) n_js, n_js the unit vector from q_j(s) to the own warm start (the
+    linearisation of ‖p − q_j‖ ≥ r_j, which the half-plane implies), σ_s ≥ 0 penalised exactly (L1).
+    r_j(s) = ``distance_m`` + min(``max_margin_m``, ``margin_m`` + min(Δ_j, ``age_growth_mps`` (a_j + s) Δt)),
+    a_j the age of j's plan (steps), Δ_j the consistency bound (10) of j (∞ if j imposes none).
+
+    Attributes:
+        distance_m: the separation kept, the scenario's ``collision_distance_m`` (m).
+        margin_m: allowance for the own and j's tracking error and the motion between samples (m).
+        age_growth_mps: how fast j's realised path may drift off the plan held, per second of age and
+            look-ahead (m/s).
+        max_margin_m: the margin's cap: the formation's closest offsets leave no more (m); a margin that needs
+            more is capped and counted (``margin_capped``), and the guarantee is void there.
+        steps: the stages constrained, 1 … steps (≤ N − 1).
+        slots: at most this many other agents constrained per solve, the nearest first.
+        radius_m: only agents whose held plan comes within this of the own warm start are constrained (m).
+        penalty: exact-penalty weight on each stage's slack σ_s (per m).
+    """
+
+    distance_m: float = 0.4
+    margin_m: float = 0.04
+    age_growth_mps: float = 0.01
+    max_margin_m: float = 0.08
+    steps: int = 10
+    slots: int = 4
+    radius_m: float = 3.0
+    penalty: float = 1.0e4
+
+    def __post_init__(self) -> None:
+        check(self.distance_m > 0, "distance_m", f"must be positive, got {self.distance_m}")
+        for name in ("margin_m", "age_growth_mps", "max_margin_m", "penalty"):
+            check(getattr(self, name) >= 0, name, f"must be >= 0, got {getattr(self, name)}")
+        check(self.max_margin_m >= self.margin_m, "max_margin_m",
+              f"must be >= margin_m = {self.margin_m}, got {self.max_margin_m}")
+        check(self.steps >= 1, "steps", f"must be >= 1, got {self.steps}")
+        check(self.slots >= 1, "slots", f"must be >= 1, got {self.slots}")
+        check(self.radius_m > self.distance_m, "radius_m", f"must exceed distance_m = {self.distance_m}, "
+              f"got {self.radius_m}")
+
+
+@dataclass(frozen=True)
+class DefenceConfig:
+    """The last line of defence (issue 20): a conflict between the own plan and a held plan triggers a solve at
+    once (reason ``conflict``) and, if the solve leaves it, a braking manoeuvre (mode ``braking``), no optimiser.
+
+    Attributes:
+        distance_m: a predicted distance below this is a conflict (m): the scenario's ``collision_distance_m``.
+        lookahead_steps: the steps ahead on which the plans are compared (steps).
+        conflict_trigger: solve at once on a conflict (reason ``conflict``).
+        braking: fly the braking manoeuvre while a conflict remains after the solve.
+        brake_gain: the braking law's gain on the closing speed towards the conflicting agent (1/s)
+            (:func:`agents.separation.braking_acceleration`); the sum is clipped to ``max_accel_mps2``.
+        away_accel_mps2: acceleration away from the conflicting agent (m/s²).
+        max_accel_mps2: the braking law's largest acceleration (m/s²).
+    """
+
+    distance_m: float = 0.4
+    lookahead_steps: int = 10
+    conflict_trigger: bool = True
+    braking: bool = True
+    brake_gain: float = 2.0
+    away_accel_mps2: float = 2.0
+    max_accel_mps2: float = 4.0
+
+    def __post_init__(self) -> None:
+        check(self.distance_m > 0, "distance_m", f"must be positive, got {self.distance_m}")
+        check(self.lookahead_steps >= 1, "lookahead_steps", f"must be >= 1, got {self.lookahead_steps}")
+        for name in ("brake_gain", "away_accel_mps2", "max_accel_mps2"):
+            check(getattr(self, name) >= 0, name, f"must be >= 0, got {getattr(self, name)}")
+
+
 SolverName = Literal["ipopt", "fatrop", "sqp-hpipm", "sqp-osqp", "sqp-qrqp"]
 
 
@@ -103,6 +179,8 @@ class OcpConfig:
         slack_tolerance: a slack above this counts as used.
         disturbance_steps: beyond the paper: the first this many steps of the nominal model carry the one-step
             prediction error last seen (0: the paper's model; the NLP is then unchanged).
+        separation: beyond the paper: separation constraints on the other agents' held plans (None: none; the
+            NLP is then unchanged).
         solver: the NLP solver.
     """
 
@@ -118,6 +196,7 @@ class OcpConfig:
     consistency_penalty: float = 1.0e4
     slack_tolerance: float = 1.0e-4
     disturbance_steps: int = 0
+    separation: SeparationConfig | None = None
     solver: SolverConfig = field(default_factory=SolverConfig)
 
     def __post_init__(self) -> None:
@@ -132,6 +211,8 @@ class OcpConfig:
         check(self.consistency_bound_m > 0, "consistency_bound_m", f"must be positive, got {self.consistency_bound_m}")
         for name in ("terminal_set_penalty", "decay_bound_penalty", "consistency_penalty"):
             check(getattr(self, name) >= 0, name, f"must be >= 0, got {getattr(self, name)}")
+        check(self.separation is None or self.separation.steps < self.horizon_steps, "separation.steps",
+              f"must be < horizon_steps = {self.horizon_steps}, got {self.separation and self.separation.steps}")
 
 
 @dataclass(frozen=True)
@@ -282,6 +363,11 @@ class AgentConfig:
             ``consensus``, ``package.module:Class`` or an entry point name.
         params: the preset's ``params`` table, handed to a controller other than ``edmpc``.
         step_timeout_s: a ``step`` that takes longer stops the agent process (exit 3), naming the step (s).
+        safety_in: the safety graph (issue 20): the agents beyond the in-neighbours whose plans this one hears.
+        safety_out: the agents beyond the out-neighbours that hear this one's plans.
+        neighbour_consistency_m: Δ_j of (10) of the other agents, the bound their new plans keep to their
+            previous broadcast (None: they impose none); the separation margin uses it.
+        defence: the last line of defence (None: none).
     """
 
     id: int
@@ -303,6 +389,10 @@ class AgentConfig:
     kind: str = "edmpc"
     params: dict[str, Any] = field(default_factory=dict)
     step_timeout_s: float = 60.0
+    safety_in: tuple[int, ...] = ()
+    safety_out: tuple[int, ...] = ()
+    neighbour_consistency_m: float | None = None
+    defence: DefenceConfig | None = None
 
     def __post_init__(self) -> None:
         check(self.step_timeout_s > 0, "step_timeout_s", f"must be positive, got {self.step_timeout_s}")

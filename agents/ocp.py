@@ -15,6 +15,9 @@ structure-exploiting solvers (fatrop, hpipm) want them, and IPOPT solves the ver
   carries the one-step prediction error last seen, δ̂, as an additive term: x_(k+1) = f(x_k, F_k) + δ̂. The plan
   then predicts the motion under the disturbance met, and fights it from the first step. Without it the NLP is
   the paper's, unchanged.
+- with ``separation`` (beyond the paper, issue 20) the stages 1 … S carry linear rows that keep the predicted
+  position clear of the other agents' held plans, each stage relaxed by one slack with an exact penalty
+  (:mod:`agents.separation`, which builds them); without it the NLP is unchanged.
 
 Stage layout (k = 0 … N), as fatrop and hpipm want it; IPOPT does not mind:
 
@@ -50,6 +53,7 @@ import casadi as ca
 import numpy as np
 
 from agents.config import OcpConfig, SolverConfig
+from agents.separation import SeparationRows
 from plant.model import NU, NX, POS, Airframe, casadi_step, hover_linearisation
 
 log = logging.getLogger(__name__)
@@ -68,6 +72,7 @@ class OcpSolution:
         status: the solver's return status.
         consistency_slack: slack of (10) used (0 when the constraint held).
         terminal_violation: Ω_ε or the decaying bound violated (soft).
+        separation_slacks: (S,) the separation rows' slacks σ_s (empty without separation).
     """
 
     success: bool
@@ -78,6 +83,7 @@ class OcpSolution:
     status: str
     consistency_slack: float
     terminal_violation: bool
+    separation_slacks: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
 
 
 @dataclass(frozen=True)
@@ -86,7 +92,7 @@ class OcpInstance:
 
     Attributes:
         owner: which :class:`LocalOcp` solved it (one per agent), to keep each agent's warm-start chain.
-        x0, reference, previous_positions, consistency_mask, guess, disturbance: the arguments of
+        x0, reference, previous_positions, consistency_mask, guess, disturbance, separation: the arguments of
             :meth:`LocalOcp.solve`.
     """
 
@@ -97,6 +103,7 @@ class OcpInstance:
     consistency_mask: np.ndarray
     guess: tuple[np.ndarray, np.ndarray] | None
     disturbance: np.ndarray | None = None
+    separation: np.ndarray | None = None
 
 
 _RECORDERS: list[list[OcpInstance]] = []
@@ -158,7 +165,8 @@ class LocalOcp:
     def replay(self, instance: OcpInstance) -> OcpSolution:
         """Solve a recorded instance."""
         i = instance
-        return self.solve(i.x0, i.reference, i.previous_positions, i.consistency_mask, i.guess, i.disturbance)
+        return self.solve(i.x0, i.reference, i.previous_positions, i.consistency_mask, i.guess, i.disturbance,
+                          i.separation)
 
     def initial_guess(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A cold-start guess: the state held, hover thrust."""
@@ -171,11 +179,15 @@ class LocalOcp:
         previous_positions: np.ndarray,
         consistency_mask: np.ndarray,
         disturbance: np.ndarray | None = None,
+        separation: np.ndarray | None = None,
     ) -> np.ndarray:
         """The parameter vector of one instance (see :func:`solve` for the arguments)."""
         parts = [x0, reference.T.ravel(order="F"), previous_positions.T.ravel(order="F"), consistency_mask]
         if self.cfg.disturbance_steps:
             parts.append(np.zeros(NX) if disturbance is None else disturbance)
+        if self.problem.separation is not None:
+            rows = self.problem.separation
+            parts.append(np.zeros(rows.params.numel()) if separation is None else separation)
         return np.concatenate(parts)
 
     def solve(
@@ -186,6 +198,7 @@ class LocalOcp:
         consistency_mask: np.ndarray,
         guess: tuple[np.ndarray, np.ndarray] | None,
         disturbance: np.ndarray | None = None,
+        separation: np.ndarray | None = None,
     ) -> OcpSolution:
         """Solve K_i(t_k) from the measured state.
 
@@ -197,16 +210,19 @@ class LocalOcp:
             guess: (states, thrusts) warm start (the shifted previous solution), or None for a cold start.
             disturbance: δ̂ (12), the one-step prediction error added to the first ``disturbance_steps`` steps
                 (None: zero; ignored without ``disturbance_steps``).
+            separation: the separation rows' parameters (:func:`agents.separation.parameters`; None: no
+                obstacle; ignored without ``separation``).
         """
         for recorder in _RECORDERS:
             recorder.append(OcpInstance(id(self), x0.copy(), reference.copy(), previous_positions.copy(),
                                         consistency_mask.copy(), None if guess is None else
                                         (guess[0].copy(), guess[1].copy()),
-                                        None if disturbance is None else disturbance.copy()))
+                                        None if disturbance is None else disturbance.copy(),
+                                        None if separation is None else separation.copy()))
         pb = self.problem
         states0, thrusts0 = guess if guess is not None else self.initial_guess(x0)
         w0 = pb.pack(states0, thrusts0)
-        p = self.parameters(x0, reference, previous_positions, consistency_mask, disturbance)
+        p = self.parameters(x0, reference, previous_positions, consistency_mask, disturbance, separation)
         warm = guess is not None and self.cfg.solver.warm_start and self._lam_x is not None
         lam = (self._lam_x, self._lam_g) if warm else None
         t0 = time.perf_counter()
@@ -231,6 +247,7 @@ class LocalOcp:
             status=res.status,
             consistency_slack=float(sigma) if sigma > tol else 0.0,
             terminal_violation=bool(s_term > tol or np.any(s_decay > tol)),
+            separation_slacks=w[pb.index["separation"]] if len(pb.index["separation"]) else np.zeros(0),
         )
 
 
@@ -246,7 +263,8 @@ class StagedProblem:
             constraints.
         n: horizon N.
         index: where the variables sit in w: ``states`` (N+1, 12), ``thrusts`` (N, 4), ``sigma``,
-            ``decay`` (N) and ``terminal``.
+            ``decay`` (N), ``terminal`` and ``separation`` (S, the separation slacks; empty without).
+        separation: the separation rows (None without ``OcpConfig.separation``).
     """
 
     nlp: dict
@@ -260,6 +278,7 @@ class StagedProblem:
     ng: list[int]
     n: int
     index: dict[str, np.ndarray]
+    separation: SeparationRows | None = None
 
     def pack(self, states: np.ndarray, thrusts: np.ndarray) -> np.ndarray:
         """Variables from states (N+1, 12) and thrusts (N, 4); slacks zero."""
@@ -291,11 +310,13 @@ def _build(cfg: OcpConfig, airframe: Airframe, dt_s: float, rk4_substeps: int,
     prev = ca.SX.sym("prev_pos", 3, n + 1)
     mask = ca.SX.sym("mask", n + 1)
     seen = ca.SX.sym("disturbance", NX) if cfg.disturbance_steps else None  # δ̂, the one-step error seen
+    sep = SeparationRows(cfg.separation) if cfg.separation is not None else None  # issue 20, agents/separation.py
 
     w: list[ca.SX] = []
     lbw: list[float] = []
     ubw: list[float] = []
-    index: dict[str, list[int]] = {"states": [], "thrusts": [], "sigma": [], "decay": [], "terminal": []}
+    index: dict[str, list] = {"states": [], "thrusts": [], "sigma": [], "decay": [], "terminal": [],
+                              "separation": []}
 
     def var(name: str, size: int, lo: float, hi: float, role: str | None = None) -> ca.SX:
         v = ca.SX.sym(name, size)
@@ -327,6 +348,9 @@ def _build(cfg: OcpConfig, airframe: Airframe, dt_s: float, rk4_substeps: int,
             if k >= 1:
                 s_decay = var(f"s_decay{k}", 1, 0.0, inf, "decay")
                 controls += 1
+            if sep is not None and sep.covers(k):  # the separation slack σ_k of stage k, a control
+                s_sep = var(f"s_sep{k}", 1, 0.0, inf, "separation")
+                controls += 1
             if k == n - 1:  # the terminal stage's slacks, handed on to its states (hpipm wants nu[N] = 0)
                 v_decay, v_term = var("v_decay", 1, 0.0, inf), var("v_terminal", 1, 0.0, inf)
                 controls += 2
@@ -356,6 +380,9 @@ def _build(cfg: OcpConfig, airframe: Airframe, dt_s: float, rk4_substeps: int,
             rows += _append(g, lbg, ubg, mask[k] * (ca.sumsqr(d) - delta2) - sig, -inf, 0.0)
             rows += _append(g, lbg, ubg, ca.sumsqr(e) - eps2 * (n / k) ** 2 - s_decay, -inf, 0.0)
             cost += cfg.decay_bound_penalty * s_decay
+            if sep is not None and sep.covers(k):  # clear of the other agents' held plans, soft (L1)
+                rows += _append(g, lbg, ubg, sep.rows(k, x[list(POS)], s_sep), 0.0, inf)
+                cost += sep.cfg.penalty * s_sep
         if k == n:
             rows += _append(g, lbg, ubg, ca.sumsqr(e) - eps2 - s_term, -inf, 0.0)  # Ω_ε, soft
             cost += cfg.terminal_set_penalty * s_term
@@ -364,7 +391,8 @@ def _build(cfg: OcpConfig, airframe: Airframe, dt_s: float, rk4_substeps: int,
             x, sig = x_next, sig_next
 
     wv = ca.vertcat(*w)
-    params = ca.vertcat(x_init, ca.vec(ref), ca.vec(prev), mask, *([] if seen is None else [seen]))
+    params = ca.vertcat(x_init, ca.vec(ref), ca.vec(prev), mask, *([] if seen is None else [seen]),
+                        *([] if sep is None else [sep.params]))
     return StagedProblem(
         nlp={"x": wv, "p": params, "f": cost, "g": ca.vertcat(*g)},
         lbw=np.array(lbw),
@@ -378,7 +406,9 @@ def _build(cfg: OcpConfig, airframe: Airframe, dt_s: float, rk4_substeps: int,
         n=n,
         index={"states": np.array(index["states"]), "thrusts": np.array(index["thrusts"]),
                "sigma": np.array(index["sigma"]).ravel(), "decay": np.array(index["decay"]).ravel(),
-               "terminal": np.array(index["terminal"]).ravel()},
+               "terminal": np.array(index["terminal"]).ravel(),
+               "separation": np.array(index["separation"], dtype=int).ravel()},
+        separation=sep,
     )
 
 
