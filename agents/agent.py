@@ -2,8 +2,10 @@
 
 EDMPC, periodic DMPC and the decoupled control are this one class under different settings (SPEC section 2):
 DMPC triggers every step and drops the consistency constraint; the decoupled control takes its reference from
-the preloaded path and broadcasts nothing. The agent node (``agents/node.py``) numbers and sends its broadcasts
-and its control.
+the preloaded path and broadcasts nothing. Beyond the paper (issue 20, ``edmpc-safe``): the OCP keeps clear of
+every held plan of another agent (in-neighbours and the safety graph's), and the last line of defence solves at
+once on a predicted conflict and brakes while the solve leaves one (``agents/separation.py``). The agent node
+(``agents/node.py``) numbers and sends its broadcasts and its control.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agents import separation
 from agents.config import AgentConfig
 from agents.ocp import LocalOcp, OcpSolution
 from agents.reference import (
@@ -27,8 +30,9 @@ from agents.reference import (
     path_frames,
     path_reference,
 )
-from agents.trigger import EventTrigger, Reason
+from agents.trigger import EventTrigger, Reason, TriggerDecision
 from controllers.api import Account, Broadcast, Controller, Output
+from controllers.attitude import thrusts_for_acceleration
 from controllers.loader import context_of
 from plant.model import NU, POS, VEL, rk4_step
 
@@ -79,6 +83,7 @@ class Agent(Controller):
         self.ocp = ocp or LocalOcp(cfg.ocp, cfg.airframe, cfg.dt_s, cfg.rk4_substeps)
         self.trigger = EventTrigger(cfg.trigger, cfg.horizon_s)
         self.store = NeighbourStore(tuple(n.id for n in cfg.in_neighbours))
+        self.safety = NeighbourStore(cfg.safety_in)  # the safety graph's plans (issue 20), kept with their age
         self.hover = np.full(NU, cfg.airframe.hover_thrust_n)
         self.offset = np.array(cfg.offset_m)
         self._offsets = {n.id: np.array(n.offset_m) for n in cfg.in_neighbours}
@@ -87,6 +92,8 @@ class Agent(Controller):
         self._applied: tuple[np.ndarray, np.ndarray] | None = None  # ξ̄(k−1) and F(k−1): the one-step error
         self._last_broadcast: Plan | None = None
         self._frame = np.eye(3)
+        self._braking: separation.Conflict | None = None  # the conflict the braking manoeuvre flies from
+        self._pushed: np.ndarray | None = None  # the disturbance's acceleration seen over the last step (m/s²)
 
     @property
     def uses_broadcasts(self) -> bool:
@@ -99,8 +106,35 @@ class Agent(Controller):
         return neighbour_mode(k, plans, round(self.cfg.silent_after_s / self.cfg.dt_s))
 
     def receive(self, plan: Plan) -> None:
-        """A delivered in-neighbour plan (the node hands only plans newer than those held)."""
-        self.store.offer(plan)
+        """A delivered in-neighbour or safety-graph plan (the node hands only plans newer than those held)."""
+        if plan.sender in self.cfg.safety_in:
+            self.safety.offer(plan)
+        else:
+            self.store.offer(plan)
+
+    def _others(self) -> list[Plan]:
+        """Every held plan of another agent: the in-neighbours' and the safety graph's."""
+        ids = [n.id for n in self.cfg.in_neighbours]
+        held = [self.store.get(i) for i in ids] + [self.safety.get(i) for i in self.cfg.safety_in]
+        return [p for p in held if p is not None]
+
+    def _conflict(self, k: int, states: np.ndarray | None) -> separation.Conflict | None:
+        """The last line of defence's test: a predicted conflict between ``states`` (the own plan from k on)
+        and a held plan (None without ``defence``)."""
+        if self.cfg.defence is None or states is None or not len(states):
+            return None
+        return separation.predicted_conflict(self.cfg.defence, k, states[:, list(POS)], self._others())
+
+    def _separation(self, k: int, state: np.ndarray, guess: tuple[np.ndarray, np.ndarray] | None
+                    ) -> tuple[np.ndarray | None, list[separation.Obstacle]]:
+        """The separation rows' parameters for a solve at k, linearised about the warm start (None: no rows)."""
+        sc = self.cfg.ocp.separation
+        if sc is None:
+            return None, []
+        own = (guess[0] if guess is not None else np.repeat(state[None, :], sc.steps + 1, axis=0))
+        own_pos = own[1:sc.steps + 1][:, list(POS)]
+        obs = separation.obstacles(sc, k, self._others(), own_pos, self.cfg.dt_s, self.cfg.neighbour_consistency_m)
+        return separation.parameters(sc, own_pos, obs), obs
 
     def _reference(self, steps: np.ndarray) -> Reference:
         cfg = self.cfg
@@ -186,29 +220,45 @@ class Agent(Controller):
         seen = self._one_step_error(state) if measured is not None else None
         if seen is not None:
             self.trigger.observe(float(np.linalg.norm(seen)))
+            # the disturbance's acceleration over the last step, where it stands out: the braking law opposes it
+            self._pushed = self.trigger.disturbance(seen)[list(VEL)] / cfg.dt_s
         shift = self._reference_shift(k, plan) if measured is not None and measured.neighbour_gain else 0.0
         decision = self.trigger.decide(
             k, state, plan.k if plan else None, plan.predicted(k) if plan else None, first, shift
         )
+        defence = cfg.defence
+        conflict = self._conflict(k, plan.ahead(k)) if plan is not None else None
+        if decision.reason is None and defence is not None and (self._braking is not None or (
+                conflict is not None and defence.conflict_trigger)):
+            decision = TriggerDecision("conflict", decision.deviation)  # at once, past min_interval_steps
         if decision.reason is None:
-            return self._output(k, state, None, None, decision.deviation, None, None)
+            return self._output(k, state, None, None, decision.deviation, None, None, conflict=conflict)
         steps = np.arange(k, k + cfg.ocp.horizon_steps + 1)
         ref = self._reference(steps)
         prev_pos, mask = self._consistency(steps)
         guess = plan.shifted(k) if plan is not None else None
         disturbance = self.trigger.disturbance(seen) if seen is not None and cfg.ocp.disturbance_steps else None
-        sol = self.ocp.solve(state, ref.states, prev_pos, mask, guess, disturbance)
+        block, obs = self._separation(k, state, guess)
+        sol = self.ocp.solve(state, ref.states, prev_pos, mask, guess, disturbance, block)
+        report = separation.SeparationReport()
+        if block is not None and cfg.ocp.separation is not None:
+            s = cfg.ocp.separation.steps
+            report = separation.report(cfg.ocp.separation, block, sol.states[1:s + 1][:, list(POS)],
+                                       sol.separation_slacks, obs, cfg.ocp.slack_tolerance)
         broadcast = None
         if sol.success:
             self._plan = _StoredPlan(k, sol.states, sol.thrusts, ref.states)
             self._plan_seqs = self._neighbour_seqs() if self.uses_broadcasts else ()
             self._last_broadcast = b = self._broadcast(k, sol, ref)
-            broadcast = Broadcast(b.states, b.frames, b.genuine) if cfg.broadcast.enabled and cfg.out_neighbours \
-                else None
+            listeners = cfg.out_neighbours or cfg.safety_out  # the safety graph hears it too (issue 20)
+            broadcast = Broadcast(b.states, b.frames, b.genuine) if cfg.broadcast.enabled and listeners else None
         else:
             # A failed solve runs the shifted previous plan (11): counted (by the node, from the account), never raised.
             log.warning("agent %d: solve at step %d failed (%s); running the shifted plan", cfg.id, k, sol.status)
-        return self._output(k, state, decision.reason, sol, decision.deviation, ref, broadcast)
+        # the last line of defence: a conflict the solve left (or a failed solve kept) is flown clear of by braking
+        conflict = self._conflict(k, self._plan.ahead(k)) if self._plan is not None else None
+        self._braking = conflict if defence is not None and defence.braking else None
+        return self._output(k, state, decision.reason, sol, decision.deviation, ref, broadcast, report, conflict)
 
     def _output(
         self,
@@ -219,9 +269,17 @@ class Agent(Controller):
         deviation: float,
         ref: Reference | None,
         broadcast: Broadcast | None,
+        report: separation.SeparationReport | None = None,
+        conflict: separation.Conflict | None = None,
     ) -> Output:
         plan = self._plan
         control = plan.thrust(k, self.hover) if plan is not None else self.hover
+        braking = self._braking is not None and self.cfg.defence is not None
+        if braking:  # no optimiser: decelerate, away from the conflicting agent's predicted position
+            accel = separation.braking_acceleration(self.cfg.defence, state, self._braking,  # type: ignore[arg-type]
+                                                    self._pushed)
+            control = thrusts_for_acceleration(state, accel, self.cfg.airframe)
+        report = report or separation.SeparationReport()
         self._applied = (state, control)
         reference = plan.ref(k) if plan is not None else np.asarray(self.cfg.initial_state, dtype=float)
         ages = ref.plan_ages if ref is not None else ()
@@ -237,7 +295,12 @@ class Agent(Controller):
             padding_fraction=ref.padding_fraction if ref is not None else 0.0,
             deviation=deviation,
             reference=reference,
-            mode=self.mode(k),
+            mode="braking" if braking else self.mode(k),
+            separation_rows=report.rows,
+            separation_active=report.active,
+            separation_slack_m=report.slack_m,
+            margin_capped=report.capped,
+            conflict_m=conflict.distance_m if conflict is not None else -1.0,
         )
         return Output(thrust=np.array(control, dtype=float), broadcast=broadcast,
                       prediction=plan.ahead(k) if plan is not None else None, account=account)

@@ -60,7 +60,8 @@ class AgentNode:
         neighbours take its plans as newer than those of its previous life."""
         self.agent = agent
         self.ctx = ctx = agent.ctx
-        self.store = NeighbourStore(tuple(n.id for n in ctx.in_neighbours))  # the newest plan of each
+        # the newest plan of each in-neighbour and safety-graph neighbour (issue 20)
+        self.store = NeighbourStore(tuple(n.id for n in ctx.in_neighbours) + tuple(ctx.safety_in))
         self._silent_steps = round(ctx.silent_after_s / ctx.dt_s)
         self._seq = first_seq - 1
         self.rejected = 0
@@ -84,8 +85,8 @@ class AgentNode:
         self._held: dict[tuple[int, int], wire.PlanMessage] = {}
         self._k = 0
         bus.subscribe(keys.clock(), self._on_state)
-        for n in ctx.in_neighbours:
-            bus.subscribe(keys.rx(self.id, n.id), self._on_plan)
+        for src in [n.id for n in ctx.in_neighbours] + list(ctx.safety_in):
+            bus.subscribe(keys.rx(self.id, src), self._on_plan)
         if lockstep:
             bus.subscribe(keys.deliveries(), self._on_deliveries)
 
@@ -205,7 +206,7 @@ class AgentNode:
         """The control and plan messages of what the controller returned, checked (ControllerError if unusable)."""
         thrust = _array(out.thrust, (NU,), "thrust")
         msg = None
-        if out.broadcast is not None and self.ctx.out_neighbours:
+        if out.broadcast is not None and (self.ctx.out_neighbours or self.ctx.safety_out):
             b = out.broadcast
             states = _array(b.states, (None, NX), "broadcast.states")
             if not len(states):
@@ -248,6 +249,11 @@ class AgentNode:
             discarded=self.store.discarded,
             deviation=float(a.deviation) if math.isfinite(a.deviation) else -1.0,
             mode=mode,
+            separation_rows=int(a.separation_rows),
+            separation_active=int(a.separation_active),
+            separation_slack_m=float(a.separation_slack_m),
+            margin_capped=bool(a.margin_capped),
+            conflict_m=float(a.conflict_m),
         )
         return control, msg, payload
 

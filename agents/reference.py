@@ -146,8 +146,9 @@ def pad_plan(
     return np.vstack([states, pad])
 
 
-Mode = Literal["path", "waiting", "tracking", "silent", "holding"]
-MODES: tuple[Mode, ...] = ("path", "waiting", "tracking", "silent", "holding")
+# "braking": the last line of defence flies its braking manoeuvre (issue 20), told by the agent, not derived here
+Mode = Literal["path", "waiting", "tracking", "silent", "holding", "braking"]
+MODES: tuple[Mode, ...] = ("path", "waiting", "tracking", "silent", "holding", "braking")
 
 
 def neighbour_mode(k: int, plans: Sequence[Plan | None], silent_after_steps: int) -> Mode:

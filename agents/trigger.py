@@ -10,8 +10,10 @@ import numpy as np
 
 from agents.config import TriggerConfig
 
-Reason = Literal["initial", "first_plan", "deviation", "neighbour", "max_interval", "periodic"]
-REASONS: tuple[Reason, ...] = ("initial", "first_plan", "deviation", "neighbour", "max_interval", "periodic")
+# "conflict": the last line of defence (issue 20, agents/separation.py): a predicted conflict with a held plan
+Reason = Literal["initial", "first_plan", "deviation", "neighbour", "max_interval", "periodic", "conflict"]
+REASONS: tuple[Reason, ...] = ("initial", "first_plan", "deviation", "neighbour", "max_interval", "periodic",
+                               "conflict")
 
 
 @dataclass(frozen=True)

@@ -39,6 +39,9 @@ class Context:
         offset_m: e_i, the offset relative to the leader in the formation frame (m).
         in_neighbours: the agents whose broadcasts this one receives, with their offsets.
         out_neighbours: the agents that receive this one's broadcasts, with their offsets.
+        safety_in: the safety graph (issue 20): the other agents whose plans this one hears beyond its
+            in-neighbours (delivered through ``receive`` too).
+        safety_out: the agents beyond the out-neighbours that hear this one's broadcasts.
         leader_path: the leader's predefined reference path, known to every agent (Section 5).
         silent_after_s: the scenario's ``neighbour_timeout_s``: an in-neighbour heard of no longer than this is
             silent (s).
@@ -57,6 +60,8 @@ class Context:
     leader_path: LeaderPath = field(default_factory=LeaderPath)
     silent_after_s: float = 2.0
     params: Mapping[str, Any] = field(default_factory=dict)
+    safety_in: tuple[int, ...] = ()
+    safety_out: tuple[int, ...] = ()
 
     @property
     def is_leader(self) -> bool:
@@ -95,8 +100,13 @@ class Account:
         padding_fraction: the share of the reference taken from plans' padding.
         deviation: a trigger's deviation ‖ξ̄ − ξ*‖ (non-finite is recorded as −1).
         reference: ξ_i,r(k), what it tracks at this step (12); None: the measured state.
-        mode: what its reference rests on (``path``, ``waiting``, ``tracking``, ``silent``, ``holding``); None:
-            the node's reading of the delivered plans (:func:`agents.reference.neighbour_mode`).
+        mode: what its reference rests on (``path``, ``waiting``, ``tracking``, ``silent``, ``holding``), or
+            ``braking`` (the last line of defence); None: the node's reading of the delivered plans
+            (:func:`agents.reference.neighbour_mode`).
+        separation_rows: separation rows in use at this solve (issue 20). separation_active: of them, binding.
+        separation_slack_m: the largest separation slack used (m). margin_capped: a separation margin was
+            capped (the guarantee is void there).
+        conflict_m: the closest predicted approach of a conflict with a held plan (m), −1 if none.
     """
 
     reason: str | None = None
@@ -111,6 +121,11 @@ class Account:
     deviation: float = 0.0
     reference: np.ndarray | None = None
     mode: str | None = None
+    separation_rows: int = 0
+    separation_active: int = 0
+    separation_slack_m: float = 0.0
+    margin_capped: bool = False
+    conflict_m: float = -1.0
 
 
 @dataclass(frozen=True)
@@ -151,8 +166,8 @@ class Controller(abc.ABC):
         self.plans: dict[int, Plan] = {}
 
     def receive(self, plan: Plan) -> None:
-        """A plan delivered from an in-neighbour (``plan.sender``), newer than any it sent before (the node
-        discards older ones); called before the ``step`` it is delivered for."""
+        """A plan delivered from an in-neighbour or a safety-graph neighbour (``plan.sender``), newer than any it
+        sent before (the node discards older ones); called before the ``step`` it is delivered for."""
         self.plans[plan.sender] = plan
 
     @abc.abstractmethod

@@ -73,7 +73,8 @@ def context_of(cfg: AgentConfig) -> Context:
     return Context(id=cfg.id, name=cfg.controller, dt_s=cfg.dt_s, airframe=cfg.airframe,
                    initial_state=cfg.initial_state, offset_m=cfg.offset_m, in_neighbours=cfg.in_neighbours,
                    out_neighbours=cfg.out_neighbours, leader_path=cfg.leader_path,
-                   silent_after_s=cfg.silent_after_s, params=cfg.params)
+                   silent_after_s=cfg.silent_after_s, params=cfg.params, safety_in=cfg.safety_in,
+                   safety_out=cfg.safety_out)
 
 
 def make_controller(cfg: AgentConfig) -> Controller:

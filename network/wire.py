@@ -16,9 +16,10 @@ from typing import Any, ClassVar, get_type_hints
 import msgpack
 import numpy as np
 
-VERSION = 5  # 2: the control message carries the plan's prediction; 3: telemetry carries the agent's mode;
+VERSION = 6  # 2: the control message carries the plan's prediction; 3: telemetry carries the agent's mode;
 # 4: one message a step each way: the clock carries every state, the control the step's telemetry, and the
-# network learns the plans broadcast from the controls; 5: the clock carries the measured states beside the true ones
+# network learns the plans broadcast from the controls; 5: the clock carries the measured states beside the true ones;
+# 6: the control carries the separation constraint's account and the predicted conflict (issue 20)
 MAX_MESSAGE_BYTES = 1 << 20  # 1 MiB: a plan of 5 vehicles is about 7 kB
 MAX_ARRAY_ELEMENTS = 1 << 16
 MAX_STRING = 4096
@@ -138,7 +139,10 @@ class ControlMessage(Message):
         rejected: messages rejected so far. discarded: valid but not newer plans discarded so far.
         deviation: ‖ξ̄ − ξ*‖ of (7) at this step (0 when no stored plan).
         mode: what the reference rests on (``path``, ``waiting``, ``tracking``, ``silent``, ``holding``:
-            :func:`agents.reference.neighbour_mode`), "" if not told.
+            :func:`agents.reference.neighbour_mode`; ``braking``: the last line of defence), "" if not told.
+        separation_rows: separation rows in use at this solve (0 without). separation_active: of them, binding.
+        separation_slack_m: the largest separation slack used (m). margin_capped: a separation margin was capped.
+        conflict_m: the closest predicted approach of a conflict with a held plan (m), −1 if none.
     """
 
     TYPE: ClassVar[str] = "control"
@@ -161,6 +165,11 @@ class ControlMessage(Message):
     discarded: int = 0
     deviation: float = 0.0
     mode: str = ""
+    separation_rows: int = 0
+    separation_active: int = 0
+    separation_slack_m: float = 0.0
+    margin_capped: bool = False
+    conflict_m: float = -1.0
 
 
 @dataclass(frozen=True, kw_only=True)

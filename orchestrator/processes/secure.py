@@ -120,6 +120,7 @@ def run_rights(keys: KeySpace, resolved: Resolved) -> dict[Identity, Rights]:
             puts=(keys.tx(i), keys.ctrl(i)),
             # the plant's one message a step holds every vehicle's state, so every agent reads them all
             subscribes=(keys.clock(), *(keys.rx(i, n.id) for n in cfg.in_neighbours),
+                        *(keys.rx(i, src) for src in cfg.safety_in),  # the safety graph's (issue 20)
                         *((keys.deliveries(),) if lockstep else ())),
         ))
     network = Identity("network", 0)

@@ -22,7 +22,7 @@ from plant.model import POS
 logger = logging.getLogger(__name__)
 
 PAPER_BAND_M = (-0.21, 0.19)  # the paper's formation distance error range (Section 5)
-REASON_COLOURS = dict(zip(REASONS, ("C7", "C2", "C3", "C4", "C1", "C0"), strict=True))
+REASON_COLOURS = dict(zip(REASONS, ("C7", "C2", "C3", "C4", "C1", "C0", "C6"), strict=True))
 
 # file name: (title, how to read it)
 FIGURES: dict[str, tuple[str, str]] = {

@@ -44,9 +44,10 @@ REFERENCE_NAMES = tuple(f"ref_{name}" for name in STATE_NAMES)
 TIMESERIES_COLUMNS = ("step", "t_s", "vehicle", *STATE_NAMES, *THRUST_NAMES, *REFERENCE_NAMES,
                       "triggered", "reason", "mode")
 MESSAGE_COLUMNS = ("src", "dst", "seq", "sent_step", "delivered_step", "dropped", "delay_steps", "delay_ms")
-FLAG_FIELDS = ("solver_failed", "consistency_slack", "terminal_violation")
-INT_FIELDS = ("iterations", "plan_age_max", "broadcast_bytes", "rejected", "discarded")
-FLOAT_FIELDS = ("solve_ms", "plan_age_mean", "padding_fraction", "deviation")
+FLAG_FIELDS = ("solver_failed", "consistency_slack", "terminal_violation", "margin_capped")
+INT_FIELDS = ("iterations", "plan_age_max", "broadcast_bytes", "rejected", "discarded", "separation_rows",
+              "separation_active")
+FLOAT_FIELDS = ("solve_ms", "plan_age_mean", "padding_fraction", "deviation", "separation_slack_m", "conflict_m")
 EXTRA_FIELDS = FLAG_FIELDS + INT_FIELDS + FLOAT_FIELDS
 FORMAT = "edmpc-recording/1"
 
@@ -356,7 +357,8 @@ def _floats(row: dict[str, str], names: tuple[str, ...]) -> np.ndarray:
 
 def _telemetry_from_row(row: dict[str, str], k: int, vid: int, extras: dict[str, list]) -> ControlMessage:
     kinds = {**dict.fromkeys(FLAG_FIELDS, bool), **dict.fromkeys(INT_FIELDS, int)}
-    values = {n: kinds.get(n, float)(extras[n][k]) for n in EXTRA_FIELDS if extras[n][k] is not None}
+    values = {n: kinds.get(n, float)(extras[n][k]) for n in EXTRA_FIELDS  # older folders lack the newer fields
+              if extras.get(n) is not None and extras[n][k] is not None}
     return ControlMessage(
         id=vid, seq=k, k=k, triggered=row["triggered"] == "1", reason=row["reason"], mode=row.get("mode") or "",
         reference=_floats(row, REFERENCE_NAMES), thrust=_floats(row, THRUST_NAMES), **values,

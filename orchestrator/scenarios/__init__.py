@@ -21,6 +21,7 @@ from typing import Any, Literal, TypeVar
 from agents.config import (
     AgentConfig,
     BroadcastConfig,
+    DefenceConfig,
     LeaderPath,
     MeasuredLevelConfig,
     NeighbourSpec,
@@ -28,6 +29,7 @@ from agents.config import (
     Padding,
     ReferenceConfig,
     ReferenceSource,
+    SeparationConfig,
     TriggerConfig,
     TriggerKind,
 )
@@ -161,6 +163,27 @@ class DeploymentSection:
 
 
 @dataclass(frozen=True)
+class SafetySection:
+    """The safety graph beside the formation graph, the separation constraints and the last line of defence
+    (issue 20, docs/safety.md); used by the presets that switch them on (``edmpc-safe``).
+
+    Attributes:
+        graph: ``all``: every agent hears every other agent's plans (small formations); ``edges``: the directed
+            pairs listed in ``edges``. A pair that is a formation edge already is not doubled.
+        edges: safety links [src, dst] (``graph = "edges"``): dst hears src's plans, through the same emulated
+            network and delay profile as the formation links (``network.links`` may name them).
+        separation: the separation constraints' parameters (``distance_m`` is the scenario's
+            ``collision_distance_m``).
+        defence: the last line of defence's parameters (``distance_m`` is ``collision_distance_m``).
+    """
+
+    graph: Literal["all", "edges"] = "all"
+    edges: tuple[tuple[int, int], ...] = ()
+    separation: SeparationConfig = field(default_factory=SeparationConfig)
+    defence: DefenceConfig = field(default_factory=DefenceConfig)
+
+
+@dataclass(frozen=True)
 class ControllerPreset:
     """A controller of the scenario: EDMPC, DMPC, the decoupled control and the presets beyond the paper are one
     MPC under different settings (``kind = "edmpc"``); any other ``kind`` is a controller of its own.
@@ -178,6 +201,10 @@ class ControllerPreset:
         bridged_losses: how many lost broadcasts in a row the padding bridges: a plan covers
             [t_k, t_k + (1 + bridged_losses) H_max + τ̄] (0: up to the next broadcast's arrival, SPEC 2).
         disturbance_steps: the OCP's ``disturbance_steps`` for this preset (None: the scenario's ``ocp``).
+        safety_graph: hear the plans of the safety graph's agents too (``safety.graph``), and send to them.
+        separation: the separation constraints on every held plan of another agent (``safety.separation``).
+        conflict_trigger: solve at once on a predicted conflict with a held plan (reason ``conflict``).
+        braking: fly the braking manoeuvre while the solve leaves a conflict (mode ``braking``).
     """
 
     kind: str = "edmpc"
@@ -191,6 +218,10 @@ class ControllerPreset:
     measured_level: MeasuredLevelConfig | None = None
     bridged_losses: int = 0
     disturbance_steps: int | None = None
+    safety_graph: bool = False
+    separation: bool = False
+    conflict_trigger: bool = False
+    braking: bool = False
 
     def __post_init__(self) -> None:
         check(self.bridged_losses >= 0, "bridged_losses", f"must be >= 0, got {self.bridged_losses}")
@@ -231,6 +262,7 @@ class Scenario:
     realtime: RealtimeSection = field(default_factory=RealtimeSection)
     px4: Px4Config = field(default_factory=Px4Config)
     deployment: DeploymentSection = field(default_factory=DeploymentSection)
+    safety: SafetySection = field(default_factory=SafetySection)
 
     def __post_init__(self) -> None:
         check(self.duration_s > 0, "duration_s", f"must be positive, got {self.duration_s}")
@@ -253,12 +285,16 @@ class Scenario:
         check(len(leaders) == 1, "topology.edges", f"exactly one vehicle must have no in-neighbour, got {leaders}")
         for n, g in enumerate(self.disturbance.gusts):
             check(g.vehicle in ids, f"disturbance.gusts.{n}.vehicle", f"{g.vehicle} is not a vehicle id")
+        for n, (src, dst) in enumerate(self.safety.edges):
+            check(src in ids and dst in ids, f"safety.edges.{n}", f"[{src}, {dst}] names an unknown vehicle")
+            check(src != dst, f"safety.edges.{n}", f"[{src}, {dst}] is a self-loop")
+        known = set(self.topology.edges) | set(safety_edges(self))  # the links a preset may run on
         for n, link in enumerate(self.network.links):
-            check((link.src, link.dst) in self.topology.edges, f"network.links.{n}",
-                  f"{link.src}->{link.dst} is not an edge of the topology")
+            check((link.src, link.dst) in known, f"network.links.{n}",
+                  f"{link.src}->{link.dst} is not an edge of the topology or of the safety graph")
         profiles = [(self.network.profile, "network.profile"),
                     *((link.profile, f"network.links.{n}.profile") for n, link in enumerate(self.network.links))]
-        edges = {tuple(e) for e in self.topology.edges}
+        edges = {tuple(e) for e in known}
         for text, name in profiles:
             for law in parse_profile(text, name).outages:
                 unknown = sorted(law.named_links() - edges)
@@ -282,6 +318,15 @@ class Scenario:
     def leader_id(self) -> int:
         """The vehicle with no in-neighbour."""
         return next(v.id for v in self.vehicles if not any(dst == v.id for _, dst in self.topology.edges))
+
+
+def safety_edges(sc: Scenario) -> tuple[tuple[int, int], ...]:
+    """The safety graph's links that are not formation edges (``safety.graph``), in (src, dst) order."""
+    ids = sorted(v.id for v in sc.vehicles)
+    pairs = [(i, j) for i in ids for j in ids if i != j] if sc.safety.graph == "all" else \
+        sorted({(int(s), int(d)) for s, d in sc.safety.edges})
+    formation = {tuple(e) for e in sc.topology.edges}
+    return tuple(e for e in pairs if e not in formation)
 
 
 def router_of(sc: Scenario) -> dict[int, int]:
@@ -432,7 +477,9 @@ def resolve(sc: Scenario) -> Resolved:
     preset = sc.controllers[sc.controller]
     airframe = load_airframe(sc.airframe)
     overrides = {(o.src, o.dst): o.profile for o in sc.network.links}
-    links = tuple(LinkSpec(src, dst, overrides.get((src, dst), sc.network.profile)) for src, dst in sc.topology.edges)
+    safety = safety_edges(sc) if preset.safety_graph else ()  # issue 20: beside the formation graph
+    links = tuple(LinkSpec(src, dst, overrides.get((src, dst), sc.network.profile))
+                  for src, dst in (*sc.topology.edges, *safety))
     tau_max = max((parse_profile(link.profile).bounds()[1] for link in links), default=1)
     trigger = _within("trigger", lambda: TriggerConfig(kind=preset.trigger, measured=preset.measured_level,
                                                        **to_mapping(sc.trigger)))
@@ -441,6 +488,12 @@ def resolve(sc: Scenario) -> Resolved:
     reference = ReferenceConfig(source=preset.reference, **to_mapping(sc.reference))
     ocp = sc.ocp if preset.disturbance_steps is None else _within(
         "ocp", lambda: dataclasses.replace(sc.ocp, disturbance_steps=preset.disturbance_steps))
+    if preset.separation:
+        separation = dataclasses.replace(sc.safety.separation, distance_m=sc.collision_distance_m)
+        ocp = _within("safety", lambda: dataclasses.replace(ocp, separation=separation))
+    defence = dataclasses.replace(sc.safety.defence, distance_m=sc.collision_distance_m,
+                                  conflict_trigger=preset.conflict_trigger, braking=preset.braking) \
+        if preset.conflict_trigger or preset.braking else None
     offsets = {v.id: v.offset_m for v in sc.vehicles}
     agents = []
     for v in sorted(sc.vehicles, key=lambda v: v.id):
@@ -466,6 +519,10 @@ def resolve(sc: Scenario) -> Resolved:
                 kind=preset.kind,
                 params=preset.params,
                 step_timeout_s=preset.step_timeout_s,
+                safety_in=tuple(src for src, dst in safety if dst == v.id),
+                safety_out=tuple(dst for src, dst in safety if src == v.id),
+                neighbour_consistency_m=sc.ocp.consistency_bound_m if preset.consistency else None,
+                defence=defence,
             ))
     plant = PlantConfig(
         backend=sc.plant,
@@ -493,7 +550,7 @@ def resolve(sc: Scenario) -> Resolved:
         offsets_m=offsets,
         leader_path=sc.leader_path,
         frame_min_speed_mps=sc.reference.frame_min_speed_mps,
-        links=sc.topology.edges,
+        links=tuple(sc.topology.edges) + safety,
         keeping_from_s=sc.keeping_from_s,
         separation_from_s=sc.separation_from_s,
         collision_distance_m=sc.collision_distance_m,

@@ -1,0 +1,201 @@
+"""Separation from the other agents' held plans (issue 20): the OCP's rows, their margin, the conflict test, braking."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from agents import separation as sep
+from agents.config import DefenceConfig, OcpConfig, SeparationConfig, SolverConfig
+from agents.ocp import LocalOcp
+from agents.reference import Plan
+from plant.model import load_airframe
+
+pytestmark = pytest.mark.unit
+AF = load_airframe("paper")
+N = 25
+CFG = SeparationConfig(steps=10, slots=2)
+
+
+def _plan(sender: int, k: int, positions: np.ndarray) -> Plan:
+    states = np.zeros((len(positions), 12))
+    states[:, [0, 2, 4]] = positions
+    return Plan(sender, 1, k, states, np.repeat(np.eye(3)[None], len(positions), axis=0), len(positions))
+
+
+def _line(start: np.ndarray, velocity: np.ndarray, n: int, dt: float = 0.2) -> np.ndarray:
+    return start + np.arange(n)[:, None] * dt * velocity
+
+
+def test_the_margin_grows_with_age_and_is_capped_and_counted() -> None:
+    young, capped_young = sep.radius(CFG, 0, 0.2, None)
+    old, capped_old = sep.radius(CFG, 200, 0.2, None)
+    assert young[0] == pytest.approx(CFG.distance_m + CFG.margin_m + CFG.age_growth_mps * 0.2)
+    assert np.all(np.diff(young) > 0) and not capped_young
+    assert np.allclose(old, CFG.distance_m + CFG.max_margin_m) and capped_old
+
+
+def test_the_consistency_bound_limits_the_drift() -> None:
+    r, capped = sep.radius(CFG, 200, 0.2, 0.01)  # (10) with Δ_j = 1 cm: the age no longer matters
+    assert np.allclose(r, CFG.distance_m + CFG.margin_m + 0.01) and not capped
+
+
+def test_obstacles_are_the_nearest_within_the_radius() -> None:
+    own = np.zeros((CFG.steps, 3))
+    plans = [_plan(j, 0, np.tile([d, 0.0, 0.0], (30, 1))) for j, d in ((2, 2.0), (3, 1.0), (4, 5.0), (5, 0.6))]
+    found = sep.obstacles(CFG, 0, plans, own, 0.2, None)
+    assert [o.sender for o in found] == [5, 3]  # 4 is beyond radius_m, 2 lost on slots = 2
+
+
+def test_the_half_plane_implies_the_ball() -> None:
+    rng = np.random.default_rng(1)
+    own = rng.normal(size=(CFG.steps, 3))
+    obs = [sep.Obstacle(2, rng.normal(size=(CFG.steps, 3)), np.full(CFG.steps, 0.5), False)]
+    block = sep.parameters(CFG, own, obs).reshape(CFG.steps, CFG.slots, sep.ROW)
+    for _ in range(2000):  # any point that satisfies n·(p − q) ≥ r lies at least r from q
+        p = rng.normal(size=3) * 2
+        s = rng.integers(CFG.steps)
+        n, q, r = block[s, 0, 0:3], block[s, 0, 3:6], block[s, 0, 6]
+        if n @ (p - q) >= r:
+            assert np.linalg.norm(p - q) >= r - 1e-12
+    assert np.all(block[:, 1] == 0)  # the unused slot: the row reads σ ≥ 0
+
+
+@pytest.fixture(scope="module")
+def ocp() -> LocalOcp:
+    solver = SolverConfig(name="sqp-hpipm", max_iter=50, jit=False)
+    return LocalOcp(OcpConfig(separation=CFG, solver=solver), AF, 0.2, 2)
+
+
+def _hover(x: float, z: float = 5.0) -> np.ndarray:
+    ref = np.zeros((N + 1, 12))
+    ref[:, 0], ref[:, 4] = x, z
+    return ref
+
+
+def _solve(ocp: LocalOcp, x0: np.ndarray, ref: np.ndarray, others: list[Plan]):
+    guess = ocp.initial_guess(x0)
+    own = guess[0][1:CFG.steps + 1][:, [0, 2, 4]]
+    obs = sep.obstacles(CFG, 0, others, own, 0.2, None)
+    block = sep.parameters(CFG, own, obs)
+    sol = ocp.solve(x0, ref, np.zeros((N + 1, 3)), np.zeros(N + 1), guess, separation=block)
+    return sol, block, obs
+
+
+def test_without_obstacles_the_rows_change_nothing(ocp: LocalOcp) -> None:
+    plain = LocalOcp(OcpConfig(solver=dataclasses.replace(ocp.cfg.solver)), AF, 0.2, 2)
+    x0, ref = _hover(0.0)[0], _hover(1.0)
+    a, _, _ = _solve(ocp, x0, ref, [])
+    b = plain.solve(x0, ref, np.zeros((N + 1, 3)), np.zeros(N + 1), plain.initial_guess(x0))
+    assert a.success and b.success
+    np.testing.assert_allclose(a.states, b.states, atol=1e-5)
+    assert np.all(a.separation_slacks <= 1e-6)
+
+
+def test_the_plan_keeps_clear_of_a_held_plan_in_its_way(ocp: LocalOcp) -> None:
+    # the reference is 1 m along x; another agent hovers half way: without the rows the plan runs through it
+    x0, ref = _hover(0.0)[0], _hover(1.0)
+    other = _plan(2, 0, np.tile([0.5, 0.0, 5.0], (40, 1)))
+    sol, block, obs = _solve(ocp, x0, ref, [other])
+    assert sol.success and len(obs) == 1
+    d = np.linalg.norm(sol.states[1:CFG.steps + 1][:, [0, 2, 4]] - obs[0].positions, axis=1)
+    assert np.all(d >= obs[0].radius_m - 1e-3)
+    rep = sep.report(CFG, block, sol.states[1:CFG.steps + 1][:, [0, 2, 4]], sol.separation_slacks, obs, 1e-4)
+    assert rep.rows == CFG.steps and rep.slack_m == 0.0
+
+
+def test_an_infeasible_separation_uses_the_counted_slack(ocp: LocalOcp) -> None:
+    # the other agent's plan sits on the own start: no plan can be 0.44 m away at the first stage
+    x0 = _hover(0.0)[0]
+    other = _plan(2, 0, np.tile([0.05, 0.0, 5.0], (40, 1)))
+    sol, block, obs = _solve(ocp, x0, _hover(0.0), [other])
+    assert sol.success
+    rep = sep.report(CFG, block, sol.states[1:CFG.steps + 1][:, [0, 2, 4]], sol.separation_slacks, obs, 1e-4)
+    assert rep.slack_m > 0 and rep.active > 0
+
+
+def test_a_conflict_is_the_closest_predicted_approach_below_the_distance() -> None:
+    cfg = DefenceConfig(distance_m=0.4, lookahead_steps=10)
+    own = _line(np.zeros(3), np.array([1.0, 0, 0]), 12)
+    head_on = _plan(3, 0, _line(np.array([2.4, 0, 0]), np.array([-1.0, 0, 0]), 30))
+    clear = _plan(4, 0, _line(np.array([0, 2.0, 0]), np.array([1.0, 0, 0]), 30))
+    c = sep.predicted_conflict(cfg, 0, own, [clear, head_on])
+    assert c is not None and c.sender == 3 and c.step == 6 and c.distance_m == pytest.approx(0.0, abs=1e-9)
+    assert sep.predicted_conflict(cfg, 0, own, [clear]) is None
+    assert sep.predicted_conflict(dataclasses.replace(cfg, lookahead_steps=3), 0, own, [head_on]) is None
+
+
+def test_braking_opposes_the_velocity_and_points_away() -> None:
+    cfg = DefenceConfig(brake_gain=2.0, away_accel_mps2=1.0, max_accel_mps2=100.0)
+    state = np.zeros(12)
+    state[1] = 1.0  # 1 m/s along x, towards the other agent at x = 0.3
+    c = sep.Conflict(3, 5, 0.3, np.array([0.3, 0.0, 0.0]))
+    np.testing.assert_allclose(sep.braking_acceleration(cfg, state, c), [-3.0, 0.0, 0.0])
+    capped = sep.braking_acceleration(dataclasses.replace(cfg, max_accel_mps2=1.5), state, c)
+    assert np.linalg.norm(capped) == pytest.approx(1.5)
+
+
+# --- the preset, the safety graph and the closed loop ---------------------------------------------------------
+
+from common.config import ConfigError  # noqa: E402
+from orchestrator.scenarios import load_scenario, resolve  # noqa: E402
+
+
+def test_edmpc_safe_switches_on_every_part_and_the_other_presets_none() -> None:
+    r = resolve(load_scenario("paper", controller="edmpc-safe"))
+    leader = r.agents[0]
+    assert leader.safety_in == (2, 3, 4, 5)  # the leader hears its followers
+    a4 = r.agents[3]  # 2 -> 4 is a formation edge, 4 -> 2 a safety link
+    assert a4.safety_in == (1, 3, 5) and a4.safety_out == (1, 2, 3, 5)
+    assert leader.ocp.separation is not None and leader.ocp.separation.distance_m == 0.4
+    assert leader.defence is not None and leader.defence.conflict_trigger and leader.defence.braking
+    assert leader.neighbour_consistency_m == 3.58
+    links = {(link.src, link.dst) for link in r.network.links}
+    assert len(links) == 20 and set(r.info.links) == links  # listed and recorded like the formation links
+    for name in ("edmpc", "dmpc", "decoupled", "edmpc-measured"):
+        other = resolve(load_scenario("paper", controller=name))
+        assert len(other.network.links) == 4 and other.info.links == other.scenario.topology.edges
+        assert all(a.safety_in == () and a.ocp.separation is None and a.defence is None for a in other.agents)
+
+
+def test_each_part_is_its_own_switch_and_a_scenario_can_name_the_safety_links() -> None:
+    sets = ("controllers.edmpc-safe.braking=false", "controllers.edmpc-safe.separation=false",
+            'safety.graph="edges"', "safety.edges=[[4, 5], [5, 4]]",
+            'network.links=[{src = 4, dst = 5, profile = "constant:tau=2"}]')
+    r = resolve(load_scenario("paper", sets, controller="edmpc-safe"))
+    a4 = r.agents[3]
+    assert a4.safety_in == (5,) and a4.ocp.separation is None
+    assert a4.defence is not None and a4.defence.conflict_trigger and not a4.defence.braking
+    profiles = {(link.src, link.dst): link.profile for link in r.network.links}
+    assert profiles[(4, 5)] == "constant:tau=2" and profiles[(5, 4)] == "uniform:min=1,max=4"
+
+
+@pytest.mark.parametrize("assignment, field", [
+    ("safety.edges=[[4, 9]]", "safety.edges.0"),
+    ("safety.edges=[[4, 4]]", "safety.edges.0"),
+    ("safety.separation.steps=25", "safety.separation.steps"),
+    ("safety.separation.max_margin_m=0.01", "safety.separation.max_margin_m"),
+    ("safety.defence.lookahead_steps=0", "safety.defence.lookahead_steps"),
+])
+def test_bad_safety_values_name_the_field(assignment: str, field: str) -> None:
+    with pytest.raises(ConfigError) as exc:
+        resolve(load_scenario("paper", (assignment,), controller="edmpc-safe"))
+    assert exc.value.field == field, str(exc.value)
+
+
+@pytest.mark.closed_loop
+def test_the_fly_in_keeps_clear_with_edmpc_safe_and_not_without() -> None:
+    from orchestrator.processes.harness import run_in_memory
+    from orchestrator.results.metrics import compute_metrics
+
+    def run(controller: str) -> dict:
+        sc = load_scenario("paper", ("separation_from_s=0",), controller=controller, duration_s=8.0)
+        return compute_metrics(run_in_memory(resolve(sc)))
+
+    without, safe = run("edmpc-measured"), run("edmpc-safe")
+    assert without["near_misses"] > 0  # the fly-in of Table 2's starts comes within 0.4 m
+    assert safe["near_misses"] == 0 and safe["min_separation_m"] >= 0.4
+    c = safe["safety"]["constraint"]
+    assert c["solves"] > 0 and c["active_rows"] > 0
