@@ -127,6 +127,38 @@ def test_near_misses_count_episodes_inside_the_separation_window() -> None:
     assert m["min_separation_m"] == pytest.approx(0.3)
 
 
+def test_safety_per_pair_closest_approach_time_within_twice_and_constraint_activity() -> None:
+    info = make_info(steps=60, ids=(1, 2, 3), separation_from_s=0.0)
+    states = np.zeros((61, 3, 12))
+    d12 = np.ones(61)
+    d12[30:33] = 0.3  # one near miss of 1-2, at 6.0 s closest
+    d12[30] = 0.25
+    d12[40:45] = 0.7  # within 2 x 0.4 m, not a near miss
+    states[:, 1, 0] = d12
+    states[:, 2, 2] = 5.0  # 3 far from both
+    rows = np.zeros((60, 3), dtype=int)
+    rows[10, 1] = rows[20, 1] = 40
+    active = np.zeros((60, 3), dtype=int)
+    active[20, 1] = 3
+    slack = np.zeros((60, 3))
+    slack[20, 1] = 0.05
+    conflict = np.full((60, 3), -1.0)
+    conflict[31:33, 1] = 0.3
+    triggered = rows > 0
+    mode = np.full((60, 3), "tracking", dtype=object)
+    mode[32, 1] = "braking"
+    m = compute_metrics(build(info, states, separation_rows=rows, separation_active=active,
+                              separation_slack_m=slack, conflict_m=conflict, triggered=triggered, mode=mode))
+    s = m["safety"]
+    assert s["per_pair"]["1-2"] == {"closest_m": pytest.approx(0.25), "closest_at_s": pytest.approx(6.0),
+                                    "near_misses": 1, "within_2x_s": pytest.approx(8 * DT)}
+    assert s["per_pair"]["1-3"]["near_misses"] == 0 and s["per_pair"]["1-3"]["within_2x_s"] == 0.0
+    assert s["within_2x_s"] == pytest.approx(8 * DT)
+    assert s["constraint"] == {"solves": 2, "rows": 80, "active_rows": 3, "slack_solves": 1,
+                               "slack_max_m": pytest.approx(0.05), "margin_capped_solves": 0}
+    assert s["conflict_steps"] == 2 and s["braking_steps"] == 1
+
+
 def test_age_of_information_delays_and_silent_links() -> None:
     info = make_info(steps=12, ids=(1, 2, 3), neighbour_timeout_s=1.2)
     records = [
@@ -171,7 +203,8 @@ def test_per_agent_triggers_ages_and_padding() -> None:
     m = compute_metrics(rec)
     a = m["per_agent"]["2"]
     assert a["solves"] == 4 and a["broadcasts"] == 4 and a["bytes_sent"] == 400
-    reasons = {"initial": 1, "first_plan": 0, "deviation": 1, "neighbour": 0, "max_interval": 2, "periodic": 0}
+    reasons = {"initial": 1, "first_plan": 0, "deviation": 1, "neighbour": 0, "max_interval": 2, "periodic": 0,
+               "conflict": 0}
     assert a["trigger_reasons"] == reasons
     assert a["inter_event_steps"] == {"min": 3, "median": 7.0, "max": 7}
     assert a["plan_age_steps"] == {"mean": pytest.approx(1.5), "max": 3}

@@ -21,7 +21,12 @@ rounded. Conventions where SPEC leaves room:
 - ``near_misses`` counts episodes: a pair closer than ``collision_distance_m`` over consecutive steps counts
   once, within the window t ≥ ``separation_from_s`` of ``min_separation_m``;
 - ``nan_count``: state (0..n), thrust and reference (0..n−1) values that are not finite, missing ones
-  included.
+  included;
+- ``safety`` (issue 20, docs/safety.md), over the window of ``min_separation_m``: per pair ``closest_m``,
+  ``closest_at_s``, ``near_misses`` (episodes) and ``within_2x_s`` (time closer than 2 × ``collision_distance_m``);
+  ``within_2x_s`` of the run (any pair); ``constraint``: the separation rows' solves, rows, binding rows, solves
+  that used their slack and its largest value, solves whose margin was capped; ``conflict_steps`` (a conflict with
+  a held plan predicted) and ``braking_steps`` (the braking manoeuvre flown), over the whole run.
 """
 
 from __future__ import annotations
@@ -216,17 +221,66 @@ def network_metrics(rec: Recording, agents_total: dict[str, Any]) -> dict[str, A
     }
 
 
-def separation_metrics(rec: Recording) -> tuple[float | None, int]:
-    """``min_separation_m`` and ``near_misses`` (episodes) over t ≥ separation_from_s."""
+def pair_distances(rec: Recording) -> tuple[list[tuple[int, int]], np.ndarray, int]:
+    """The vehicle pairs (ids), their distances (steps k0..n, pairs) (m) and k0, the first step of the window
+    t ≥ separation_from_s."""
     n, k0 = rec.steps_recorded, first_step(rec, rec.info.separation_from_s)
     pos = rec.states[k0 : n + 1][:, :, list(POS)]
+    ids = rec.info.vehicle_ids
     pairs = list(combinations(range(pos.shape[1]), 2))
-    if not pairs or not len(pos):
+    dist = np.stack([np.linalg.norm(pos[:, i] - pos[:, j], axis=1) for i, j in pairs], axis=1) \
+        if pairs and len(pos) else np.zeros((len(pos), len(pairs)))
+    return [(ids[i], ids[j]) for i, j in pairs], dist, k0
+
+
+def _episodes(close: np.ndarray) -> int:
+    """Runs of True along axis 0 (each pair's consecutive close steps count once), summed."""
+    return int(close[0].sum() + (close[1:] & ~close[:-1]).sum()) if len(close) else 0
+
+
+def separation_metrics(rec: Recording) -> tuple[float | None, int]:
+    """``min_separation_m`` and ``near_misses`` (episodes) over t ≥ separation_from_s."""
+    pairs, dist, _ = pair_distances(rec)
+    if not pairs or not len(dist):
         return None, 0
-    dist = np.stack([np.linalg.norm(pos[:, i] - pos[:, j], axis=1) for i, j in pairs], axis=1)
-    close = dist < rec.info.collision_distance_m
-    episodes = int(close[0].sum() + (close[1:] & ~close[:-1]).sum())
-    return _stat(dist, np.min), episodes
+    return _stat(dist, np.min), _episodes(dist < rec.info.collision_distance_m)
+
+
+def safety_metrics(rec: Recording) -> dict[str, Any]:
+    """The ``safety`` object (module docstring): per-pair closest approach, near misses and time within 2 ×
+    the collision distance; the separation constraint's activity and slack; conflicts and braking."""
+    info, n = rec.info, rec.steps_recorded
+    pairs, dist, k0 = pair_distances(rec)
+    finite = np.where(np.isfinite(dist), dist, np.inf)
+    near = finite < 2 * info.collision_distance_m
+    per_pair = {}
+    for c, (a, b) in enumerate(pairs):
+        k = int(np.argmin(finite[:, c])) if len(finite) else 0
+        per_pair[f"{a}-{b}"] = {
+            "closest_m": _stat(dist[:, c], np.min),
+            "closest_at_s": (k0 + k) * info.dt_s if len(finite) and np.isfinite(finite[k, c]) else None,
+            "near_misses": _episodes(finite[:, c:c + 1] < info.collision_distance_m),
+            "within_2x_s": float(near[:, c].sum() * info.dt_s),
+        }
+    tel, seen = rec.telemetry, rec.telemetry_seen[:n]
+    solved = rec.triggered[:n] & seen
+    rows = np.nan_to_num(tel["separation_rows"][:n])
+    with_rows = solved & (rows > 0)
+    slack = np.nan_to_num(tel["separation_slack_m"][:n])
+    return {
+        "per_pair": per_pair,
+        "within_2x_s": float(near.any(axis=1).sum() * info.dt_s) if pairs else 0.0,
+        "constraint": {
+            "solves": int(with_rows.sum()),
+            "rows": int(rows[with_rows].sum()),
+            "active_rows": int(np.nan_to_num(tel["separation_active"][:n])[with_rows].sum()),
+            "slack_solves": int((with_rows & (slack > 0)).sum()),
+            "slack_max_m": float(slack[with_rows].max(initial=0.0)),
+            "margin_capped_solves": int((with_rows & (np.nan_to_num(tel["margin_capped"][:n]) > 0)).sum()),
+        },
+        "conflict_steps": int((seen & (np.nan_to_num(tel["conflict_m"][:n], nan=-1.0) >= 0)).sum()),
+        "braking_steps": int((rec.modes[:n] == "braking").sum()),
+    }
 
 
 def _p95(v: np.ndarray) -> float:
@@ -299,6 +353,7 @@ def compute_metrics(rec: Recording) -> dict[str, Any]:
             np.sum((thrust < info.thrust_min_n - 1e-6) | (thrust > info.thrust_max_n + 1e-6))
         ),
         "nan_count": nan_count(rec),
+        "safety": safety_metrics(rec),
         "diverged": bool(keeping.size and keeping.max() > info.divergence_m),
         "faults": {"restarts": [{**r, "recovered_after_steps": recovery_steps(fe, r["died_step"], info)}
                                 for r in rec.restarts]},

@@ -89,10 +89,29 @@ def _safety_and_timing(m: dict[str, Any]) -> list[str]:
         "## Separation and sanity", "",
         *_table(["min separation (m)", "near misses", "thrust bound violations", "NaN values", "diverged"],
                 safety),
+        *_pairs(m),
         "## Timing (wall clock)", "",
         f"wall {_fmt(t['wall_s'])} s, start-up {_fmt(t['startup_s'])} s, "
         f"transport {_fmt(t['transport_ms_per_step'])} ms per step.", "",
         *_table(["agent", "solve ms median / p95 / max"], solve),
+    ]
+
+
+def _pairs(m: dict[str, Any]) -> list[str]:
+    """The ``safety`` object (issue 20): closest approach per pair, time within 2 × the collision distance, the
+    separation constraint's activity and slack, conflicts and braking (docs/safety.md)."""
+    s = m.get("safety")
+    if s is None:  # metrics of a folder older than the object
+        return []
+    rows = [[pair, p["closest_m"], p["closest_at_s"], p["near_misses"], p["within_2x_s"]]
+            for pair, p in sorted(s["per_pair"].items(), key=lambda item: item[1]["closest_m"] or float("inf"))]
+    c = s["constraint"]
+    return [
+        *_table(["pair", "closest (m)", "at (s)", "near misses", "within 2x collision distance (s)"], rows),
+        f"Some pair within 2x the collision distance for {_fmt(s['within_2x_s'])} s. Separation constraint: "
+        f"{c['solves']} solves with {c['rows']} rows, {c['active_rows']} binding; slack used in {c['slack_solves']} "
+        f"solves (largest {_fmt(c['slack_max_m'])} m); margin capped in {c['margin_capped_solves']} solves. "
+        f"Conflicts predicted on {s['conflict_steps']} agent-steps, braking flown on {s['braking_steps']}.", "",
     ]
 
 
@@ -161,6 +180,8 @@ def write_comparison(out_dir: Path, runs: dict[str, tuple[Recording, dict[str, A
         rows.append([key, *(m["totals"][key] for m in metrics.values())])
     for key in ("min_separation_m", "near_misses", "diverged"):
         rows.append([key, *(m[key] for m in metrics.values())])
+    rows.append(["within 2x collision distance (s)",
+                 *(m.get("safety", {}).get("within_2x_s") for m in metrics.values())])
     lines = ["# Comparison", "", *_table(["", *metrics], rows), *_fraction(runs),
              *_figures(COMPARISON_FIGURES)]
     path = out_dir / "comparison.md"
