@@ -148,7 +148,7 @@ class Conflict:
 
     Attributes:
         sender: the other agent. step: the absolute step of the closest approach. distance_m: its distance (m).
-        position: (3,) the other agent's predicted position there (m).
+        position: (3,) the other agent's predicted position now, at step k (m).
         velocity: (3,) the other agent's predicted velocity now (m/s).
     """
 
@@ -173,14 +173,14 @@ def predicted_conflict(cfg: DefenceConfig, k: int, own: np.ndarray, plans: list[
         d = np.linalg.norm(own[:m] - q, axis=1)
         i = int(np.argmin(d))
         if d[i] < cfg.distance_m and (worst is None or d[i] < worst.distance_m):
-            worst = Conflict(plan.sender, int(steps[i]), float(d[i]), q[i].copy(), states[0, list(VEL)].copy())
+            worst = Conflict(plan.sender, int(steps[i]), float(d[i]), q[0].copy(), states[0, list(VEL)].copy())
     return worst
 
 
 def braking_acceleration(cfg: DefenceConfig, state: np.ndarray, conflict: Conflict,
                          disturbance_mps2: np.ndarray | None = None) -> np.ndarray:
     """The braking manoeuvre's acceleration (m/s², 3), along n, the unit vector from the conflicting agent's
-    predicted position to the own: ``away_accel_mps2`` plus ``brake_gain`` × the closing speed
+    predicted position now to the own position: ``away_accel_mps2`` plus ``brake_gain`` × the closing speed
     c = −(v − v_j)·n where positive (the approach is braked, the motion across it is kept: a vehicle that
     flees ahead of the other keeps fleeing), minus the disturbance's acceleration seen over the last step (None:
     none), clipped to ``max_accel_mps2``."""

@@ -19,9 +19,11 @@ N = 25
 CFG = SeparationConfig(steps=10, slots=2)
 
 
-def _plan(sender: int, k: int, positions: np.ndarray) -> Plan:
+def _plan(sender: int, k: int, positions: np.ndarray, velocity: np.ndarray | None = None) -> Plan:
     states = np.zeros((len(positions), 12))
     states[:, [0, 2, 4]] = positions
+    if velocity is not None:
+        states[:, [1, 3, 5]] = velocity
     return Plan(sender, 1, k, states, np.repeat(np.eye(3)[None], len(positions), axis=0), len(positions))
 
 
@@ -119,10 +121,12 @@ def test_an_infeasible_separation_uses_the_counted_slack(ocp: LocalOcp) -> None:
 def test_a_conflict_is_the_closest_predicted_approach_below_the_distance() -> None:
     cfg = DefenceConfig(distance_m=0.4, lookahead_steps=10)
     own = _line(np.zeros(3), np.array([1.0, 0, 0]), 12)
-    head_on = _plan(3, 0, _line(np.array([2.4, 0, 0]), np.array([-1.0, 0, 0]), 30))
+    head_on = _plan(3, 0, _line(np.array([2.4, 0, 0]), np.array([-1.0, 0, 0]), 30), np.array([-1.0, 0, 0]))
     clear = _plan(4, 0, _line(np.array([0, 2.0, 0]), np.array([1.0, 0, 0]), 30))
     c = sep.predicted_conflict(cfg, 0, own, [clear, head_on])
     assert c is not None and c.sender == 3 and c.step == 6 and c.distance_m == pytest.approx(0.0, abs=1e-9)
+    np.testing.assert_allclose(c.position, [2.4, 0, 0])  # where it is now: the braking law flies away from it
+    np.testing.assert_allclose(c.velocity, [-1.0, 0, 0])
     assert sep.predicted_conflict(cfg, 0, own, [clear]) is None
     assert sep.predicted_conflict(dataclasses.replace(cfg, lookahead_steps=3), 0, own, [head_on]) is None
 
