@@ -84,7 +84,10 @@ def test_edmpc_measured_keeps_the_formation_on_a_quarter_of_dmpcs_broadcasts() -
     shape = m["formation"]["shape_error_max_m"]
     assert shape <= 0.07 and shape <= c["formation"]["shape_error_max_m"]
     assert m["totals"]["broadcasts"] <= 0.25 * d["totals"]["broadcasts"]
-    assert m["near_misses"] == 0 and m["nan_count"] == 0 and m["totals"]["solver_failures"] == 0
+    # counted from t = 0 (issue 20) its fly-in from Table 2's starts comes within 0.4 m: edmpc-safe keeps clear
+    # (tests/test_separation.py); every near miss is in the fly-in
+    assert all(p["closest_at_s"] < 5.0 for p in m["safety"]["per_pair"].values() if p["near_misses"])
+    assert m["nan_count"] == 0 and m["totals"]["solver_failures"] == 0
     assert m["totals"]["trigger_reasons"]["neighbour"] == 0  # calm flight moves no reference that far
 
 
