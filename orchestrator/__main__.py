@@ -92,7 +92,8 @@ def _parser() -> argparse.ArgumentParser:
     # stress and bench live in their own modules: each adds its arguments and runs its command
     for name, help_ in (("stress", "sweep delay profiles, loss and any scenario field; write stress.csv/md/png"),
                         ("bench", "measure solver, run, scaling and transport speed against the targets"),
-                        ("soak", "a long realtime run watched from outside: memory and queue lengths over time")):
+                        ("soak", "a long realtime run watched from outside: memory and queue lengths over time"),
+                        ("safety", "the separation table of issue 20 (docs/safety.md) on the in-memory harness")):
         module = importlib.import_module(f"orchestrator.experiments.{name}")
         module.add_arguments(sub.add_parser(name, help=help_, description=module.__doc__))
     return parser
@@ -211,7 +212,8 @@ def _module_command(name: str) -> Callable[[argparse.Namespace], int]:
 
 
 COMMANDS = {"up": cmd_up, "compare": cmd_compare, "report": cmd_report,
-            "stress": _module_command("stress"), "bench": _module_command("bench"), "soak": _module_command("soak")}
+            "stress": _module_command("stress"), "bench": _module_command("bench"), "soak": _module_command("soak"),
+            "safety": _module_command("safety")}
 
 
 def main(argv: list[str] | None = None) -> int:
