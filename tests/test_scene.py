@@ -63,7 +63,8 @@ def test_the_channels_and_their_schemas(run_folder: tuple[Path, Recording]) -> N
     assert channels == {
         "/tf": "foxglove.FrameTransforms", "/vehicles": "foxglove.SceneUpdate", "/reference": "foxglove.SceneUpdate",
         "/plans": "foxglove.SceneUpdate", "/links": "edmpc.LinkMessage", "/triggers": "edmpc.Trigger",
-        "/formation": "edmpc.FormationErrors", **{f"/vehicle/{v}/pose": "foxglove.PoseInFrame" for v in ids},
+        "/formation": "edmpc.FormationErrors", "/conflicts": "foxglove.SceneUpdate",
+        **{f"/vehicle/{v}/pose": "foxglove.PoseInFrame" for v in ids},
         **{f"/vehicle/{v}/state": "edmpc.VehicleState" for v in ids},
     }
     assert json.loads(metadata["manifest"]["json"])["run_id"] == "scene-test"
@@ -170,3 +171,17 @@ def test_the_layout_file_is_the_scene_s_and_names_only_its_channels(run_folder) 
     shown = topics(committed)
     assert shown == {"/plans", "/vehicles", "/reference", "/formation", "/links"}
     assert shown <= set(channels)
+
+
+def test_near_misses_are_marked_on_conflicts_exactly_where_the_pair_is_closer_than_the_collision_distance(
+        run_folder) -> None:
+    """/conflicts (issue 20): a red line per pair closer than collision_distance_m, at those steps only."""
+    folder, rec = run_folder
+    _, messages, _ = read(folder / "run.mcap")
+    dt_ns = round(rec.info.dt_s * 1e9)
+    marked = {(t // dt_ns, e.id) for topic, _, t, m in messages if topic == "/conflicts" for e in m.entities
+              if e.id.startswith("pair/")}
+    ids, pos, d = rec.info.vehicle_ids, rec.states[:, :, [0, 2, 4]], rec.info.collision_distance_m
+    close = {(k, f"pair/{ids[a]}-{ids[b]}") for k in range(rec.steps_recorded + 1)
+             for a in range(len(ids)) for b in range(a + 1, len(ids)) if np.linalg.norm(pos[k, a] - pos[k, b]) < d}
+    assert close and marked == close  # the fly-in of paper's edmpc comes within 0.4 m

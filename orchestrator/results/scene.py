@@ -18,6 +18,9 @@ Channels (world frame ``world``, ENU, z up, as the model's; vehicle i's body fra
   sent and delivered step, delay.
 - ``/triggers`` (JSON): each solve with its trigger reason (7)-(8).
 - ``/formation`` (JSON): each follower's distance and shape error, and the largest |distance error|.
+- ``/conflicts`` (``SceneUpdate``, issue 20): a red line between every pair closer than the collision distance
+  (a near miss), and a red sphere around every vehicle whose agent predicts a conflict with a held plan or flies
+  the braking manoeuvre; each lives one step.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ from foxglove.channels import FrameTransformsChannel, PoseInFrameChannel, SceneU
 from foxglove.messages import (
     Color,
     CubePrimitive,
+    Duration,
     FrameTransform,
     FrameTransforms,
     KeyValuePair,
@@ -128,6 +132,7 @@ class Scene:
         self._links = _json_channel("/links", "edmpc.LinkMessage", LINK_SCHEMA, context)
         self._triggers = _json_channel("/triggers", "edmpc.Trigger", TRIGGER_SCHEMA, context)
         self._formation = _json_channel("/formation", "edmpc.FormationErrors", FORMATION_SCHEMA, context)
+        self._conflicts = SceneUpdateChannel("/conflicts", context=context)
         self._latest: dict[int, PlanRecord] = {}
         self._markers_sent = False
 
@@ -159,6 +164,7 @@ class Scene:
             self._latest[plan.sender] = plan
         self._log_plans(k, ns, stamp)
         self._log_reference(rec, k, ns, stamp)
+        self._log_conflicts(rec, k, ns, stamp)
         if k < info.steps:
             for v, vid in enumerate(info.vehicle_ids):
                 if rec.triggered[k, v]:
@@ -223,6 +229,38 @@ class Scene:
                                         metadata=metadata))
         if entities:
             self._plans.log(SceneUpdate(entities=entities), log_time=ns)
+
+    def _log_conflicts(self, rec: Recording, k: int, ns: int, stamp: Timestamp) -> None:
+        info = self.info
+        d = info.collision_distance_m
+        life = Duration(sec=int(info.dt_s), nsec=round((info.dt_s % 1) * 1e9))
+        seen = [v for v in range(len(info.vehicle_ids)) if rec.state_seen[k, v]]
+        pos = rec.states[k][:, list(POS)]
+        entities = []
+        for n, a in enumerate(seen):
+            for b in seen[n + 1:]:
+                gap = float(np.linalg.norm(pos[a] - pos[b]))
+                if gap < d:
+                    ida, idb = info.vehicle_ids[a], info.vehicle_ids[b]
+                    entities.append(SceneEntity(
+                        timestamp=stamp, frame_id=WORLD, id=f"pair/{ida}-{idb}", lifetime=life,
+                        lines=[LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=0.06,
+                                             points=_points(pos[[a, b]]), color=Color(r=0.9, g=0.1, b=0.1, a=1.0))],
+                        metadata=[KeyValuePair(key="distance_m", value=f"{gap:.3f}")]))
+        if k < info.steps:
+            for v in seen:
+                conflict = rec.telemetry["conflict_m"][k, v]
+                if (np.isfinite(conflict) and conflict >= 0) or rec.modes[k, v] == "braking":
+                    here = Pose(position=Vector3(x=float(pos[v, 0]), y=float(pos[v, 1]), z=float(pos[v, 2])),
+                                orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
+                    entities.append(SceneEntity(
+                        timestamp=stamp, frame_id=WORLD, id=f"conflict/{info.vehicle_ids[v]}", lifetime=life,
+                        spheres=[SpherePrimitive(pose=here, size=Vector3(x=2 * d, y=2 * d, z=2 * d),
+                                                 color=Color(r=0.9, g=0.1, b=0.1, a=0.35))],
+                        metadata=[KeyValuePair(key="mode", value=str(rec.modes[k, v])),
+                                  KeyValuePair(key="predicted_m", value=f"{conflict:.3f}")]))
+        if entities:
+            self._conflicts.log(SceneUpdate(entities=entities), log_time=ns)
 
     def _log_reference(self, rec: Recording, k: int, ns: int, stamp: Timestamp) -> None:
         info = self.info
