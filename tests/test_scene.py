@@ -169,7 +169,7 @@ def test_the_layout_file_is_the_scene_s_and_names_only_its_channels(run_folder) 
         return {node.split(".", 1)[0]} if isinstance(node, str) and node.startswith("/") else set()
 
     shown = topics(committed)
-    assert shown == {"/plans", "/vehicles", "/reference", "/formation", "/links"}
+    assert shown == {"/plans", "/vehicles", "/reference", "/conflicts", "/formation", "/links"}
     assert shown <= set(channels)
 
 

@@ -319,7 +319,7 @@ def foxglove_layout(info: RunInfo) -> str:
     from foxglove import layouts as fl
 
     scene_topics = {topic: fl.BaseRendererSceneUpdateTopicSettings(visible=True)
-                    for topic in ("/vehicles", "/plans", "/reference")}
+                    for topic in ("/vehicles", "/plans", "/reference", "/conflicts")}
     three_d = fl.ThreeDeePanel(title="Formation", config=fl.ThreeDeeConfig(
         follow_tf=WORLD, fixed_frame=WORLD, topics=scene_topics,  # type: ignore[arg-type]
         camera_state=fl.ThreeDeeCameraState(distance=45.0, perspective=True, phi=55.0, target=(0.0, 0.0, 5.0))))
