@@ -66,7 +66,7 @@ class SeparationConfig:
     steps: int = 10
     slots: int = 4
     radius_m: float = 3.0
-    penalty: float = 1.0e4
+    penalty: float = 1000.0
 
     def __post_init__(self) -> None:
         check(self.distance_m > 0, "distance_m", f"must be positive, got {self.distance_m}")

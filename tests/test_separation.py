@@ -16,7 +16,7 @@ from plant.model import load_airframe
 pytestmark = pytest.mark.unit
 AF = load_airframe("paper")
 N = 25
-CFG = SeparationConfig(steps=10, slots=2)
+CFG = SeparationConfig(steps=10, slots=2, penalty=1.0e4)  # above the multipliers of the pulls below
 
 
 def _plan(sender: int, k: int, positions: np.ndarray, velocity: np.ndarray | None = None) -> Plan:
@@ -106,6 +106,17 @@ def test_the_plan_keeps_clear_of_a_held_plan_in_its_way(ocp: LocalOcp) -> None:
     assert np.all(d >= obs[0].radius_m - 1e-3)
     rep = sep.report(CFG, block, sol.states[1:CFG.steps + 1][:, [0, 2, 4]], sol.separation_slacks, obs, 1e-4)
     assert rep.rows == CFG.steps and rep.slack_m == 0.0
+
+
+def test_a_penalty_below_the_pull_relaxes_the_rows_and_says_so() -> None:
+    # the exact penalty is exact only above the rows' multipliers: at 100 per m the pull of the reference wins
+    weak = dataclasses.replace(CFG, penalty=100.0)
+    solver = SolverConfig(name="sqp-hpipm", max_iter=50, jit=False)
+    ocp = LocalOcp(OcpConfig(separation=weak, solver=solver), AF, 0.2, 2)
+    x0, other = _hover(0.0)[0], _plan(2, 0, np.tile([0.5, 0.0, 5.0], (40, 1)))
+    sol, block, obs = _solve(ocp, x0, _hover(1.0), [other])
+    rep = sep.report(weak, block, sol.states[1:CFG.steps + 1][:, [0, 2, 4]], sol.separation_slacks, obs, 1e-4)
+    assert sol.success and rep.slack_m > 0.05
 
 
 def test_an_infeasible_separation_uses_the_counted_slack(ocp: LocalOcp) -> None:
