@@ -257,7 +257,8 @@ class Agent(Controller):
             log.warning("agent %d: solve at step %d failed (%s); running the shifted plan", cfg.id, k, sol.status)
         # the last line of defence: a conflict the solve left (or a failed solve kept) is flown clear of by braking
         conflict = self._conflict(k, self._plan.ahead(k)) if self._plan is not None else None
-        self._braking = conflict if defence is not None and defence.braking else None
+        deferred = defence is not None and defence.defer_to_separation and block is not None and sol.success
+        self._braking = conflict if defence is not None and defence.braking and not deferred else None
         return self._output(k, state, decision.reason, sol, decision.deviation, ref, broadcast, report, conflict)
 
     def _output(

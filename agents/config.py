@@ -94,6 +94,10 @@ class DefenceConfig:
             (:func:`agents.separation.braking_acceleration`); the sum is clipped to ``max_accel_mps2``.
         away_accel_mps2: acceleration away from the conflicting agent (m/s²).
         max_accel_mps2: the braking law's largest acceleration (m/s²).
+        defer_to_separation: with the separation rows in the OCP, brake only after a failed solve: a
+            successful one already traded the conflict against its exact penalty with the model's full authority
+            (the braking law's attitude loop has less: under paper-gust's gust braking flown after every
+            solve cut the closest approach from 0.22 to 0.09 m, docs/safety.md).
     """
 
     distance_m: float = 0.4
@@ -103,6 +107,7 @@ class DefenceConfig:
     brake_gain: float = 2.0
     away_accel_mps2: float = 2.0
     max_accel_mps2: float = 4.0
+    defer_to_separation: bool = True
 
     def __post_init__(self) -> None:
         check(self.distance_m > 0, "distance_m", f"must be positive, got {self.distance_m}")
