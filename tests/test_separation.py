@@ -214,3 +214,25 @@ def test_the_fly_in_keeps_clear_with_edmpc_safe_and_not_without() -> None:
     assert safe["near_misses"] == 0 and safe["min_separation_m"] >= 0.4
     c = safe["safety"]["constraint"]
     assert c["solves"] > 0 and c["active_rows"] > 0
+
+
+@pytest.mark.closed_loop
+def test_the_safety_command_writes_the_table_from_the_runs_metrics(tmp_path) -> None:
+    import argparse
+    import json
+
+    from orchestrator.experiments import safety
+
+    parser = argparse.ArgumentParser()
+    safety.add_arguments(parser)
+    ns = parser.parse_args(["--scenarios", "crossing", "--controllers", "edmpc-measured,edmpc-safe", "--set",
+                            "duration_s=6.0", "--stress", "--stress-controllers", "edmpc-safe", "--max-delay", "8",
+                            "--loss", "0.3", "--seeds", "1", "--out", str(tmp_path)])
+    assert safety.run(ns) == 0
+    body = json.loads((tmp_path / "safety.json").read_text())
+    rows = {r["controller"]: r for r in body["table"]}
+    assert rows["edmpc-measured"]["near_misses"] > 0 and rows["edmpc-safe"]["near_misses"] == 0
+    assert rows["edmpc-safe"]["link_messages"] > 2 * rows["edmpc-measured"]["link_messages"]  # the safety links
+    assert [(g["tau_bar"], g["loss"], g["seed"]) for g in body["stress"]] == [(8, 0.3, 0)]
+    text = (tmp_path / "safety.md").read_text()
+    assert "| crossing | edmpc-safe |" in text and "Stress, edmpc-safe:" in text

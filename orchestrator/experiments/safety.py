@@ -1,7 +1,8 @@
 """``safety``: the separation table of issue 20 (docs/safety.md), run on the in-memory harness.
 
-Every ``--scenarios`` × ``--controllers`` run once (seed 0), and with ``--stress`` the stress grid (the
-``stress`` command's: uniform delays, ``--max-delay`` × ``--loss`` × ``--seeds``) for every controller, all on
+Every ``--scenarios`` × ``--controllers`` run once (seed 0), and with ``--stress`` the stress grid on ``paper``
+(the ``stress`` command's: uniform delays, ``--max-delay`` × ``--loss`` × ``--seeds``) for every
+``--stress-controllers``, all on
 the in-memory harness (the same nodes as the processes, the same metrics in lockstep: SPEC section 4), one run
 at a time. Separation is counted from the scenarios' ``separation_from_s`` (0 in the paper's). Writes
 ``safety.md`` (the tables) and ``safety.json`` (every run's figures) into ``--out``; every figure is read from
@@ -28,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--controllers", default=TABLE_CONTROLLERS, help="comma-separated controller presets")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="dotted.key=VALUE",
                         help="applied to every run (repeatable)")
-    parser.add_argument("--stress", action="store_true", help="also the stress grid, every controller")
+    parser.add_argument("--stress", action="store_true", help="also the stress grid on paper")
     parser.add_argument("--stress-controllers", default="edmpc-measured,edmpc-safe",
                         help="the controllers of the stress grid")
     parser.add_argument("--max-delay", default="1,2,4,6,8", help="stress: tau_bar values (steps)")
