@@ -128,3 +128,34 @@ def test_follower_reacts_to_a_neighbour_plan_that_moves_its_reference(configs) -
     moved[:, 0] += 0.5  # the leader's new plan is half a metre further along x
     follower.receive(dataclasses.replace(_sent(1, 3, 0, lead), states=moved))
     assert follower.step(3, stored.states[2]).account.reason == "neighbour"
+
+
+def _in_the_way(agent: Agent, sender: int, k: int) -> Plan:
+    """A held plan of ``sender`` that sits 0.1 m from the agent's stored plan at every step."""
+    states = agent._plan.ahead(k).copy()  # type: ignore[union-attr]
+    states[:, 0] += 0.1
+    return Plan(sender, 1, k, states, np.repeat(np.eye(3)[None], len(states), axis=0), len(states))
+
+
+@pytest.mark.parametrize("solve_fails", [False, True])
+def test_a_conflict_triggers_at_once_and_brakes_only_after_a_failed_solve(configs, monkeypatch,  # noqa: ANN001
+                                                                          solve_fails: bool) -> None:
+    cfg = resolve(load_scenario("paper", controller="edmpc-safe")).agents[0]
+    leader = Agent(cfg)
+    leader.step(0, np.array(cfg.initial_state))
+    stored = leader._plan
+    assert stored is not None and cfg.defence is not None and cfg.defence.defer_to_separation
+    leader.receive(_in_the_way(leader, 2, 1))  # follower 2 via the safety graph: the leader hears it
+    if solve_fails:
+        def fail(*_args: object, **_kw: object) -> OcpSolution:
+            return OcpSolution(False, np.full((26, 12), np.nan), np.full((25, 4), np.nan), 3, 1.0, "failed", 0.0,
+                               False)
+
+        monkeypatch.setattr(leader.ocp, "solve", fail)
+    out = leader.step(1, stored.states[1])  # on its prediction: only the conflict fires
+    assert out.account.reason == "conflict" and out.account.conflict_m >= 0
+    if solve_fails:  # the stored plan still runs into follower 2: the braking law flies, not the plan
+        assert out.account.mode == "braking"
+        assert not np.allclose(out.thrust, stored.thrusts[1])
+    else:  # a successful solve with the separation rows is trusted (defer_to_separation)
+        assert out.account.mode == "path" and out.account.separation_rows > 0
