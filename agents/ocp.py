@@ -228,8 +228,7 @@ class LocalOcp:
         warm = guess is not None and self.cfg.solver.warm_start and self._lam_x is not None
         lam = (self._lam_x, self._lam_g) if warm else None
         t0 = time.perf_counter()
-        budget = self.cfg.solver.budget_s
-        res = self._solver.solve(w0, p, lam, cold=guess is None, deadline=None if budget is None else t0 + budget)
+        res = self._solver.solve(w0, p, lam, cold=guess is None)
         solve_ms = (time.perf_counter() - t0) * 1e3
         w = res.w
         success = res.success and bool(np.all(np.isfinite(w)))
@@ -519,12 +518,14 @@ class NlpSolver:
         """One solve from ``w0`` with parameters ``p`` and, if given, the previous solve's multipliers.
 
         When it fails and ``fallback`` is ``ipopt``, IPOPT solves the same instance from the same start (built
-        on the first failure); the status then reads ``<own status> -> ipopt: <IPOPT's status>``. With a
-        ``deadline`` (``time.perf_counter()`` seconds; the solver needs ``budget_s``) the solve stops at the
-        first iteration that ends past it, and the fallback runs only if time is left.
+        on the first failure); the status then reads ``<own status> -> ipopt: <IPOPT's status>``. With
+        ``budget_s`` the solve stops at the first iteration that ends past its deadline (``time.perf_counter()``
+        seconds; by default ``budget_s`` from now), and the fallback runs only if time is left, to the same one.
         """
-        if self.budget is not None:
-            self.budget.deadline = float("inf") if deadline is None else deadline
+        if self.budget is not None and self.sc.budget_s is not None:
+            if deadline is None:
+                deadline = time.perf_counter() + self.sc.budget_s
+            self.budget.deadline = deadline
         res = self._solve(w0, p, lam, cold)
         if res.success or res.over_budget or self.sc.fallback == "none" or self.sc.name == "ipopt":
             return res
