@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import datetime as dt
 from pathlib import Path
 
 from orchestrator.processes.run import RunRequest, execute, summary
+from orchestrator.results import stamped_folder
 from orchestrator.results.report import write_comparison
 from orchestrator.scenarios import Scenario, scenario_mapping
 
@@ -14,8 +14,7 @@ def compare(scenarios: dict[str, Scenario], out: Path | None, quiet: bool = Fals
             connect: str | None = None, ready_timeout_s: float = 120.0, secure: bool = False) -> int:
     """Run each controller's scenario through the processes, one after the other; 3 if a run failed."""
     first = next(iter(scenarios.values()))
-    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
-    out = out or Path("runs") / f"{stamp}-compare-{first.name}"  # made by the first run: a rejected one leaves none
+    out = out or stamped_folder(f"compare-{first.name}")  # made by the first run: a rejected one leaves none
     runs = {}
     worst = 0
     for n, (controller, sc) in enumerate(scenarios.items(), 1):

@@ -3,7 +3,7 @@
 Every ``--scenarios`` × ``--controllers`` run once (seed 0), and with ``--stress`` the stress grid on ``paper``
 (the ``stress`` command's: uniform delays, ``--max-delay`` × ``--loss`` × ``--seeds``) for every
 ``--stress-controllers``, all on
-the in-memory harness (the same nodes as the processes, the same metrics in lockstep: SPEC section 4), one run
+the in-memory harness (the same nodes as the processes, the same metrics in lockstep: docs/processes.md), one run
 at a time. Separation is counted from the scenarios' ``separation_from_s`` (0 in the paper's). Writes
 ``safety.md`` (the tables) and ``safety.json`` (every run's figures) into ``--out``; every figure is read from
 the run's ``compute_metrics`` (what ``metrics.json`` holds).
@@ -12,12 +12,13 @@ the run's ``compute_metrics`` (what ``metrics.json`` holds).
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 import json
 from pathlib import Path
 from typing import Any
 
 from orchestrator.experiments.stress.grid import StressConfig, _float_list, _int_list, expand, scenario_of
+from orchestrator.results import stamped_folder
+from orchestrator.results.report import markdown_table, table_cell
 from orchestrator.scenarios import Scenario, load_scenario, resolve
 
 TABLE_CONTROLLERS = "dmpc,edmpc,decoupled,edmpc-measured,edmpc-safe"
@@ -61,14 +62,6 @@ def _one(sc: Scenario) -> dict[str, Any]:
     return figures(compute_metrics(run_in_memory(resolve(sc))))
 
 
-def _cell(value: Any) -> str:
-    if value is None:
-        return "–"
-    if isinstance(value, bool):
-        return "yes" if value else "no"
-    return f"{value:.3g}" if isinstance(value, float) else str(value)
-
-
 COLUMNS = ("min_separation_m", "near_misses", "within_2x_s", "distance_error_min_m", "distance_error_max_m",
            "broadcasts", "link_messages", "solve_ms_median", "slack_solves", "conflict_triggers", "braking_steps")
 
@@ -76,15 +69,12 @@ COLUMNS = ("min_separation_m", "near_misses", "within_2x_s", "distance_error_min
 def table(rows: list[dict[str, Any]], keys: tuple[str, ...]) -> list[str]:
     """A markdown table of ``rows`` with the columns ``keys`` + :data:`COLUMNS`."""
     head = [*keys, *COLUMNS]
-    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
-    lines += ["| " + " | ".join(_cell(r[c]) for c in head) + " |" for r in rows]
-    return [*lines, ""]
+    return markdown_table(head, [[r[c] for c in head] for r in rows])
 
 
 def run(ns: argparse.Namespace) -> int:
     """Run the table (and the stress grid); print and write ``safety.md``."""
-    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
-    out = ns.out or Path("runs") / f"{stamp}-safety"
+    out = ns.out or stamped_folder("safety")
     controllers = [c.strip() for c in ns.controllers.split(",") if c.strip()]
     # a bad value raises ConfigError naming the option: the command line exits 2 with it
     plans = [(name, c, load_scenario(name, tuple(ns.overrides), controller=c))
@@ -95,7 +85,7 @@ def run(ns: argparse.Namespace) -> int:
     rows = []
     for name, c, sc in plans:
         rows.append({"scenario": name, "controller": c, **_one(sc)})
-        print(f"{name} {c}: min separation {_cell(rows[-1]['min_separation_m'])} m, "
+        print(f"{name} {c}: min separation {table_cell(rows[-1]['min_separation_m'])} m, "
               f"{rows[-1]['near_misses']} near misses", flush=True)
     lines = ["# Separation (issue 20)", "", *table(rows, ("scenario", "controller"))]
     grid = []
@@ -109,7 +99,7 @@ def run(ns: argparse.Namespace) -> int:
             mine = [g for g in grid if g["controller"] == c]
             worst = min((g["min_separation_m"] for g in mine if g["min_separation_m"] is not None), default=None)
             lines += [f"Stress, {c}: {sum(g['near_misses'] > 0 for g in mine)} of {len(mine)} runs with a near "
-                      f"miss, worst minimum separation {_cell(worst)} m.", ""]
+                      f"miss, worst minimum separation {table_cell(worst)} m.", ""]
         lines += table(grid, ("controller", "tau_bar", "loss", "seed"))
     out.mkdir(parents=True, exist_ok=True)
     (out / "safety.json").write_text(json.dumps({"table": rows, "stress": grid}, indent=1) + "\n")

@@ -31,6 +31,7 @@ from common.config import check
 from network import wire
 from network.bus import KeySpace, ZenohBus, ZenohOptions, free_tcp_port, open_session
 from network.runtime import EXIT_CONFIG
+from orchestrator.results import stamped_folder
 
 FLAT_MB = 10.0  # the last minute's mean RSS within this of the second minute's: flat (past imports and warm-up)
 QUEUES = ("inbox", "states_queued", "deliveries_held", "controls_held", "in_flight")
@@ -139,8 +140,7 @@ def run(ns: argparse.Namespace) -> int:
     """Run the soak; returns up's exit code."""
     check(ns.duration > 0, "--duration", f"must be > 0 s, got {ns.duration:g}")
     check(ns.every > 0, "--every", f"must be > 0 s, got {ns.every:g}")
-    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-    out = ns.out or Path("runs") / f"{stamp}-soak"  # made by up (out/run), after up has checked its input
+    out = ns.out or stamped_folder("soak")  # made by up (out/run), after up has checked its input
     port, run_id = free_tcp_port(), f"soak-{os.getpid()}"
     extra = [a for a in ns.up_args if a != "--"]
     cmd = [sys.executable, "-m", "orchestrator", "up", "--clock", "realtime", "--duration", f"{ns.duration:g}",

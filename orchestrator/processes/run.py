@@ -23,6 +23,7 @@ from common.config import ConfigError
 from network.runtime import EXIT_CONFIG, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
 from orchestrator.processes.launch import LaunchOptions, LaunchResult, ProcessInfo, check_deployment, run_processes
 from orchestrator.processes.supervision import RestartPolicy
+from orchestrator.results import stamped_folder
 from orchestrator.results.journal import JOURNAL, JournalContent, journal_in_use, read_journal, replay
 from orchestrator.results.metrics import compute_metrics
 from orchestrator.results.record import Recording, save_run
@@ -94,8 +95,7 @@ class RunOutcome:
 
 def default_run_dir(scenario: Scenario, root: Path = Path("runs")) -> Path:
     """``runs/<UTC time>-<scenario>-<controller>``, made unique."""
-    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
-    base = root / f"{stamp}-{scenario.name}-{scenario.controller}"
+    base = stamped_folder(f"{scenario.name}-{scenario.controller}", root)
     path, n = base, 1
     while path.exists():
         n += 1

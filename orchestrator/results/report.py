@@ -20,7 +20,7 @@ ERROR_COLUMNS = {
 }
 
 
-def _fmt(value: Any) -> str:
+def table_cell(value: Any) -> str:
     """A table cell: ``–`` for None, four significant digits for floats."""
     if value is None:
         return "–"
@@ -31,13 +31,14 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
-def _table(header: list[str], rows: list[list[Any]]) -> list[str]:
+def markdown_table(header: list[str], rows: list[list[Any]]) -> list[str]:
+    """A markdown table (its lines and a blank one), every cell through :func:`table_cell`."""
     lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
-    return [*lines, *("| " + " | ".join(_fmt(c) for c in row) + " |" for row in rows), ""]
+    return [*lines, *("| " + " | ".join(table_cell(c) for c in row) + " |" for row in rows), ""]
 
 
 def _slash(stats: dict[str, Any], keys: tuple[str, ...]) -> str:
-    return " / ".join(_fmt(stats[k]) for k in keys)
+    return " / ".join(table_cell(stats[k]) for k in keys)
 
 
 def _formation(rec: Recording, m: dict[str, Any]) -> list[str]:
@@ -46,7 +47,7 @@ def _formation(rec: Recording, m: dict[str, Any]) -> list[str]:
             ["whole run", *(f["whole_run"][k] for k in ERROR_COLUMNS)]]
     for i, stats in f["per_follower"].items():
         rows.append([f"follower {i} (keeping)", *(stats[k] for k in ERROR_COLUMNS)])
-    return ["## Formation", "", *_table(["", *ERROR_COLUMNS.values()], rows)]
+    return ["## Formation", "", *markdown_table(["", *ERROR_COLUMNS.values()], rows)]
 
 
 AGENT_COLUMNS = [
@@ -86,21 +87,21 @@ def _agents(m: dict[str, Any]) -> list[str]:
             a["stale_solves"], a["solver_failures"], a["consistency_slack_used"], a["terminal_violations"],
             f"{a['rejected']} / {a['discarded']}",
         ])
-    return ["## Agents", "", *_table(header, rows), *AGENT_COLUMNS, ""]
+    return ["## Agents", "", *markdown_table(header, rows), *AGENT_COLUMNS, ""]
 
 
 def _network(m: dict[str, Any]) -> list[str]:
     n = m["network"]
     rows = [[n["sent"], n["delivered"], n["dropped"], n.get("in_flight", 0), n["rejected"], n["discarded"],
              _slash(n["delay_steps"], ("min", "mean", "max"))]]
-    lines = ["## Network", "", *_table(["sent", "delivered", "dropped", "in flight at the end", "rejected",
+    lines = ["## Network", "", *markdown_table(["sent", "delivered", "dropped", "in flight at the end", "rejected",
                                          "discarded", "delay min / mean / max (steps)"], rows),
              "Sent counts link messages (one per broadcast per out-neighbour): sent = delivered + dropped + in "
              "flight at the end (sent in the last steps, due after the run's end).", ""]
     aoi = [[link, s["mean"], s["max"], n["silent_links"].get(link)]
            for link, s in n["age_of_information_steps"].items()]
     header = ["link", "age of information mean (steps)", "max (steps)", "longest silence (s)"]
-    return lines + _table(header, aoi)
+    return lines + markdown_table(header, aoi)
 
 
 def _safety_and_timing(m: dict[str, Any]) -> list[str]:
@@ -110,13 +111,13 @@ def _safety_and_timing(m: dict[str, Any]) -> list[str]:
     solve = [[i, _slash(s, ("median", "p95", "max"))] for i, s in t["solve_ms"].items()]
     return [
         "## Separation and sanity", "",
-        *_table(["min separation (m)", "near misses", "thrust bound violations", "NaN values", "diverged"],
+        *markdown_table(["min separation (m)", "near misses", "thrust bound violations", "NaN values", "diverged"],
                 safety),
         *_pairs(m),
         "## Timing (wall clock)", "",
-        f"wall {_fmt(t['wall_s'])} s, start-up {_fmt(t['startup_s'])} s, "
-        f"transport {_fmt(t['transport_ms_per_step'])} ms per step.", "",
-        *_table(["agent", "solve ms median / p95 / max"], solve),
+        f"wall {table_cell(t['wall_s'])} s, start-up {table_cell(t['startup_s'])} s, "
+        f"transport {table_cell(t['transport_ms_per_step'])} ms per step.", "",
+        *markdown_table(["agent", "solve ms median / p95 / max"], solve),
     ]
 
 
@@ -130,10 +131,10 @@ def _pairs(m: dict[str, Any]) -> list[str]:
             for pair, p in sorted(s["per_pair"].items(), key=lambda item: item[1]["closest_m"] or float("inf"))]
     c = s["constraint"]
     return [
-        *_table(["pair", "closest (m)", "at (s)", "near misses", "within 2x collision distance (s)"], rows),
-        f"Some pair within 2x the collision distance for {_fmt(s['within_2x_s'])} s. Separation constraint: "
+        *markdown_table(["pair", "closest (m)", "at (s)", "near misses", "within 2x collision distance (s)"], rows),
+        f"Some pair within 2x the collision distance for {table_cell(s['within_2x_s'])} s. Separation constraint: "
         f"{c['solves']} solves with {c['rows']} rows, {c['active_rows']} binding; slack used in {c['slack_solves']} "
-        f"solves (largest {_fmt(c['slack_max_m'])} m); margin capped in {c['margin_capped_solves']} solves. "
+        f"solves (largest {table_cell(c['slack_max_m'])} m); margin capped in {c['margin_capped_solves']} solves. "
         f"Conflicts predicted on {s['conflict_steps']} agent-steps, braking flown on {s['braking_steps']}.", "",
     ]
 
@@ -149,9 +150,9 @@ def _header(manifest: dict[str, Any], m: dict[str, Any]) -> list[str]:
     scenario = manifest.get("scenario")
     name = scenario.get("name") if isinstance(scenario, dict) else scenario
     keys = ("seed", "plant", "clock", "status", "git_commit")
-    facts = ", ".join(f"{k} {_fmt(manifest.get(k))}" for k in keys if k in manifest)
+    facts = ", ".join(f"{k} {table_cell(manifest.get(k))}" for k in keys if k in manifest)
     return [f"# Run {manifest.get('run_id', '')}", "",
-            f"Scenario {_fmt(name)}, controller {m['controller']}, {m['steps']} steps "
+            f"Scenario {table_cell(name)}, controller {m['controller']}, {m['steps']} steps "
             f"({m['duration_s']:g} s); {facts}.", "", *_recovered(manifest.get("recovered"))]
 
 
@@ -224,7 +225,7 @@ def write_comparison(out_dir: Path, runs: dict[str, tuple[Recording, dict[str, A
         rows.append([label, *(m[key] for m in metrics.values())])
     rows.append(["time within 2x the collision distance (s)",
                  *(m.get("safety", {}).get("within_2x_s") for m in metrics.values())])
-    lines = [*_comparison_header(scenario, runs), *_table(["", *metrics], rows), *_fraction(runs),
+    lines = [*_comparison_header(scenario, runs), *markdown_table(["", *metrics], rows), *_fraction(runs),
              *_figures(COMPARISON_FIGURES)]
     path = out_dir / "comparison.md"
     path.write_text("\n".join(lines))

@@ -75,6 +75,7 @@ from orchestrator.experiments.bench.runs import (
     fit_exponent,
 )
 from orchestrator.experiments.bench.solver import bench_accuracy, bench_solver, solver_label
+from orchestrator.results.progress import Display
 from orchestrator.scenarios import load_scenario, resolve
 
 __all__ = ["SECTIONS", "BenchConfig", "RssSampler", "add_arguments", "bench", "config_from_args", "fit_exponent",
@@ -101,16 +102,16 @@ class _Progress:
 
     def __init__(self, sections: list[str]) -> None:
         self.sections, self.seconds = sections, {}
+        self.display = Display(sys.stderr)  # stdout is the table's, or --json's object
 
     @contextlib.contextmanager
     def section(self, name: str, what: str) -> Iterator[None]:
-        i = self.sections.index(name) + 1
-        print(f"bench [{i}/{len(self.sections)}] {name}: {what} ...", file=sys.stderr, flush=True)
+        tag = f"bench [{self.sections.index(name) + 1}/{len(self.sections)}] {name}"
+        self.display.line(f"{tag}: {what} ...")
         t0 = time.perf_counter()
         yield
         self.seconds[name] = time.perf_counter() - t0
-        print(f"bench [{i}/{len(self.sections)}] {name}: done in {self.seconds[name]:.0f} s", file=sys.stderr,
-              flush=True)
+        self.display.line(f"{tag}: done in {self.seconds[name]:.0f} s")
 
 
 def sections_to_run(cfg: BenchConfig) -> list[str]:

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime as dt
 import sys
 import time
 from pathlib import Path
@@ -41,6 +40,7 @@ from orchestrator.experiments.stress.grid import (
 )
 from orchestrator.experiments.stress.plots import write_plot
 from orchestrator.experiments.stress.tables import Row, write_csv, write_markdown
+from orchestrator.results import stamped_folder
 from orchestrator.results.progress import Display, SweepStatus, eta_s, format_sweep
 from orchestrator.scenarios import CONTROLLER_HELP, scenario_help
 
@@ -85,8 +85,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def default_out(scenario: str) -> Path:
     """``runs/<UTC time>-stress-<scenario>``."""
-    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
-    return Path("runs") / f"{stamp}-stress-{Path(scenario).stem}"
+    return stamped_folder(f"stress-{Path(scenario).stem}")
 
 
 class Progress:
