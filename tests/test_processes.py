@@ -22,6 +22,7 @@ import pytest
 
 from network import wire
 from network.bus import KeySpace, ZenohBus, ZenohOptions, free_tcp_port, open_session
+from orchestrator.processes.launch import _Group
 from orchestrator.results.progress import PLAIN_EVERY_S
 from tests.conftest import harness_run, pid_alive, wait_for, without_timing
 
@@ -221,6 +222,38 @@ def test_a_killed_orchestrator_leaves_no_process_behind(cli, tmp_path: Path) -> 
     os.kill(run.proc.pid, signal.SIGKILL)  # only the orchestrator; its children are in their own group
     run.proc.wait()
     wait_for(lambda: not any(pid_alive(p) for p in pids), 20, "the orphaned processes to end by themselves")
+
+
+_ENDED_BY_SIGTERM = """
+import signal, sys, time
+def ended(*_):
+    open(sys.argv[1], "w").write(repr(time.monotonic()))
+    sys.exit(0)
+signal.signal(signal.SIGTERM, ended)
+time.sleep(60)
+"""
+_EXITS_AFTER = "import sys, time; time.sleep(float(sys.argv[2])); open(sys.argv[1], 'w').write(repr(time.monotonic()))"
+
+
+def test_the_autopilots_are_ended_once_the_plant_is_gone_and_the_router_last(tmp_path: Path) -> None:
+    """The stop order (orchestrator.processes.launch): a signalled child with end_after (PX4, whose simulator link
+    spins on a closed socket once the plant is gone) gets SIGTERM as soon as the plant has exited, not after the
+    slowest agent; the router only after everyone else."""
+    group = _Group(tmp_path)
+    at = {name: tmp_path / name for name in ("plant", "agent", "px4", "router")}
+    try:
+        group.spawn("router", 0, [sys.executable, "-c", _ENDED_BY_SIGTERM, str(at["router"])], signalled=True)
+        group.spawn("px4", 1, [sys.executable, "-c", _ENDED_BY_SIGTERM, str(at["px4"])], signalled=True,
+                    end_after="plant")
+        group.spawn("plant", 0, [sys.executable, "-c", _EXITS_AFTER, str(at["plant"]), "0.5"])
+        group.spawn("agent", 1, [sys.executable, "-c", _EXITS_AFTER, str(at["agent"]), "3"])
+        group.stop(20.0)
+    finally:
+        if group.pgid is not None and pid_alive(group.pgid):
+            os.killpg(group.pgid, signal.SIGKILL)
+    t = {name: float(path.read_text()) for name, path in at.items()}
+    assert t["plant"] < t["px4"] < t["agent"] < t["router"], t
+    assert [c.exit_code for c in group.children] == [0, 0, 0, 0]
 
 
 class _StepClock:

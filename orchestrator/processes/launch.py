@@ -49,6 +49,9 @@ from plant.model import POS
 log = logging.getLogger(__name__)
 
 KILL_WAIT_S = 5.0  # how long a killed child may take to be gone (s)
+# how long a child ended after the role it outlives (PX4 after the plant) may take to exit after SIGTERM (s): PX4 in
+# lockstep prints "Exiting NOW." and then waits on a clock that only its simulator could move, for ever
+OUTLIVED_GRACE_S = 2.0
 
 ORCHESTRATOR_LEASE_MS = 3000  # Zenoh's default is 10 s; keep-alives go every quarter of it
 # The recorder reads the run's messages in batches at this interval (ZenohBus poll_s): it takes the CPU of a
@@ -114,6 +117,7 @@ class ProcessInfo:
     restarts: int = 0
     router: int | None = None  # the router it sits behind (a router: its own number); None: not known
     signalled: bool = False  # ended by SIGTERM once the others are done (router, autopilots), not by the stop message
+    end_after: str = ""  # signalled: ended as soon as the children of this role have exited ("": all the others)
     popen: subprocess.Popen[bytes] | None = field(default=None, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
@@ -245,9 +249,11 @@ class _Group:
         return popen
 
     def spawn(self, role: str, pid_: int, command: list[str], stdout: int | None = None, cwd: Path | None = None,
-              env: dict[str, str] | None = None, signalled: bool = False, router: int | None = None) -> ProcessInfo:
+              env: dict[str, str] | None = None, signalled: bool = False, router: int | None = None,
+              end_after: str = "") -> ProcessInfo:
         popen = self._popen(role, pid_, command, stdout, cwd, env)
-        info = ProcessInfo(role, pid_, popen.pid, command, popen=popen, signalled=signalled, router=router)
+        info = ProcessInfo(role, pid_, popen.pid, command, popen=popen, signalled=signalled, router=router,
+                           end_after=end_after)
         self.children.append(info)
         return info
 
@@ -266,24 +272,36 @@ class _Group:
         return None
 
     def stop(self, timeout_s: float) -> None:
-        """Wait for the children told to stop to exit, then end the signalled ones (the autopilots, and the
-        router that carried the others' final words) with SIGTERM, then kill what is left of the group."""
-        deadline = time.monotonic() + timeout_s
-        for child in self.children:
-            if not child.signalled:
-                self._wait(child, deadline)
+        """Wait for the children told to stop to exit, ending each signalled one (the autopilots, and the router
+        that carried the others' final words) with SIGTERM as soon as what it outlives has exited, then kill what
+        is left of the group."""
+        told = [c for c in self.children if not c.signalled]
         signalled = [c for c in self.children if c.signalled]
-        for child in signalled:
-            if child.popen is not None and child.popen.poll() is None:
-                child.popen.send_signal(signal.SIGTERM)
+        first = {c.end_after for c in signalled if c.end_after}
         deadline = time.monotonic() + timeout_s
-        for child in signalled:
+        for child in (c for c in told if c.role in first):
+            _wait_until_exiting(child, deadline)
+        # the autopilots go as soon as their simulator (the plant) is gone: PX4's simulator link then spins on its
+        # closed socket, a core per autopilot, and the plant's own exit with it: its last (Zenoh) thread finished
+        # only once PX4 was killed (seen: stops of 15-46 s, the plant left behind after SIGKILL)
+        self._end([c for c in signalled if c.end_after], min(timeout_s, OUTLIVED_GRACE_S))
+        for child in (c for c in told if c.role not in first):
             self._wait(child, deadline)
+        self._end([c for c in signalled if not c.end_after], timeout_s)
         if self.pgid is not None:
             try:
                 os.killpg(self.pgid, signal.SIGKILL)  # anything left, grandchildren included
             except ProcessLookupError:
                 pass
+
+    def _end(self, children: list[ProcessInfo], timeout_s: float) -> None:
+        """SIGTERM to those still running, then wait for them (bounded)."""
+        for child in children:
+            if child.popen is not None and child.popen.poll() is None:
+                child.popen.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + timeout_s
+        for child in children:
+            self._wait(child, deadline)
 
     @staticmethod
     def _wait(child: ProcessInfo, deadline: float) -> None:
@@ -301,6 +319,19 @@ class _Group:
                 # an unbounded wait would make the orchestrator wait for forever
                 log.warning("%s %d (pid %d) did not finish exiting after SIGKILL; left behind", child.role,
                             child.id, child.popen.pid)
+
+
+def _wait_until_exiting(child: ProcessInfo, deadline: float) -> None:
+    """Wait (bounded) until the child has exited or its main thread has (Linux: a zombie whose last threads are
+    still finishing), polled every 50 ms."""
+    while child.popen is not None and child.popen.poll() is None and time.monotonic() < deadline:
+        try:
+            with open(f"/proc/{child.popen.pid}/stat") as f:
+                if f.read().rsplit(") ", 1)[1][0] == "Z":
+                    return
+        except (OSError, IndexError):  # no /proc (macOS): only its exit counts
+            pass
+        time.sleep(0.05)
 
 
 def wait_line(popen: subprocess.Popen[bytes], want: bytes, timeout_s: float) -> bool:
@@ -420,7 +451,8 @@ def run_processes(resolved: Resolved, opts: LaunchOptions,
                 return {key for key, msg in rec.status.items() if msg.state in states}
 
             for ap in autopilots:  # first: they take seconds to boot, the plant waits on their health
-                group.spawn("px4", ap.vehicle, list(ap.command), cwd=ap.cwd, env=ap.env, signalled=True)
+                group.spawn("px4", ap.vehicle, list(ap.command), cwd=ap.cwd, env=ap.env, signalled=True,
+                            end_after="plant")
             for role, pid_ in expected:
                 if (role, pid_) not in external:
                     r = behind[(role, pid_)]
