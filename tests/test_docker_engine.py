@@ -28,7 +28,7 @@ from typing import Any
 import pytest
 
 from orchestrator.px4_sitl import default_build
-from tests.conftest import PX4_RUN_SPREAD_M
+from tests.conftest import assert_hil_paper_flight
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
@@ -167,9 +167,11 @@ def test_sim_compose_run_equals_the_plain_run(project, cli, tmp_path: Path) -> N
 @engine
 @pytest.mark.px4
 @pytest.mark.skipif(PX4_BUILD is None, reason="no PX4 SITL build at ../shared/px4-sitl or $EDMPC_PX4_SITL")
-def test_px4_compose_flies_the_formation_on_five_autopilot_containers(project, cli, tmp_path: Path) -> None:
+def test_px4_compose_flies_the_formation_on_five_autopilot_containers(project, tmp_path: Path) -> None:
     """docker/compose.yaml: five PX4 SITL containers from the mounted build, the plant as their simulator, in
-    lockstep; its metrics against the same run made natively (``up --plant px4 --px4-sitl``)."""
+    lockstep; the flight is held to the bounds of the same run made natively (``up --plant px4 --px4-sitl``,
+    tests/test_px4_sitl.py). Not number to number: two PX4 runs of one seed differ by up to a follower's
+    excursion, in containers or not (tests.conftest.assert_hil_paper_flight)."""
     px4 = project("compose.yaml", EDMPC_PX4_SITL=str(PX4_BUILD))
     up = px4.compose("up", "--build", "--exit-code-from", "orchestrator", timeout_s=1800)
     assert up.returncode == 0, f"compose exit {up.returncode}\n{up.stdout[-4000:]}\n{up.stderr[-3000:]}"
@@ -180,14 +182,7 @@ def test_px4_compose_flies_the_formation_on_five_autopilot_containers(project, c
         code, log = px4.container_exit(f"px4-{i}")
         assert code == 0, f"px4-{i} exit {code}\n{log[-2000:]}"
         assert f"vehicle {i}: PX4 SITL instance {i - 1}" in log, log[-2000:]
-    assert not metrics["diverged"] and metrics["totals"]["deadline_misses"] == 0
-    native = cli("up", "--plant", "px4", "--px4-sitl", str(PX4_BUILD), "--quiet", out=tmp_path / "native")
-    assert native.wait(900) == 0, native.output()[-3000:]
-    plain = _json(tmp_path / "native" / "metrics.json")
-    # PX4's own threads make two lockstep runs differ by a few centimetres (docs/px4.md: the measured spread);
-    # containers or not, the formation is the same within it
-    for key in ("distance_error_min_m", "distance_error_max_m"):
-        assert abs(metrics["formation"][key] - plain["formation"][key]) <= PX4_RUN_SPREAD_M, (key, metrics, plain)
+    assert_hil_paper_flight(metrics)
 
 
 @engine

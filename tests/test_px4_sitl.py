@@ -28,7 +28,7 @@ from plant.model import load_airframe
 from plant.px4.hil import HilPlant
 from plant.px4.link import Px4Error
 from plant.px4.sih import SihPlant
-from tests.conftest import PX4_FIVE_REALTIME_FACTOR, pid_alive, wait_for
+from tests.conftest import PX4_FIVE_REALTIME_FACTOR, assert_hil_paper_flight, pid_alive, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 BUILD = default_build(ROOT)
@@ -239,11 +239,9 @@ def test_hil_an_autopilot_that_stops_answering_is_named_and_lockstep_does_not_ha
 
 
 def test_hil_paper_scenario_flies_on_five_px4_autopilots_in_lockstep(cli, tmp_path: Path) -> None:
-    """The five-vehicle flight, 60 s, seed 0, typical sensors: lockstep, so no deadline can be missed on any
-    machine. The bounds hold what the runs reached here with margin for the spread between runs of one seed
-    (docs/px4.md: [−0.14, +0.12] and [−0.16, +0.36] m, rms 0.05 m; before the fixes of the start, up to
-    [−0.36, +2.38] m); the paper's band is reported there, not assumed here. A wrong frame, sign or setpoint time
-    sends the followers metres away, past these bounds, and an estimate adrift by metres fails its own bound."""
+    """The five-vehicle flight, 60 s, seed 0, typical sensors, started by ``up``: its bounds are
+    tests.conftest.assert_hil_paper_flight's (docs/px4.md has the runs' figures; the paper's band is reported
+    there, not assumed here)."""
     first = free_instances(5)
     run_dir = tmp_path / "hil"
     up = cli("up", "--plant", "px4", "--px4-sitl", str(BUILD), "--quiet",
@@ -254,14 +252,7 @@ def test_hil_paper_scenario_flies_on_five_px4_autopilots_in_lockstep(cli, tmp_pa
     manifest = json.loads((run_dir / "manifest.json").read_text())
     assert manifest["clock"] == "lockstep"
     assert sorted(p["id"] for p in manifest["processes"] if p["role"] == "px4") == [1, 2, 3, 4, 5]
-    m = _metrics(run_dir)
-    assert m["steps"] == 300 and not m["diverged"]
-    assert m["totals"]["solver_failures"] == 0 and m["totals"]["deadline_misses"] == 0
-    f = m["formation"]
-    assert -1.0 <= f["distance_error_min_m"] and f["distance_error_max_m"] <= 3.0, f
-    assert f["distance_error_rms_m"] <= 0.6, f
-    est = m["estimation"]  # PX4's EKF against the plant's truth, recorded and scored apart
-    assert est["position_error_rms_m"] < 0.15 and est["position_error_max_m"] < 0.5, est  # 0.05 and 0.19 m seen
+    assert_hil_paper_flight(_metrics(run_dir))
 
 
 def test_hil_an_agent_killed_mid_flight_is_landed_by_px4s_failsafe_and_the_run_stops(cli, tmp_path: Path) -> None:
