@@ -285,7 +285,7 @@ class _Group:
         # closed socket, a core per autopilot, and the plant's own exit with it: its last (Zenoh) thread finished
         # only once PX4 was killed (seen: stops of 15-46 s, the plant left behind after SIGKILL)
         self._end([c for c in signalled if c.end_after], min(timeout_s, OUTLIVED_GRACE_S))
-        for child in (c for c in told if c.role not in first):
+        for child in told:  # the plant again too: its exit code, once its last thread has finished
             self._wait(child, deadline)
         self._end([c for c in signalled if not c.end_after], timeout_s)
         if self.pgid is not None:
