@@ -147,14 +147,24 @@ class Agent(Controller):
             plans, self.offset, steps, cfg.dt_s, rc.frame, pf, rc.frame_min_speed_mps, self._frame  # type: ignore[arg-type]
         )
 
-    def _one_step_error(self, state: np.ndarray) -> np.ndarray | None:
-        """ξ̄(k) − f(ξ̄(k−1), F(k−1)) with the nominal model: what the disturbance did over the last step (None
-        at the first step)."""
+    def _one_step_error(self, k: int, state: np.ndarray) -> np.ndarray | None:
+        """What the disturbance did over the last step (None at the first step): ξ̄(k) − f(ξ̄(k−1), F(k−1)) with
+        the nominal model; with an autopilot flying the plan (``flown_by_autopilot``: F is not applied, PX4
+        tracks the plan's states), how far the vehicle moved off the plan in force over the step,
+        (ξ̄(k) − ξ*(k)) − (ξ̄(k−1) − ξ*(k−1)). Against f, the autopilot's own corrections would count as
+        disturbance at every step: the measured level (20 × their median) then never fired, and the OCP was
+        handed phantom gusts."""
         if self._applied is None:
             return None
         prev, thrust = self._applied
         cfg = self.cfg
-        return state - rk4_step(prev, thrust, cfg.airframe, cfg.dt_s, cfg.rk4_substeps)
+        if not cfg.flown_by_autopilot:
+            return state - rk4_step(prev, thrust, cfg.airframe, cfg.dt_s, cfg.rk4_substeps)
+        plan = self._plan
+        now, before = (plan.predicted(k), plan.predicted(k - 1)) if plan is not None else (None, None)
+        if now is None or before is None:
+            return None
+        return (state - now) - (prev - before)
 
     def _neighbour_seqs(self) -> tuple[int, ...]:
         return tuple(self.store.get(n.id).seq for n in self.cfg.in_neighbours)  # type: ignore[union-attr]
@@ -217,7 +227,7 @@ class Agent(Controller):
             return self._output(k, state, None, None, 0.0, None, None)
         first: Reason = "first_plan" if self.uses_broadcasts else "initial"
         measured = cfg.trigger.measured
-        seen = self._one_step_error(state) if measured is not None else None
+        seen = self._one_step_error(k, state) if measured is not None else None
         if seen is not None:
             self.trigger.observe(float(np.linalg.norm(seen)))
             # the disturbance's acceleration over the last step, where it stands out: the braking law opposes it

@@ -381,6 +381,8 @@ class AgentConfig:
         neighbour_consistency_m: Δ_j of (10) of the other agents, the bound their new plans keep to their
             previous broadcast (None: they impose none); the separation margin uses it.
         defence: the last line of defence (None: none).
+        flown_by_autopilot: the plant's autopilot (PX4) flies the plan's states as setpoints and the thrusts F
+            are not applied: the one-step error of the measured trigger level is taken against the plan.
     """
 
     id: int
@@ -406,6 +408,7 @@ class AgentConfig:
     safety_out: tuple[int, ...] = ()
     neighbour_consistency_m: float | None = None
     defence: DefenceConfig | None = None
+    flown_by_autopilot: bool = False
 
     def __post_init__(self) -> None:
         check(self.step_timeout_s > 0, "step_timeout_s", f"must be positive, got {self.step_timeout_s}")

@@ -35,8 +35,8 @@ class EventTrigger:
     ``event`` (7)-(8): solve when the measured state leaves the stored prediction by more than
     O = ω̄ ζ T e^(L_p ζ T), but not before ``min_interval_steps``, and at the latest after ``max_interval_steps``
     (the horizon bound t_k + T of (8) is the largest allowed value). ``periodic``: solve at every step.
-    With ``measured`` the level is gain × the median one-step prediction error seen (:meth:`observe`) instead
-    of O, and a reference shift (a newer in-neighbour plan) beyond ``neighbour_gain`` × that median fires too
+    With ``measured`` the level is gain × the median one-step prediction error seen (:meth:`observe`), capped
+    at O, and a reference shift (a newer in-neighbour plan) beyond ``neighbour_gain`` × that median fires too
     (reason ``neighbour``).
     """
 
@@ -64,11 +64,17 @@ class EventTrigger:
 
     @property
     def level(self) -> float:
-        """The trigger level in force: O of (7), or gain × median δ once one has been observed."""
+        """The trigger level in force: O of (7), or gain × median δ once one has been observed, never above O.
+
+        The cap: a median that grows with the error it should fire on silences the trigger for good. On PX4 the
+        fly-in (PX4 takes off at its own pace, off the plan) filled the window with large δ, the level rose past
+        metres, no deviation ever fired, and the followers swung 1-4 m about their references until one was lost
+        (docs/safety.md); at O the trigger fires as EDMPC's does. In the sim plant's calm flight the level is
+        about 0.03, far below O (0.81 in the paper scenario)."""
         m = self.cfg.measured
         if m is None or not self._errors:
             return self.threshold
-        return m.gain * self.calm
+        return min(m.gain * self.calm, self.threshold)
 
     def decide(
         self,

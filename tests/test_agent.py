@@ -135,6 +135,34 @@ def test_measured_agent_fires_on_a_push_and_plans_against_it(configs) -> None:  
     assert leader._plan.states[1, 1] > pushed[1] + 0.3  # type: ignore[union-attr]
 
 
+def test_with_an_autopilot_flying_the_plan_the_one_step_error_is_taken_against_the_plan(configs) -> None:  # noqa: ANN001
+    """PX4 flies the plan's states, not the MPC's thrusts: a vehicle that keeps to the plan's positions and
+    velocities with its own attitude (PX4's loop is faster than the model's) met no disturbance. The nominal
+    model counts that attitude as one (it would have pushed the vehicle sideways), the plan-based error does not;
+    a push off the plan counts under both."""
+    cfg = configs["edmpc-measured"][0]
+    assert not cfg.flown_by_autopilot
+    px4 = resolve(dataclasses.replace(load_scenario("paper", controller="edmpc-measured"), plant="px4")).agents[0]
+    assert px4.flown_by_autopilot
+    errors = {}
+    for flown in (False, True):
+        agent = Agent(dataclasses.replace(cfg, flown_by_autopilot=flown))
+        agent.step(0, np.array(cfg.initial_state))
+        plan = agent._plan
+        assert plan is not None
+        tilted = [plan.states[j].copy() for j in (1, 2, 3)]
+        for x in tilted:
+            x[6] += 0.1  # roll 0.1 rad off the plan's, held: the positions and velocities are the plan's
+        agent.step(1, tilted[0])
+        held = float(np.linalg.norm(agent._one_step_error(2, tilted[1])))
+        agent.step(2, tilted[1])
+        pushed = tilted[2].copy()
+        pushed[1] += 0.6  # one step of 3 m/s² along x
+        errors[flown] = held, float(np.linalg.norm(agent._one_step_error(3, pushed)))
+    assert errors[False][0] > 0.1 and errors[True][0] < 1e-9, errors  # g tan(0.1) Δt: about 0.2 m/s
+    assert errors[True][1] == pytest.approx(0.6) and errors[False][1] > 0.3, errors
+
+
 def test_follower_reacts_to_a_neighbour_plan_that_moves_its_reference(configs) -> None:  # noqa: ANN001
     leader, follower = Agent(configs["edmpc-measured"][0]), Agent(configs["edmpc-measured"][1])
     lead = leader.step(0, np.array(leader.cfg.initial_state))

@@ -255,6 +255,22 @@ def test_hil_paper_scenario_flies_on_five_px4_autopilots_in_lockstep(cli, tmp_pa
     assert_hil_paper_flight(_metrics(run_dir))
 
 
+def test_hil_edmpc_safe_keeps_every_vehicle_in_formation_on_five_px4_autopilots(cli, tmp_path: Path) -> None:
+    """edmpc-safe (issue 20) on PX4: before the measured trigger level was taken against the plan PX4 flies and
+    capped at the paper's O, no deviation trigger ever fired on PX4, follower 3 swung 1-4 m about its reference
+    and was lost at t = 40 s (42.6 m off, 0.091 m separation). Now it holds the hil flight's bounds; its minimum
+    separation was 0.246 and 0.295 m in two runs here (edmpc's: 0.16-0.20 m), held to 0.15 m."""
+    first = free_instances(5)
+    run_dir = tmp_path / "safe"
+    up = cli("up", "--plant", "px4", "--px4-sitl", str(BUILD), "--controller", "edmpc-safe", "--quiet",
+             "--set", f'px4.system_address_base="udpin://0.0.0.0:{14540 + first}"', out=run_dir)
+    assert up.wait(900) == 0, up.output()
+    m = _metrics(run_dir)
+    assert_hil_paper_flight(m)
+    assert m["totals"]["trigger_reasons"]["deviation"] > 0, m["totals"]  # the trigger is alive on PX4
+    assert m["min_separation_m"] >= 0.15, (m["min_separation_m"], m["safety"]["per_pair"])
+
+
 def test_hil_an_agent_killed_mid_flight_is_landed_by_px4s_failsafe_and_the_run_stops(cli, tmp_path: Path) -> None:
     first = free_instances(5)
     run_dir = tmp_path / "kill"

@@ -68,6 +68,18 @@ def test_measured_level_needs_an_observation_and_falls_back_to_the_papers() -> N
     assert trig.level == pytest.approx(TriggerConfig().threshold(5.0))
 
 
+def test_measured_level_is_capped_at_the_papers_so_a_large_median_cannot_silence_it() -> None:
+    """A window full of large one-step errors (PX4's fly-in, off the plan) would put gain x median at metres:
+    the level stays at O, and a deviation beyond O still fires."""
+    trig = _measured()
+    for _ in range(50):
+        trig.observe(0.5)
+    o = TriggerConfig().threshold(5.0)
+    assert 20 * trig.calm == pytest.approx(10.0) and trig.level == pytest.approx(o)
+    x = np.zeros(12)
+    assert trig.decide(3, np.full(12, 1.5 * o / np.sqrt(12)), 0, x).reason == "deviation"
+
+
 def test_neighbour_trigger_fires_on_a_reference_shift_beyond_its_own_level() -> None:
     x = np.zeros(12)
     trig = _measured(neighbour_gain=60.0)

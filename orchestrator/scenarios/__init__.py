@@ -552,6 +552,7 @@ def resolve(sc: Scenario) -> Resolved:
                 safety_out=tuple(dst for src, dst in safety if src == v.id),
                 neighbour_consistency_m=sc.ocp.consistency_bound_m if preset.consistency else None,
                 defence=defence,
+                flown_by_autopilot=sc.plant == "px4",  # PX4 flies the plan; the MPC's thrusts are not applied
             ))
     plant = PlantConfig(
         backend=sc.plant,
