@@ -30,6 +30,8 @@ from network.wire import WireError
 
 log = logging.getLogger(__name__)
 
+QUERY_ATTEMPT_S = 5.0  # a query's one attempt: past it, asked again (ZenohBus.query)
+
 Mode = Literal["peer", "client", "router"]
 MODES: tuple[str, ...] = get_args(Mode)
 Callback = Callable[[str, bytes], None]
@@ -556,11 +558,14 @@ class ZenohBus:
     def query(self, key: str, timeout_s: float) -> bytes | None:
         """The reply to a query on ``key``, or None after an error reply or ``timeout_s`` s without one.
 
-        With no queryable yet (a process started before the orchestrator serves), it asks again every 50 ms.
+        With no queryable yet (a process started before the orchestrator serves), it asks again every 50 ms; an
+        attempt that has no reply after QUERY_ATTEMPT_S is asked again too: a get can wait for a final reply from
+        a face that never sends one (zenoh issue 2454: a router that went away), and once, in CI, an agent behind a
+        second router waited out the whole 120 s without its configuration while its twin got it.
         """
         deadline = time.monotonic() + timeout_s
         while (remaining := deadline - time.monotonic()) > 0:
-            for reply in self.session.get(key, timeout=remaining):
+            for reply in self.session.get(key, timeout=min(remaining, QUERY_ATTEMPT_S)):
                 if reply.ok is None:
                     log.error("query %s: error reply %r", key, reply.err.payload.to_bytes())
                     return None

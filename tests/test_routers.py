@@ -8,7 +8,9 @@ left of every process group it started and fails on leftovers.
 from __future__ import annotations
 
 import json
+import os
 import re
+import signal
 from pathlib import Path
 
 import pytest
@@ -89,7 +91,12 @@ def test_the_two_host_command_lines_on_one_machine(cli, tmp_path: Path) -> None:
                    "--run", "twohost", "--id", "1", module="orchestrator.router")
     agents = [cli("--id", i, "--connect", f"tcp/127.0.0.1:{port_b}", "--run", "twohost", module="agents")
               for i in ("4", "5")]
-    assert up.wait(300) == 0, up.output()
+    if up.wait(300) != 0:  # the hand-started agents' words too (CI once saw agent 4 never ready)
+        for agent in agents:
+            if agent.proc.poll() is None:
+                os.killpg(agent.proc.pid, signal.SIGKILL)
+        words = "".join(f"\n--- agent {i}:\n{a.output()[-3000:]}" for i, a in zip("45", agents, strict=True))
+        pytest.fail(up.output() + words)
     for agent in agents:
         assert agent.wait(30) == 0, agent.output()
     assert router_b.wait(30) == 0
