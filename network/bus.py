@@ -26,6 +26,7 @@ from typing import Any, Literal, Protocol, get_args
 import zenoh
 
 from common.config import ConfigError
+from network.trace import TraceRecorder
 from network.wire import WireError
 
 log = logging.getLogger(__name__)
@@ -406,11 +407,15 @@ class ZenohBus:
     POLLED_CAPACITY = 1 << 20  # samples a polled subscription holds before Zenoh's receive blocks
 
     def __init__(self, session: zenoh.Session, *, inbox: bool = False, owns_session: bool = False,
-                 poll_s: float | None = None) -> None:
-        """Wrap ``session``; with ``owns_session``, :meth:`close` closes it too."""
+                 poll_s: float | None = None, trace: TraceRecorder | None = None) -> None:
+        """Wrap ``session``; with ``owns_session``, :meth:`close` closes it too; with ``trace``, every message
+        published and received is recorded (:mod:`network.trace`) and written at close."""
         if poll_s is not None and not inbox:
             raise ValueError("polled subscriptions need inbox=True")
+        if poll_s is not None and trace is not None:
+            raise ValueError("a polled subscription is not traced")
         self.session = session
+        self._trace = trace
         self.inbox: queue.Queue[tuple[Callable[..., None], tuple]] | None = queue.Queue() if inbox else None
         self._poll_s = poll_s
         self._polled: list[tuple[Any, Callback]] = []
@@ -447,6 +452,8 @@ class ZenohBus:
                     congestion_control=zenoh.CongestionControl.BLOCK,
                     reliability=zenoh.Reliability.RELIABLE,
                 )
+        if self._trace is not None:
+            self._trace.event("pub", key, payload)
         publisher.put(payload)
 
     def subscribe(self, key_expr: str, callback: Callback) -> None:
@@ -458,8 +465,22 @@ class ZenohBus:
             self._declare(subscriber)
             return
 
+        trace = self._trace
+        if trace is not None:
+            handle = callback
+
+            def callback(key: str, payload: bytes) -> None:
+                trace.event("run", key, payload)
+                try:
+                    handle(key, payload)
+                finally:
+                    trace.event("end", key, payload)
+
         def on_sample(sample: zenoh.Sample) -> None:
-            self._dispatch(callback, str(sample.key_expr), sample.payload.to_bytes())
+            key, payload = str(sample.key_expr), sample.payload.to_bytes()
+            if trace is not None:
+                trace.event("arr", key, payload)
+            self._dispatch(callback, key, payload)
 
         self._declare(self.session.declare_subscriber(key_expr, on_sample))
 
@@ -589,6 +610,11 @@ class ZenohBus:
                 log.debug("undeclare %r: %s", entity, exc)
         if self._owns_session:
             self.session.close()
+        if self._trace is not None:
+            try:
+                self._trace.write()
+            except OSError as exc:  # a trace that cannot be written must not fail the process's exit
+                log.warning("trace not written to %s: %s", self._trace.path, exc)
 
     def __enter__(self) -> ZenohBus:
         return self

@@ -16,6 +16,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Protocol
 
 import zenoh
@@ -32,6 +33,7 @@ from network.bus import (
     tls_files,
     zenoh_options_from_args,
 )
+from network.trace import TraceRecorder
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +74,7 @@ class ProcessOptions:
         log_level: logging level name.
         tls_dir: secure mode: the folder of the run's CA certificate and of this process's certificate and key
             (``<role>-<id>.pem``, ``<role>-<id>.key``); None: plain TCP.
+        trace_dir: where the process writes its per-hop trace (:mod:`network.trace`); None: no trace.
     """
 
     role: str
@@ -82,6 +85,7 @@ class ProcessOptions:
     orphan_grace_s: float = 2.0
     log_level: str = "INFO"
     tls_dir: str | None = None
+    trace_dir: str | None = None
 
     @property
     def identity(self) -> str:
@@ -115,6 +119,8 @@ def process_parser(role: str, description: str, with_id: bool) -> argparse.Argum
     parser.add_argument("--tls-dir", metavar="DIR",
                         help="secure mode: mutual TLS with DIR's ca.pem and this process's ROLE-ID.pem and ROLE-ID.key "
                              "(mode 0600); the endpoints are then tls/HOST:PORT")
+    parser.add_argument("--trace-dir", metavar="DIR",
+                        help="write this process's per-hop trace to DIR/trace-ROLE-ID.csv at its end (network.trace)")
     return parser
 
 
@@ -129,6 +135,7 @@ def options_from_args(role: str, ns: argparse.Namespace) -> ProcessOptions:
         orphan_grace_s=ns.orphan_grace,
         log_level=ns.log_level,
         tls_dir=ns.tls_dir,
+        trace_dir=ns.trace_dir,
     )
 
 
@@ -172,7 +179,8 @@ def run_process(opts: ProcessOptions, make_node: Callable[[dict[str, Any], Zenoh
     if isinstance(session, int):
         return session
     keys = KeySpace(opts.run_id)
-    with ZenohBus(session, inbox=True, owns_session=True) as bus:
+    trace = TraceRecorder(Path(opts.trace_dir), opts.identity) if opts.trace_dir else None
+    with ZenohBus(session, inbox=True, owns_session=True, trace=trace) as bus:
         payload = bus.query(keys.config(opts.role, opts.id), opts.config_timeout_s)
         if payload is None:
             log.error("no config for %s %d from run %s within %.0f s", opts.role, opts.id, opts.run_id,

@@ -94,6 +94,9 @@ def _parser() -> argparse.ArgumentParser:
     up.add_argument("--live-port", type=int, default=8765, metavar="PORT", help="the live view's port (8765; 0: any)")
     up.add_argument("--live-rtf", type=float, default=1.0, metavar="X",
                     help="with --live in lockstep: at most X simulated seconds per wall second (1; 0: unpaced)")
+    up.add_argument("--trace", action="store_true",
+                    help="every process records when each message leaves and arrives (logs/trace-ROLE-ID.csv); the "
+                         "run folder gets trace.md, the per-hop table")
 
     cmp_ = sub.add_parser("compare", help=f"run several controllers ({', '.join(CONTROLLERS)}) on the same scenario "
                                           "and seed; write comparison.md")
@@ -213,7 +216,8 @@ def cmd_up(ns: argparse.Namespace) -> int:
                                  external=_external(ns.external), quiet=ns.quiet,
                                  live_port=ns.live_port if ns.live else None,
                                  restart=parse_on_exit(ns.on_exit, ns.max_restarts, ns.restart_window),
-                                 timeouts={"ready_timeout_s": ns.ready_timeout}, secure=ns.secure))
+                                 timeouts={"ready_timeout_s": ns.ready_timeout}, secure=ns.secure,
+                                 trace=ns.trace))
     print(summary(outcome))
     return outcome.exit_code
 

@@ -51,7 +51,9 @@ def test_quick_bench_json_has_every_key(cli: Callable[..., object]) -> None:
     assert {t["name"] for t in result["targets"]} >= {"solver median", "RTI median", "peak RSS per agent",
                                                       "two-router wall ratio"}
     # a progress line as each section starts and ends, and each section's wall time in the result
-    ran = ["solver", "run", "controller", "scaling", "routers", "transport"]  # --quick skips accuracy, secure
+    trace = {h["hop"]: h for h in result["trace"]["hops"]}
+    assert result["trace"]["status"] == "completed" and trace["step: states k -> states k+1 (wall)"]["count"] == 50
+    ran = ["solver", "run", "trace", "controller", "scaling", "routers", "transport"]  # --quick skips accuracy, secure
     assert set(result["section_s"]) == set(ran) and result["skipped"] == ["accuracy", "secure"]
     for name in ran:
         assert re.search(rf"bench \[\d/{len(ran)}\] {name}: .* \.\.\.", out), name

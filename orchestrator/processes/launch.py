@@ -77,6 +77,8 @@ class LaunchOptions:
         px4_sitl: a PX4 SITL build folder: start one autopilot per vehicle from it (None: they run already).
         restart: what to do when a process dies before the end (``--on-exit``; default: stop the run).
         secure: secure mode: a CA and certificates for the run, mutual TLS and access control at the router.
+        trace: every child of the run (network, plant, agents) writes its per-hop trace to ``logs/``
+            (:mod:`network.trace`).
     """
 
     run_dir: Path
@@ -91,6 +93,7 @@ class LaunchOptions:
     px4_sitl: Path | None = None
     restart: RestartPolicy = field(default_factory=RestartPolicy)
     secure: bool = False
+    trace: bool = False
 
     def __post_init__(self) -> None:
         if self.secure and self.connect is not None:
@@ -160,8 +163,9 @@ def config_slices(resolved: Resolved) -> dict[tuple[str, int], dict[str, Any]]:
 
 
 def _command(role: str, pid: int, run_id: str, endpoint: str, tls_dir: Path | None = None,
-             link: str | None = None) -> list[str]:
-    """A child's command line; a router listens on ``endpoint`` and links with the router at ``link``."""
+             link: str | None = None, trace_dir: Path | None = None) -> list[str]:
+    """A child's command line; a router listens on ``endpoint`` and links with the router at ``link``; a
+    process with ``trace_dir`` writes its per-hop trace there."""
     module = {"router": "orchestrator.router", "network": "network", "plant": "plant", "agent": "agents"}[role]
     cmd = [sys.executable, "-m", module, "--run", run_id]
     if tls_dir is not None:  # a path: the key material stays in the files
@@ -174,6 +178,8 @@ def _command(role: str, pid: int, run_id: str, endpoint: str, tls_dir: Path | No
         return [*cmd, "--listen", endpoint]
     if role == "agent":
         cmd += ["--id", str(pid)]
+    if trace_dir is not None:
+        cmd += ["--trace-dir", str(trace_dir)]
     return [*cmd, "--connect", endpoint]
 
 
@@ -456,7 +462,8 @@ def run_processes(resolved: Resolved, opts: LaunchOptions,
             for role, pid_ in expected:
                 if (role, pid_) not in external:
                     r = behind[(role, pid_)]
-                    group.spawn(role, pid_, _command(role, pid_, opts.run_id, _loopback(endpoints[r]), opts.tls_dir),
+                    group.spawn(role, pid_, _command(role, pid_, opts.run_id, _loopback(endpoints[r]), opts.tls_dir,
+                                                     trace_dir=logs if opts.trace else None),
                                 router=r)
             for role, pid_ in sorted(external):  # where it connects is its own: the router is not known
                 group.children.append(ProcessInfo(role, pid_, None, ["(started by hand)"], external=True))

@@ -27,7 +27,7 @@ from orchestrator.results import stamped_folder
 from orchestrator.results.journal import JOURNAL, JournalContent, journal_in_use, read_journal, replay
 from orchestrator.results.metrics import compute_metrics
 from orchestrator.results.record import Recording, save_run
-from orchestrator.results.report import write_report
+from orchestrator.results.report import write_report, write_trace
 from orchestrator.results.scene import LiveView, write_mcap
 from orchestrator.scenarios import Scenario, resolve, scenario_mapping
 
@@ -52,6 +52,7 @@ class RunRequest:
         live_port: serve the live view (Foxglove WebSocket) on this localhost port while the run goes.
         restart: what to do when a process dies before the end (``--on-exit``).
         secure: secure mode (``up --secure``): mutual TLS and access control (``orchestrator.processes.secure``).
+        trace: every process writes its per-hop trace (``up --trace``), and the folder gets ``trace.md``.
     """
 
     scenario: Scenario
@@ -66,6 +67,7 @@ class RunRequest:
     restart: RestartPolicy = field(default_factory=RestartPolicy)
     timeouts: dict[str, float] = field(default_factory=dict)
     secure: bool = False
+    trace: bool = False
 
 
 @dataclass(frozen=True)
@@ -284,7 +286,7 @@ def execute(req: RunRequest) -> RunOutcome:
     opts = LaunchOptions(run_dir=run_dir, run_id=run_id, listen=req.listen, connect=req.connect,
                          external=req.external, quiet=req.quiet,
                          px4_sitl=Path(sc.px4.sitl_dir) if sc.px4.sitl_dir else None, secure=req.secure,
-                         restart=req.restart, **req.timeouts)
+                         restart=req.restart, trace=req.trace, **req.timeouts)
     check_deployment(sc, opts)  # a rejected input leaves nothing behind, not even the folder
     make_run_dir(run_dir)
     t0 = time.monotonic()
@@ -314,6 +316,8 @@ def execute(req: RunRequest) -> RunOutcome:
         if recorded and req.plots:
             write_report(run_dir, result.recording, metrics, manifest.data)  # draws the figures too
             write_mcap(run_dir, result.recording, manifest.data)
+        if req.trace:
+            write_trace(run_dir)
         # all it holds is in the folder now: it is there for a killed orchestrator, and the folder stays as before
         (run_dir / JOURNAL).unlink(missing_ok=True)
     code = {"completed": EXIT_OK, "diverged": EXIT_DIVERGED, "interrupted": EXIT_INTERRUPTED}.get(status, EXIT_FAILED)

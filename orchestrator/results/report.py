@@ -6,6 +6,7 @@ import logging
 from pathlib import Path
 from typing import Any
 
+from network import trace
 from orchestrator.results.plots import COMPARISON_FIGURES, FIGURES, overlay_plots, plot_all
 from orchestrator.results.record import Recording
 
@@ -168,6 +169,25 @@ def _recovered(note: dict[str, Any] | None) -> list[str]:
             f"complete (t ≤ {note['t_complete_s']:g} s: every state of steps 0..{n}, every telemetry of steps "
             f"0..{n - 1}); the rest of the run is missing, and so are the final counters (rejected, discarded, "
             f"deadline misses) of the processes that never reported done: {missing}.", ""]
+
+
+TRACE = "trace.md"
+
+
+def trace_table(logs: Path) -> list[str]:
+    """The per-hop table of a traced run's ``logs/trace-*.csv`` (:func:`network.trace.hops`), as markdown."""
+    return markdown_table(["hop", "count", "median (ms)", "p95 (ms)"],
+                          [[h.name, h.count, h.median_ms, h.p95_ms] for h in trace.hops(trace.load(logs))])
+
+
+def write_trace(run_dir: Path) -> Path:
+    """``trace.md``: the per-hop table of a run made with ``up --trace``."""
+    path = run_dir / TRACE
+    lines = ["# Per-hop trace", "", "Every message of the run, published -> handed to its receiver -> handled "
+             "(`network.trace`; the raw events are in `logs/trace-ROLE-ID.csv`).", "",
+             *trace_table(run_dir / "logs")]
+    path.write_text("\n".join(lines))
+    return path
 
 
 def write_report(run_dir: Path, recording: Recording, metrics: dict[str, Any], manifest: dict[str, Any], *,

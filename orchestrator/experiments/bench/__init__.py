@@ -15,6 +15,10 @@ Sections (each can be skipped with ``--skip``):
   ``rtf`` is simulated seconds per wall second of the stepping phase; ``overhead_ms_per_step`` the stepping
   wall time not spent on the slowest solve of each step, per step (the bus, the network, the plant, the
   recorder: ``transport_ms_per_step`` of ``metrics.json``);
+- ``trace``: an EDMPC lockstep run through the processes with every process traced (``up --trace``,
+  :mod:`network.trace`): ``hops``, the per-hop table of its steps (each message kind's transit from its
+  publisher to each receiving process, the wait in each role's inbox, the agents' step, the plant's turn-around,
+  the step's wall time, each role's CPU time per step), and its ``rtf`` against the untraced run's;
 - ``controller``: what the testbed costs a controller per step, outside its own ``step``: lockstep runs of
   ``edmpc`` and ``consensus`` in the in-memory harness, where one thread runs everything, so the stepping wall
   time not spent inside the controllers' ``step`` calls (timed by the agent node) is the node, the wire's
@@ -72,6 +76,7 @@ from orchestrator.experiments.bench.runs import (
     bench_recording,
     bench_runs,
     bench_scaling,
+    bench_trace,
     fit_exponent,
 )
 from orchestrator.experiments.bench.solver import bench_accuracy, bench_solver, solver_label
@@ -144,6 +149,9 @@ def bench(cfg: BenchConfig) -> dict[str, Any]:
                 result["overhead_ms_per_step"] = result["run"]["overhead_ms_per_step"]
                 if result["run"]["edmpc"]["status"] == "completed":
                     result["recording"] = bench_recording(result["run"]["edmpc"], root / "run-edmpc")
+        if "trace" in todo:
+            with progress.section("trace", "an EDMPC lockstep run with every process traced: the per-hop table"):
+                result["trace"] = bench_trace(sc, cfg.run_duration_s, root)
         if "controller" in todo:
             with progress.section("controller", "the testbed's cost outside a controller's step"):
                 result["controller"] = bench_controller(sc, cfg.run_duration_s, root)
@@ -171,6 +179,7 @@ def _failed_runs(result: dict[str, Any]) -> list[str]:
     bad = [f"run {c}" for c in ("edmpc", "dmpc") if runs and runs[c]["status"] == "failed"]
     ctrl = (result.get("controller") or {}).get("consensus_processes")
     bad += ["controller section's consensus run"] if ctrl and ctrl["status"] == "failed" else []
+    bad += ["trace section's run"] if (result.get("trace") or {}).get("status") == "failed" else []
     bad += [f"scaling N = {row['n']} ({row['profile']})" for row in result.get("scaling") or []
             if row["status"] == "failed"]
     bad += ["secure runs"] if "failed" in (result.get("secure") or {}).get("status", []) else []

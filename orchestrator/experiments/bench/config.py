@@ -16,7 +16,7 @@ log = logging.getLogger(__name__)
 
 
 # the sections, in the order they run
-SECTIONS = ("solver", "accuracy", "run", "controller", "scaling", "secure", "routers", "transport")
+SECTIONS = ("solver", "accuracy", "run", "trace", "controller", "scaling", "secure", "routers", "transport")
 CONTROLLER_BENCH = ("edmpc", "consensus")  # the controller section's presets: an MPC and a law with no solve
 
 

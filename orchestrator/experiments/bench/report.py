@@ -116,6 +116,14 @@ def format_table(result: dict[str, Any]) -> str:
                          f"start-up {_f(x['startup_s'])} s  "
                          f"transport {_f(x['transport_ms_per_step'])} ms/step  solves {_f(x['solves'], 'd')}")
         lines.append("")
+    t = result.get("trace")
+    if t:
+        untraced = (result.get("run") or {}).get("rtf_edmpc")
+        lines.append(f"per-hop trace of an EDMPC lockstep run ({t['duration_s']:g} s, every process traced): "
+                     f"{t['status']}, RTF {_f(t['rtf'], '.1f')} (untraced: {_f(untraced, '.1f')})")
+        lines += [f"  {h['hop']:52s} {h['count']:6d}  median {h['median_ms']:8.3f} ms  p95 {h['p95_ms']:8.3f} ms"
+                  for h in t["hops"]]
+        lines.append("")
     c = result.get("controller")
     if c:
         lines.append(f"the testbed's cost outside the controllers' step, per step of the formation "

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from orchestrator.experiments.bench.config import CONTROLLER_BENCH, BenchConfig
+from orchestrator.experiments.bench.report import FINISHED
 from orchestrator.scenarios import Scenario, resolve
 
 log = logging.getLogger(__name__)
@@ -87,13 +88,13 @@ def _proc_kb(path: Path, field: str) -> int:
 
 
 def _execute(sc: Scenario, folder: Path, run_id: str, sample_rss: bool = False, secure: bool = False,
-             keep_metrics: bool = False) -> dict[str, Any]:
+             keep_metrics: bool = False, trace: bool = False) -> dict[str, Any]:
     from orchestrator.processes.run import RunRequest, execute
 
     t0 = time.perf_counter()
     with RssSampler(run_id) if sample_rss else contextlib.nullcontext() as rss:
         outcome = execute(RunRequest(scenario=sc, out=folder, run_id=run_id, quiet=True, plots=False,
-                                     timeouts={"ready_timeout_s": 300.0}, secure=secure))
+                                     timeouts={"ready_timeout_s": 300.0}, secure=secure, trace=trace))
     timing = outcome.metrics.get("timing", {}) if outcome.metrics else {}
     wall = timing.get("wall_s")
     out = {"status": outcome.status, "exit_code": outcome.exit_code, "elapsed_s": time.perf_counter() - t0,
@@ -127,6 +128,20 @@ def bench_runs(sc: Scenario, duration_s: float | None, root: Path) -> dict[str, 
             "overhead_ms_per_step": e["transport_ms_per_step"],
             "overhead_ms_per_step_dmpc": d["transport_ms_per_step"], "startup_s": e["startup_s"],
             "edmpc": e, "dmpc": d}
+
+
+def bench_trace(sc: Scenario, duration_s: float | None, root: Path) -> dict[str, Any]:
+    """One EDMPC lockstep run through the processes with every process traced (``up --trace``): the per-hop
+    table of a step (:func:`network.trace.hops`), and the run's real-time factor (against the run section's,
+    untraced, where it ran: what tracing costs)."""
+    from network import trace
+
+    run = dataclasses.replace(sc, controller="edmpc", clock="lockstep", plant="sim",
+                              duration_s=duration_s or sc.duration_s)
+    folder = root / "run-trace"
+    out = _execute(run, folder, f"bench-trace-{os.getpid()}", trace=True)
+    out["hops"] = [h.to_dict() for h in trace.hops(trace.load(folder / "logs"))] if out["status"] in FINISHED else []
+    return out
 
 
 def bench_controller(sc: Scenario, duration_s: float | None, root: Path) -> dict[str, Any]:
