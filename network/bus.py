@@ -466,21 +466,13 @@ class ZenohBus:
             return
 
         trace = self._trace
-        if trace is not None:
-            handle = callback
-
-            def callback(key: str, payload: bytes) -> None:
-                trace.event("run", key, payload)
-                try:
-                    handle(key, payload)
-                finally:
-                    trace.event("end", key, payload)
+        handler = trace.handler(callback) if trace is not None else callback
 
         def on_sample(sample: zenoh.Sample) -> None:
             key, payload = str(sample.key_expr), sample.payload.to_bytes()
             if trace is not None:
                 trace.event("arr", key, payload)
-            self._dispatch(callback, key, payload)
+            self._dispatch(handler, key, payload)
 
         self._declare(self.session.declare_subscriber(key_expr, on_sample))
 

@@ -15,13 +15,14 @@ from __future__ import annotations
 
 import bisect
 import csv
-import statistics
 import time
 import zlib
 from collections import defaultdict
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 EVENTS = ("pub", "arr", "run", "end")
 FIELDS = ("event", "key", "crc", "t_ns", "cpu_ns")
@@ -37,6 +38,16 @@ class TraceRecorder:
     def event(self, event: str, key: str, payload: bytes) -> None:
         """Record ``event`` of the message ``payload`` on ``key`` now (appending to a list is thread-safe)."""
         self._rows.append((event, key, zlib.crc32(payload), time.monotonic_ns(), time.process_time_ns()))
+
+    def handler(self, callback: Callable[[str, bytes], None]) -> Callable[[str, bytes], None]:
+        """``callback`` with ``run`` and ``end`` recorded around each call."""
+        def traced(key: str, payload: bytes) -> None:
+            self.event("run", key, payload)
+            try:
+                callback(key, payload)
+            finally:
+                self.event("end", key, payload)
+        return traced
 
     def write(self) -> None:
         """Write the events (idempotent: the rows are kept)."""
@@ -94,9 +105,8 @@ class Hop:
 def _hop(name: str, values_ns: Sequence[int]) -> Hop | None:
     if not values_ns:
         return None
-    ms = sorted(v / 1e6 for v in values_ns)
-    p95 = ms[min(len(ms) - 1, int(round(0.95 * (len(ms) - 1))))]
-    return Hop(name, len(ms), statistics.median(ms), p95)
+    ms = np.asarray(values_ns, dtype=float) / 1e6
+    return Hop(name, len(ms), float(np.median(ms)), float(np.percentile(ms, 95)))
 
 
 # the message kinds of a lockstep step, in the order a step sends them
