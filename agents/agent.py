@@ -10,6 +10,7 @@ once on a predicted conflict and brakes while the solve leaves one (``agents/sep
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 
@@ -94,6 +95,9 @@ class Agent(Controller):
         self._frame = np.eye(3)
         self._braking: separation.Conflict | None = None  # the conflict the braking manoeuvre flies from
         self._pushed: np.ndarray | None = None  # the disturbance's acceleration seen over the last step (m/s²)
+        sc = cfg.ocp.separation
+        # the tracking errors the separation margin grows by (None: no tracking term)
+        self.tracking = separation.TrackingErrors(sc.tracking_window_steps) if sc and sc.tracking_window_steps else None
 
     @property
     def uses_broadcasts(self) -> bool:
@@ -107,10 +111,10 @@ class Agent(Controller):
 
     def receive(self, plan: Plan) -> None:
         """A delivered in-neighbour or safety-graph plan (the node hands only plans newer than those held)."""
-        if plan.sender in self.cfg.safety_in:
-            self.safety.offer(plan)
-        else:
-            self.store.offer(plan)
+        store = self.safety if plan.sender in self.cfg.safety_in else self.store
+        held = store.get(plan.sender)
+        if store.offer(plan) and self.tracking is not None:
+            self.tracking.observe_plan(held, plan)
 
     def _others(self) -> list[Plan]:
         """Every held plan of another agent: the in-neighbours' and the safety graph's."""
@@ -133,7 +137,13 @@ class Agent(Controller):
             return None, []
         own = (guess[0] if guess is not None else np.repeat(state[None, :], sc.steps + 1, axis=0))
         own_pos = own[1:sc.steps + 1][:, list(POS)]
-        obs = separation.obstacles(sc, k, self._others(), own_pos, self.cfg.dt_s, self.cfg.neighbour_consistency_m)
+        others = self._others()
+        tracking = None
+        if self.tracking is not None:  # e_i + e_j: the plans are kept apart, the vehicles fly off them
+            mine = self.tracking.largest(self.cfg.id, k)
+            tracking = {p.sender: mine + self.tracking.largest(p.sender, k) for p in others}
+        obs = separation.obstacles(sc, k, others, own_pos, self.cfg.dt_s, self.cfg.neighbour_consistency_m,
+                                   tracking)
         return separation.parameters(sc, own_pos, obs), obs
 
     def _reference(self, steps: np.ndarray) -> Reference:
@@ -226,6 +236,8 @@ class Agent(Controller):
             # Start-up rule: hold the start state until every in-neighbour's first plan has arrived.
             return self._output(k, state, None, None, 0.0, None, None)
         first: Reason = "first_plan" if self.uses_broadcasts else "initial"
+        if self.tracking is not None and plan is not None and (flown := plan.predicted(k)) is not None:
+            self.tracking.observe(cfg.id, k, float(np.linalg.norm(state[list(POS)] - flown[list(POS)])))
         measured = cfg.trigger.measured
         seen = self._one_step_error(k, state) if measured is not None else None
         if seen is not None:
@@ -289,11 +301,12 @@ class Agent(Controller):
     ) -> Output:
         plan = self._plan
         control = plan.thrust(k, self.hover) if plan is not None else self.hover
+        prediction = plan.ahead(k) if plan is not None else None
         braking = self._braking is not None and self.cfg.defence is not None
         if braking:  # no optimiser: decelerate, away from the conflicting agent's predicted position
-            accel = separation.braking_acceleration(self.cfg.defence, state, self._braking,  # type: ignore[arg-type]
-                                                    self._pushed)
-            control = thrusts_for_acceleration(state, accel, self.cfg.airframe)
+            prediction = self._braking_path(state, self._braking)  # type: ignore[arg-type]
+            control = thrusts_for_acceleration(state, self._braking_accel(state, self._braking),  # type: ignore[arg-type]
+                                               self.cfg.airframe)
         report = report or separation.SeparationReport()
         self._applied = (state, control)
         reference = plan.ref(k) if plan is not None else np.asarray(self.cfg.initial_state, dtype=float)
@@ -318,5 +331,22 @@ class Agent(Controller):
             margin_capped=report.capped,
             conflict_m=conflict.distance_m if conflict is not None else -1.0,
         )
-        return Output(thrust=np.array(control, dtype=float), broadcast=broadcast,
-                      prediction=plan.ahead(k) if plan is not None else None, account=account)
+        return Output(thrust=np.array(control, dtype=float), broadcast=broadcast, prediction=prediction,
+                      account=account)
+
+    def _braking_accel(self, state: np.ndarray, conflict: separation.Conflict) -> np.ndarray:
+        return separation.braking_acceleration(self.cfg.defence, state, conflict, self._pushed)  # type: ignore[arg-type]
+
+    def _braking_path(self, state: np.ndarray, conflict: separation.Conflict) -> np.ndarray:
+        """The braking manoeuvre as a prediction, steps k … k + lookahead: the braking law flown on the nominal
+        model against the conflicting agent moving on at its predicted velocity. An autopilot flies the
+        prediction, not the thrusts (PX4: without it, PX4 went on flying the plan in conflict)."""
+        cfg = self.cfg
+        states = [state]
+        other = conflict
+        for _ in range(cfg.defence.lookahead_steps):  # type: ignore[union-attr]
+            x = states[-1]
+            thrust = thrusts_for_acceleration(x, self._braking_accel(x, other), cfg.airframe)
+            states.append(rk4_step(x, thrust, cfg.airframe, cfg.dt_s, cfg.rk4_substeps))
+            other = dataclasses.replace(other, position=other.position + other.velocity * cfg.dt_s)
+        return np.array(states)

@@ -43,8 +43,11 @@ class SeparationConfig:
     s = 1 … ``steps`` the predicted position must keep clear of j's plan: n_js·(p(s) − q_j(s)) ≥ r_j(s) − σ_s,
     the half-plane through q_j(s) + r_j(s) n_js, n_js the unit vector from q_j(s) to the own warm start (the
     linearisation of ‖p − q_j‖ ≥ r_j, which the half-plane implies), σ_s ≥ 0 penalised exactly (L1).
-    r_j(s) = ``distance_m`` + min(``max_margin_m``, ``margin_m`` + min(Δ_j, ``age_growth_mps`` (a_j + s) Δt)),
-    a_j the age of j's plan (steps), Δ_j the consistency bound (10) of j (∞ if j imposes none).
+    r_j(s) = ``distance_m`` + min(``max_margin_m``, ``margin_m`` + min(Δ_j, ``age_growth_mps`` (a_j + s) Δt))
+    + min(``max_tracking_m``, max(0, e_i + e_j − ``margin_m``)), a_j the age of j's plan (steps), Δ_j the
+    consistency bound (10) of j (∞ if j imposes none), e_i and e_j the tracking errors measured over the last
+    ``tracking_window_steps`` (:class:`agents.separation.TrackingErrors`: how far the own vehicle, and j, flew
+    from the plans they kept to).
 
     Attributes:
         distance_m: the separation kept, the scenario's ``collision_distance_m`` (m).
@@ -53,6 +56,11 @@ class SeparationConfig:
             look-ahead (m/s).
         max_margin_m: the margin's cap: the formation's closest offsets leave no more (m); a margin that needs
             more is capped and counted (``margin_capped``), and the guarantee is void there.
+        tracking_window_steps: the tracking errors e_i, e_j are the largest measured over this many steps (0:
+            none measured, no tracking term). ``margin_m`` covers them up to its size (in the sim plant they stay
+            below 3 cm); on PX4 a vehicle flies 0.16–0.26 m from its plan (docs/safety.md).
+        max_tracking_m: the tracking term's cap (m): past the formation's offsets it is slack the formation pays
+            for; a larger error is capped and counted as ``margin_capped``.
         steps: the stages constrained, 1 … steps (≤ N − 1).
         slots: at most this many other agents constrained per solve, the nearest first.
         radius_m: only agents whose held plan comes within this of the own warm start are constrained (m).
@@ -63,6 +71,8 @@ class SeparationConfig:
     margin_m: float = 0.04
     age_growth_mps: float = 0.01
     max_margin_m: float = 0.08
+    tracking_window_steps: int = 0
+    max_tracking_m: float = 0.15
     steps: int = 10
     slots: int = 4
     radius_m: float = 3.0
@@ -70,7 +80,8 @@ class SeparationConfig:
 
     def __post_init__(self) -> None:
         check(self.distance_m > 0, "distance_m", f"must be positive, got {self.distance_m}")
-        for name in ("margin_m", "age_growth_mps", "max_margin_m", "penalty"):
+        for name in ("margin_m", "age_growth_mps", "max_margin_m", "max_tracking_m", "penalty",
+                     "tracking_window_steps"):
             check(getattr(self, name) >= 0, name, f"must be >= 0, got {getattr(self, name)}")
         check(self.max_margin_m >= self.margin_m, "max_margin_m",
               f"must be >= margin_m = {self.margin_m}, got {self.max_margin_m}")

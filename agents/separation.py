@@ -11,11 +11,15 @@ linear in the decision variables, so the OCP stays a QP per SQP iteration. n_js 
 agent j's held plan, to the own warm start at s: the half-plane is tangent to the ball ‖p − q_j(s)‖ < r_j(s) at
 the point nearest the warm start, and lies outside it, so n·(p − q) ≥ r implies ‖p − q‖ ≥ r whatever the
 linearisation point (conservative, never optimistic). An unused slot has n = 0, r = 0: the row reads σ_s ≥ 0.
+
+r_j grows with what the agent measured of the tracking (:class:`TrackingErrors`): the separation holds between
+plans, and the vehicles fly off their plans (on PX4 by 0.16–0.26 m, docs/safety.md).
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections import deque
 from dataclasses import dataclass
 
 import casadi as ca
@@ -66,25 +70,75 @@ class Obstacle:
     capped: bool
 
 
-def radius(cfg: SeparationConfig, age_steps: int, dt_s: float, consistency_m: float | None) -> tuple[np.ndarray, bool]:
-    """r_j(s), s = 1 … S, for a plan ``age_steps`` old: distance + min(cap, margin + min(Δ_j, g (a + s) Δt));
-    and whether the cap cut it (SeparationConfig)."""
+class TrackingErrors:
+    """How far each vehicle flew from the plan it was kept clear by, measured by this agent over the last
+    ``window_steps`` (``SeparationConfig.tracking_window_steps``).
+
+    The own error is measured at every step, ‖p̄_i(k) − p*_i(k)‖ against the own plan in force. Another agent's
+    is measured when its new plan arrives: the plan starts at j's measured state, ξ_j(t_k') = ξ̄_j(t_k'), and
+    the plan held until then predicted ξ*_j(t_k'); the distance of their positions is how far j was from the
+    plan this agent kept clear of (no wire change: every plan carries it). In the sim plant, without a
+    disturbance, both are zero: the vehicles fly their plans exactly.
+    """
+
+    def __init__(self, window_steps: int) -> None:
+        self.window_steps = window_steps
+        self._seen: dict[int, deque[tuple[int, float]]] = {}
+
+    def observe(self, vehicle: int, k: int, error_m: float) -> None:
+        """An error of ``vehicle`` measured at step k (m)."""
+        seen = self._seen.setdefault(vehicle, deque())
+        seen.append((k, error_m))
+        self._forget(seen, k)
+
+    def observe_plan(self, held: Plan | None, new: Plan) -> None:
+        """A new plan of another agent against the one held from it: the error at the new plan's start, where
+        the held plan is the one j flew (the broadcast just before, ``seq`` − 1: after a lost one, the gap is
+        the plan's age, which the age term covers) and the start falls within its genuine prediction (its
+        padding is no plan that j flew)."""
+        if held is not None and new.seq == held.seq + 1 and held.k <= new.k <= held.genuine_until():
+            predicted = held.states[new.k - held.k, list(POS)]
+            self.observe(new.sender, new.k, float(np.linalg.norm(new.states[0, list(POS)] - predicted)))
+
+    def largest(self, vehicle: int, k: int) -> float:
+        """The largest error of ``vehicle`` measured in the window ending at step k (m; 0 if none)."""
+        seen = self._seen.get(vehicle)
+        if not seen:
+            return 0.0
+        self._forget(seen, k)
+        return max((e for _, e in seen), default=0.0)
+
+    def _forget(self, seen: deque[tuple[int, float]], k: int) -> None:
+        while seen and seen[0][0] <= k - self.window_steps:
+            seen.popleft()
+
+
+def radius(cfg: SeparationConfig, age_steps: int, dt_s: float, consistency_m: float | None,
+           tracking_m: float = 0.0) -> tuple[np.ndarray, bool]:
+    """r_j(s), s = 1 … S, for a plan ``age_steps`` old: distance + min(cap, margin + min(Δ_j, g (a + s) Δt))
+    + min(tracking cap, max(0, e_i + e_j − margin)), ``tracking_m`` = e_i + e_j the measured tracking errors
+    (the fixed margin covers them up to its size: in the sim plant they stay below 3 cm); and whether a cap cut
+    it (SeparationConfig)."""
     s = np.arange(1, cfg.steps + 1)
     drift = cfg.age_growth_mps * (age_steps + s) * dt_s
     if consistency_m is not None:
         drift = np.minimum(drift, consistency_m)  # (10) bounds how far j's new plans move from its broadcast
     margin = cfg.margin_m + drift
-    return cfg.distance_m + np.minimum(margin, cfg.max_margin_m), bool(np.any(margin > cfg.max_margin_m))
+    beyond = max(0.0, tracking_m - cfg.margin_m)
+    tracking = min(beyond, cfg.max_tracking_m)
+    capped = bool(np.any(margin > cfg.max_margin_m)) or beyond > cfg.max_tracking_m
+    return cfg.distance_m + np.minimum(margin, cfg.max_margin_m) + tracking, capped
 
 
 def obstacles(cfg: SeparationConfig, k: int, plans: list[Plan], own: np.ndarray, dt_s: float,
-              consistency_m: float | None) -> list[Obstacle]:
+              consistency_m: float | None, tracking: dict[int, float] | None = None) -> list[Obstacle]:
     """The held plans to keep clear of at a solve at step k, nearest first, at most ``slots``.
 
     Args:
         plans: the other agents' newest held plans.
         own: (S, 3) the own warm start's positions at steps k+1 … k+S (the linearisation points).
         consistency_m: Δ_j of the senders (None: they impose no (10)).
+        tracking: per sender, e_i + e_j, the measured tracking errors to add (m; None or absent: 0).
     """
     steps = np.arange(k + 1, k + cfg.steps + 1)
     found = []
@@ -92,7 +146,8 @@ def obstacles(cfg: SeparationConfig, k: int, plans: list[Plan], own: np.ndarray,
         q = plan.sample(steps)[0][:, list(POS)]
         gap = float(np.min(np.linalg.norm(own - q, axis=1)))
         if gap <= cfg.radius_m:
-            r, capped = radius(cfg, k - plan.k, dt_s, consistency_m)
+            extra = (tracking or {}).get(plan.sender, 0.0)
+            r, capped = radius(cfg, k - plan.k, dt_s, consistency_m, extra)
             found.append((gap, Obstacle(plan.sender, q, r, capped)))
     found.sort(key=lambda item: (item[0], item[1].sender))
     return [o for _, o in found[: cfg.slots]]

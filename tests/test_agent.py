@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from agents import separation as sep
 from agents.agent import Agent
 from agents.ocp import LocalOcp, OcpSolution
 from agents.reference import Plan
@@ -208,5 +209,37 @@ def test_a_conflict_triggers_at_once_and_brakes_only_after_a_failed_solve(config
     if solve_fails:  # the stored plan still runs into follower 2: the braking law flies, not the plan
         assert out.account.mode == "braking"
         assert not np.allclose(out.thrust, stored.thrusts[1])
+        # and the prediction an autopilot flies is the manoeuvre, from the state on, clear of follower 2's plan
+        path = out.prediction
+        assert path is not None and len(path) == cfg.defence.lookahead_steps + 1
+        assert np.allclose(path[0], stored.states[1])
+        other = _in_the_way(leader, 2, 1).states[: len(path), [0, 2, 4]]
+        gap = np.linalg.norm(path[:, [0, 2, 4]] - other, axis=1)
+        assert gap[0] == pytest.approx(0.1) and gap[-1] > cfg.defence.distance_m, gap
     else:  # a successful solve with the separation rows is trusted (defer_to_separation)
         assert out.account.mode == "path" and out.account.separation_rows > 0
+
+
+@pytest.mark.parametrize("window", [25, 0])
+def test_the_separation_margin_grows_by_the_tracking_errors_measured(window: int) -> None:
+    cfg = resolve(load_scenario("paper", (f"safety.separation.tracking_window_steps={window}",),
+                                controller="edmpc-safe")).agents[0]
+    sc = cfg.ocp.separation
+    assert sc is not None
+    leader = Agent(cfg)
+    leader.step(0, np.array(cfg.initial_state))
+    stored = leader._plan
+    assert stored is not None
+    held = _in_the_way(leader, 2, 1)
+    leader.receive(held)
+    off = held.states[2:].copy()
+    off[:, 2] += 0.1  # follower 2's next plan starts 0.1 m (along y) from where its plan held put it
+    leader.receive(dataclasses.replace(held, seq=2, k=3, states=off))
+    state = stored.states[3].copy()
+    state[4] += 0.03  # and the leader is 3 cm above its own plan
+    leader.step(3, state)
+    _, obs = leader._separation(3, state, stored.shifted(3))
+    base = sep.radius(sc, 0, cfg.dt_s, cfg.neighbour_consistency_m)[0]
+    assert [o.sender for o in obs] == [2]
+    # beyond what the fixed margin covers; with no window, no tracking term
+    assert np.allclose(obs[0].radius_m - base, 0.13 - sc.margin_m if window else 0.0)

@@ -44,6 +44,32 @@ def test_the_consistency_bound_limits_the_drift() -> None:
     assert np.allclose(r, CFG.distance_m + CFG.margin_m + 0.01) and not capped
 
 
+def test_the_measured_tracking_errors_widen_the_margin_past_its_cap_up_to_their_own() -> None:
+    r, capped = sep.radius(CFG, 0, 0.2, None, tracking_m=CFG.margin_m)  # what the fixed margin covers already
+    assert np.allclose(r, sep.radius(CFG, 0, 0.2, None)[0]) and not capped
+    r, capped = sep.radius(CFG, 0, 0.2, None, tracking_m=0.15)
+    assert np.allclose(r - sep.radius(CFG, 0, 0.2, None)[0], 0.15 - CFG.margin_m) and not capped
+    r, capped = sep.radius(CFG, 0, 0.2, None, tracking_m=1.0)
+    assert np.allclose(r - sep.radius(CFG, 0, 0.2, None)[0], CFG.max_tracking_m) and capped
+
+
+def test_tracking_errors_are_the_largest_in_their_window() -> None:
+    errors = sep.TrackingErrors(window_steps=5)
+    errors.observe(1, 0, 0.3)
+    errors.observe(1, 3, 0.1)
+    assert errors.largest(1, 4) == 0.3 and errors.largest(1, 5) == 0.1  # 0.3 (step 0) has left the window
+    assert errors.largest(1, 8) == 0.0 and errors.largest(2, 0) == 0.0
+    held = _plan(2, 10, _line(np.zeros(3), np.array([1.0, 0.0, 0.0]), 26))
+    new = dataclasses.replace(_plan(2, 14, _line(np.array([0.8, 0.3, 0.0]), np.zeros(3), 26)), seq=2)
+    errors.observe_plan(held, dataclasses.replace(new, seq=3))  # a plan between them was lost: not j's flight
+    assert errors.largest(2, 14) == 0.0
+    errors.observe_plan(held, new)
+    assert errors.largest(2, 14) == pytest.approx(0.3)  # the held plan predicted (0.8, 0, 0) at step 14
+    errors.observe_plan(held, _plan(2, 40, np.full((26, 3), 9.0)))  # past the held plan's genuine part
+    errors.observe_plan(None, _plan(2, 15, np.full((26, 3), 9.0)))  # nothing held to compare with
+    assert errors.largest(2, 15) == pytest.approx(0.3)
+
+
 def test_obstacles_are_the_nearest_within_the_radius() -> None:
     own = np.zeros((CFG.steps, 3))
     plans = [_plan(j, 0, np.tile([d, 0.0, 0.0], (30, 1))) for j, d in ((2, 2.0), (3, 1.0), (4, 5.0), (5, 0.6))]
