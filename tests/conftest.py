@@ -30,19 +30,21 @@ import pytest
 _CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 PX4_FIVE_REALTIME_FACTOR = 1.0 if _CORES >= 4 else 0.25
 
-def assert_hil_paper_flight(m: dict) -> None:
+def assert_hil_paper_flight(m: dict, max_error_m: float = 3.0, rms_m: float = 0.6) -> None:
     """The bounds a five-vehicle lockstep flight of the paper scenario with PX4 inside (the hil plant, 60 s,
     seed 0, typical sensors) is held to, natively or in containers. Lockstep: no deadline can be missed on any
     machine. Two runs of one seed are not the same run: PX4's own threads order their work within a sensor period
     as the machine lets them, and a follower's excursion of 0.3-1 m comes or not (docs/px4.md, Determinism: one CI
     run's extremes lay 0.70 m apart, its container run at +1.07 m, its native run at +0.37 m). So the bounds hold
     what the runs reached with margin for that, not one run's numbers; a wrong frame, sign or setpoint time sends
-    the followers metres away, past them, and an estimate adrift by metres fails its own bound."""
+    the followers metres away, past them, and an estimate adrift by metres fails its own bound. ``max_error_m``
+    and ``rms_m``: the keeping-phase distance error's largest value and rms (wider for edmpc-safe, whose
+    excursions on PX4 are measured in its test)."""
     assert m["steps"] == 300 and not m["diverged"], m
     assert m["totals"]["solver_failures"] == 0 and m["totals"]["deadline_misses"] == 0, m["totals"]
     f = m["formation"]
-    assert -1.0 <= f["distance_error_min_m"] and f["distance_error_max_m"] <= 3.0, f
-    assert f["distance_error_rms_m"] <= 0.6, f
+    assert -1.0 <= f["distance_error_min_m"] and f["distance_error_max_m"] <= max_error_m, f
+    assert f["distance_error_rms_m"] <= rms_m, f
     est = m["estimation"]  # PX4's EKF against the plant's truth, recorded and scored apart
     assert est["position_error_rms_m"] < 0.15 and est["position_error_max_m"] < 0.5, est  # 0.05 and 0.19 m seen
 
