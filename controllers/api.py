@@ -42,6 +42,9 @@ class Context:
         safety_in: the safety graph (issue 20): the other agents whose plans this one hears beyond its
             in-neighbours (delivered through ``receive`` too).
         safety_out: the agents beyond the out-neighbours that hear this one's broadcasts.
+        flown_by_autopilot: the plant's autopilot flies ``Output.prediction`` with its own attitude loop (the
+            px4 plants, hil and sih): the thrusts are not applied, and without a prediction PX4 holds where it is.
+            The measured state's attitude is then PX4's, not the result of the thrusts.
         leader_path: the leader's predefined reference path, known to every agent (Section 5).
         silent_after_s: the scenario's ``neighbour_timeout_s``: an in-neighbour heard of no longer than this is
             silent (s).
@@ -62,6 +65,7 @@ class Context:
     params: Mapping[str, Any] = field(default_factory=dict)
     safety_in: tuple[int, ...] = ()
     safety_out: tuple[int, ...] = ()
+    flown_by_autopilot: bool = False
 
     @property
     def is_leader(self) -> bool:

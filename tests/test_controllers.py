@@ -3,6 +3,7 @@ does with a controller that raises, returns NaN or the wrong shape, or cannot be
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -107,6 +108,14 @@ def test_the_context_carries_the_neighbours_offsets_and_params() -> None:
     assert [(n.id, n.offset_m) for n in ctx.in_neighbours] == [(1, (0.0, 0.0, 0.0))]
     assert [(n.id, n.offset_m) for n in ctx.out_neighbours] == [(4, (0.0, -0.5, 0.0))]
     assert ctx.params["kp"] == 1.0 and ctx.dt_s == 0.2
+    assert not ctx.flown_by_autopilot  # the sim plant applies the thrusts
+
+
+def test_the_context_tells_a_controller_that_px4_flies_its_prediction() -> None:
+    from controllers.loader import context_of
+
+    sc = dataclasses.replace(load_scenario("paper", controller="consensus"), plant="px4")
+    assert all(context_of(cfg).flown_by_autopilot for cfg in resolve(sc).agents)
 
 
 @pytest.mark.closed_loop
