@@ -260,7 +260,7 @@ def test_hil_edmpc_safe_keeps_every_vehicle_in_formation_on_five_px4_autopilots(
     capped at the paper's O, no deviation trigger ever fired on PX4, follower 3 swung 1-4 m about its reference
     and was lost at t = 40 s (42.6 m off, 0.091 m separation). Measured since (docs/safety.md, 2026-12-18): minimum
     separation 0.245-0.333 m in five runs without the measured tracking term in the separation margin, 0.282-0.388 m
-    in six with it (edmpc's: 0.16-0.20 m); held to 0.2 m. In 4 runs of 22 the formation went 2.5-3.3 m off (rms
+    in six with it (edmpc's: 0.16-0.20 m); held to 0.2 m. In 4 runs of 21 the formation went 2.5-3.3 m off (rms
     0.55-1.01 m; the leader 3.0-4.9 m off its path in the three worst), with and without the term: the distance
     error is held short of divergence (5 m) and to an rms of 1.5 m, not to the other controllers' 3 m and 0.6 m."""
     first = free_instances(5)
