@@ -77,8 +77,8 @@ class TrackingErrors:
     The own error is measured at every step, ‖p̄_i(k) − p*_i(k)‖ against the own plan in force. Another agent's
     is measured when its new plan arrives: the plan starts at j's measured state, ξ_j(t_k') = ξ̄_j(t_k'), and
     the plan held until then predicted ξ*_j(t_k'); the distance of their positions is how far j was from the
-    plan this agent kept clear of (no wire change: every plan carries it). In the sim plant, without a
-    disturbance, both are zero: the vehicles fly their plans exactly.
+    plan this agent kept clear of (no wire change: every plan carries it). In the sim plant they stay below
+    3 cm without a disturbance (2.3 cm at most on paper, measured); on PX4 they reach 0.16–0.26 m.
     """
 
     def __init__(self, window_steps: int) -> None:
@@ -138,7 +138,8 @@ def obstacles(cfg: SeparationConfig, k: int, plans: list[Plan], own: np.ndarray,
         plans: the other agents' newest held plans.
         own: (S, 3) the own warm start's positions at steps k+1 … k+S (the linearisation points).
         consistency_m: Δ_j of the senders (None: they impose no (10)).
-        tracking: per sender, e_i + e_j, the measured tracking errors to add (m; None or absent: 0).
+        tracking: per sender, e_i + e_j, the measured tracking errors (m; None or absent: 0); :func:`radius`
+            adds what exceeds ``margin_m``.
     """
     steps = np.arange(k + 1, k + cfg.steps + 1)
     found = []
