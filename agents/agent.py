@@ -304,9 +304,7 @@ class Agent(Controller):
         prediction = plan.ahead(k) if plan is not None else None
         braking = self._braking is not None and self.cfg.defence is not None
         if braking:  # no optimiser: decelerate, away from the conflicting agent's predicted position
-            prediction = self._braking_path(state, self._braking)  # type: ignore[arg-type]
-            control = thrusts_for_acceleration(state, self._braking_accel(state, self._braking),  # type: ignore[arg-type]
-                                               self.cfg.airframe)
+            control, prediction = self._braking_path(state, self._braking)  # type: ignore[arg-type]
         report = report or separation.SeparationReport()
         self._applied = (state, control)
         reference = plan.ref(k) if plan is not None else np.asarray(self.cfg.initial_state, dtype=float)
@@ -334,19 +332,18 @@ class Agent(Controller):
         return Output(thrust=np.array(control, dtype=float), broadcast=broadcast, prediction=prediction,
                       account=account)
 
-    def _braking_accel(self, state: np.ndarray, conflict: separation.Conflict) -> np.ndarray:
-        return separation.braking_acceleration(self.cfg.defence, state, conflict, self._pushed)  # type: ignore[arg-type]
-
-    def _braking_path(self, state: np.ndarray, conflict: separation.Conflict) -> np.ndarray:
-        """The braking manoeuvre as a prediction, steps k … k + lookahead: the braking law flown on the nominal
-        model against the conflicting agent moving on at its predicted velocity. An autopilot flies the
-        prediction, not the thrusts (PX4: without it, PX4 went on flying the plan in conflict)."""
+    def _braking_path(self, state: np.ndarray, conflict: separation.Conflict) -> tuple[np.ndarray, np.ndarray]:
+        """The braking manoeuvre: the thrusts of step k, and the prediction of steps k … k + lookahead, the
+        braking law flown on the nominal model against the conflicting agent moving on at its predicted velocity.
+        An autopilot flies the prediction, not the thrusts (PX4: without it, PX4 went on flying the plan in
+        conflict)."""
         cfg = self.cfg
-        states = [state]
+        states, thrusts = [state], []
         other = conflict
         for _ in range(cfg.defence.lookahead_steps):  # type: ignore[union-attr]
             x = states[-1]
-            thrust = thrusts_for_acceleration(x, self._braking_accel(x, other), cfg.airframe)
-            states.append(rk4_step(x, thrust, cfg.airframe, cfg.dt_s, cfg.rk4_substeps))
+            accel = separation.braking_acceleration(cfg.defence, x, other, self._pushed)  # type: ignore[arg-type]
+            thrusts.append(thrusts_for_acceleration(x, accel, cfg.airframe))
+            states.append(rk4_step(x, thrusts[-1], cfg.airframe, cfg.dt_s, cfg.rk4_substeps))
             other = dataclasses.replace(other, position=other.position + other.velocity * cfg.dt_s)
-        return np.array(states)
+        return thrusts[0], np.array(states)

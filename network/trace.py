@@ -197,7 +197,7 @@ def _plant_waits(events: list[Event], clocks: list[Event]) -> list[int]:
 
 
 def _cpu_per_step(events: list[Event], steps: int) -> list[Hop | None]:
-    """Each role's CPU time over its traced span, per step (median and largest over its processes)."""
+    """Each role's CPU time over its traced span, per step (median and 95th percentile over its processes)."""
     if steps < 2:
         return []
     span: dict[str, list[int]] = {}
