@@ -98,6 +98,8 @@ class ZenohOptions:
             (``transport/unicast/max_links:2``).
         no_multicast_scouting: turn multicast scouting off, so runs on one LAN never find each other.
         tls: secure mode: mutual TLS with these files, on ``tls/`` endpoints only (every endpoint must be one).
+        join_timeout_s: how long a client keeps trying its ``connect`` endpoints before opening fails (s); None
+            keeps Zenoh's (one try for a client), so a process started a moment before its router gives up.
     """
 
     mode: Mode | None = "client"
@@ -107,10 +109,13 @@ class ZenohOptions:
     cfg: tuple[str, ...] = ()
     no_multicast_scouting: bool = True
     tls: TlsFiles | None = None
+    join_timeout_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
             raise ConfigError("mode", f"{self.mode!r} is not one of {', '.join(MODES)}")
+        if self.join_timeout_s is not None and not self.join_timeout_s >= 0:
+            raise ConfigError("--join-timeout", f"{self.join_timeout_s}: seconds, at least 0")
         if self.tls is not None:
             for name, endpoints in (("--connect", self.connect), ("--listen", self.listen)):
                 for endpoint in endpoints:
@@ -160,6 +165,10 @@ def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
         conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
     if opts.no_multicast_scouting:
         conf.insert_json5("scouting/multicast/enabled", "false")
+    if opts.join_timeout_s is not None:  # retry every 0.2-1 s: a router coming up is joined within a second
+        conf.insert_json5("connect/timeout_ms", json.dumps(round(opts.join_timeout_s * 1000)))
+        conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 200, "period_max_ms": 1000,
+                                                       "period_increase_factor": 2}))
     if opts.tls is not None:
         tls = {"root_ca_certificate": opts.tls.ca, "enable_mtls": True,
                "connect_certificate": opts.tls.certificate, "connect_private_key": opts.tls.private_key}

@@ -71,6 +71,8 @@ class ProcessOptions:
             ``up``'s ``--ready-timeout``, since a hundred processes starting together on 2 cores take most of a
             minute to import and join, and their orchestrator answers them all in that time.
         orphan_grace_s: how long the process outlives the orchestrator's liveliness token (s).
+        join_timeout_s: how long to keep trying the router before exiting 3 (s): on a second host the agents
+            may start before their router listens.
         log_level: logging level name.
         tls_dir: secure mode: the folder of the run's CA certificate and of this process's certificate and key
             (``<role>-<id>.pem``, ``<role>-<id>.key``); None: plain TCP.
@@ -83,6 +85,7 @@ class ProcessOptions:
     zenoh: ZenohOptions
     config_timeout_s: float = 120.0
     orphan_grace_s: float = 2.0
+    join_timeout_s: float = 30.0
     log_level: str = "INFO"
     tls_dir: str | None = None
     trace_dir: str | None = None
@@ -99,9 +102,10 @@ class ProcessOptions:
             ConfigError: naming ``--tls-dir`` (a file missing, a key readable by others) or the endpoint
                 option (a ``tcp/`` endpoint in secure mode).
         """
+        zenoh_opts = dataclasses.replace(self.zenoh, join_timeout_s=self.join_timeout_s)
         if self.tls_dir is None:
-            return self.zenoh
-        return dataclasses.replace(self.zenoh, tls=tls_files(self.tls_dir, self.identity))
+            return zenoh_opts
+        return dataclasses.replace(zenoh_opts, tls=tls_files(self.tls_dir, self.identity))
 
 
 def process_parser(role: str, description: str, with_id: bool) -> argparse.ArgumentParser:
@@ -114,6 +118,8 @@ def process_parser(role: str, description: str, with_id: bool) -> argparse.Argum
                         help="seconds to wait for the config (120)")
     parser.add_argument("--orphan-grace", type=float, default=2.0,
                         help="seconds to outlive the orchestrator's liveliness token (2)")
+    parser.add_argument("--join-timeout", type=float, default=30.0,
+                        help="seconds to keep trying the router before exiting 3 (30)")
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     add_zenoh_args(parser)
     parser.add_argument("--tls-dir", metavar="DIR",
@@ -133,6 +139,7 @@ def options_from_args(role: str, ns: argparse.Namespace) -> ProcessOptions:
         zenoh=zenoh_options_from_args(ns),
         config_timeout_s=ns.config_timeout,
         orphan_grace_s=ns.orphan_grace,
+        join_timeout_s=ns.join_timeout,
         log_level=ns.log_level,
         tls_dir=ns.tls_dir,
         trace_dir=ns.trace_dir,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import socket
 import threading
 import time
 import uuid
@@ -146,6 +147,10 @@ def test_zenoh_options_from_args_and_config() -> None:
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:9"]
     with pytest.raises(ConfigError):
         ZenohOptions(mode="server")  # type: ignore[arg-type]
+    assert json.loads(zenoh_config(ZenohOptions(join_timeout_s=2.5)).get_json("connect/timeout_ms")) == 2500
+    with pytest.raises(ConfigError) as info:
+        ZenohOptions(join_timeout_s=-1.0)
+    assert info.value.field == "--join-timeout"
 
 
 @pytest.mark.unit
@@ -251,6 +256,39 @@ def test_direct_callbacks_run_on_zenoh_threads(endpoint: str, ks: KeySpace) -> N
 def test_start_router_on_a_taken_port_fails(endpoint: str) -> None:
     with pytest.raises(zenoh.ZError), start_router(endpoint):
         pass
+
+
+@pytest.mark.integration
+def test_a_client_started_before_its_router_joins_it_within_its_join_timeout() -> None:
+    """Zenoh's default gives a client one try; with ``join_timeout_s`` it keeps trying until the router listens
+    (a second host's agents may start before its router). A bare socket on the port sees the first try and
+    hangs up on it; only then does the router start there."""
+    port = free_tcp_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    errors: list[zenoh.ZError] = []
+    sessions: list[zenoh.Session] = []
+
+    def join(timeout_s: float | None) -> None:
+        try:
+            sessions.append(open_session(ZenohOptions(connect=(ep,), join_timeout_s=timeout_s)))
+        except zenoh.ZError as exc:
+            errors.append(exc)
+
+    for timeout_s in (None, 20.0):
+        with socket.create_server(("127.0.0.1", port)) as listener:
+            listener.settimeout(TIMEOUT_S)
+            thread = threading.Thread(target=join, args=(timeout_s,), daemon=True)
+            thread.start()
+            listener.accept()[0].close()  # the client's first try, refused
+        if timeout_s is None:
+            thread.join(TIMEOUT_S)
+            assert len(errors) == 1 and not sessions
+            continue
+        with start_router(ep) as router:
+            thread.join(20.0)
+            assert len(errors) == 1 and len(sessions) == 1
+            with ZenohBus(sessions[0], owns_session=True) as bus:
+                assert [str(z) for z in bus.session.info.routers_zid()] == [str(router.zid())]
 
 
 @pytest.mark.integration

@@ -117,6 +117,8 @@ def test_the_two_host_command_lines_on_one_machine(cli, tmp_path: Path) -> None:
     (["up", "--routers", "0"], "deployment.routers"),
     (["-m", "orchestrator.router", "--run", "x", "--listen", "tls/127.0.0.1:9", "--tls-dir", "missing",
       "--access-control", "missing", "--connect", "tls/127.0.0.1:8"], "--connect"),
+    (["-m", "agents", "--id", "4", "--run", "x", "--connect", "tcp/127.0.0.1:9", "--join-timeout", "-1"],
+     "--join-timeout"),
 ])
 def test_bad_router_options_exit_2_naming_the_option(cli, tmp_path: Path, args: list[str], field: str) -> None:
     run = cli(*args[2:], module=args[1]) if args[0] == "-m" else cli(*args, out=tmp_path / "run")
