@@ -152,8 +152,10 @@ def _stop(proc: subprocess.Popen[bytes], grace_s: float = 5.0) -> None:
 def main(opts: ProcessOptions, sitl: Path, work: Path) -> int:
     """Run vehicle ``opts.id``'s PX4 SITL instance for run ``opts.run_id`` until its plant has gone.
 
-    Returns 0 after the plant (or the orchestrator, past its grace) has gone, 2 on a bad build folder or
-    vehicle id, 3 when no config comes or PX4 ends by itself, 130 on SIGINT/SIGTERM.
+    Returns 0 after the plant (or the orchestrator, past its grace) has gone, or on SIGINT/SIGTERM once the
+    run is over (its stop message came: docker compose's ``--exit-code-from`` stops every container when the
+    orchestrator has ended, and may do so before this one has seen the plant go), 2 on a bad build folder or
+    vehicle id, 3 when no config comes or PX4 ends by itself, 130 on SIGINT/SIGTERM during the run.
     """
     logging.basicConfig(level=opts.log_level, stream=sys.stderr,
                         format=f"%(asctime)s px4-{opts.id} %(levelname)s %(name)s: %(message)s")
@@ -194,6 +196,14 @@ def main(opts: ProcessOptions, sitl: Path, work: Path) -> int:
                     gone_at.setdefault(role, time.monotonic())
             return on_change
 
+        run_over: list[bool] = []
+
+        def on_stop(_key: str, _payload: bytes) -> None:
+            if not run_over:
+                log.info("the run is over (its stop message)")
+            run_over.append(True)
+
+        bus.subscribe(keys.stop(), on_stop)
         bus.watch_liveliness(keys.alive("plant", 0), on_token("plant"))
         bus.watch_liveliness(keys.alive("orchestrator", "*"), on_token("orchestrator"))
         log.info("vehicle %d: PX4 SITL instance %d (%s)", opts.id, pilot.instance, " ".join(pilot.command))
@@ -207,8 +217,8 @@ def main(opts: ProcessOptions, sitl: Path, work: Path) -> int:
             while True:
                 bus.pump(POLL_S)
                 if stopped:
-                    log.info("stopping PX4 (%s)", stopped[0])
-                    return EXIT_INTERRUPTED
+                    log.info("stopping PX4 (%s%s)", stopped[0], ", the run is over" if run_over else "")
+                    return EXIT_OK if run_over else EXIT_INTERRUPTED
                 if proc.poll() is not None:
                     log.error("PX4 instance %d ended by itself (exit %s)", pilot.instance, proc.returncode)
                     return EXIT_FAILED

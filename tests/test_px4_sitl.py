@@ -15,6 +15,7 @@ import os
 import signal
 import socket
 import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -300,3 +301,38 @@ def test_hil_an_agent_killed_mid_flight_is_landed_by_px4s_failsafe_and_the_run_s
     # land) took it down in simulated time; the others were commanded to land
     assert "vehicle 3's agent is gone" in text, text[-3000:]
     assert "vehicle 3 landed and disarmed by PX4's offboard-loss failsafe" in text, text[-3000:]
+
+
+def test_an_autopilot_stopped_by_a_signal_ends_0_once_the_run_is_over_and_130_during_it(tmp_path: Path) -> None:
+    """``python -m orchestrator.px4_sitl`` as docker compose runs it: compose's ``--exit-code-from`` stops every
+    container once the orchestrator has ended, possibly before the autopilot has seen the plant go (CI saw 130
+    there). Once the run's stop message has come, SIGTERM is a normal end; before it, an interruption."""
+    from common.config import to_mapping
+    from network import wire
+    from network.bus import KeySpace, ZenohBus, ZenohOptions, free_tcp_port, open_session, start_router
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    for over in (False, True):
+        run_id = f"pilot-{os.getpid()}-{int(over)}"
+        keys = KeySpace(run_id)
+        payload = wire.encode_config({"plant": to_mapping(one_vehicle(free_instances(1), simulator="hil"))})
+        log_path = tmp_path / f"pilot-{int(over)}.log"
+        with start_router(endpoint), ZenohBus(open_session(ZenohOptions(connect=(endpoint,))),
+                                              owns_session=True) as bus, open(log_path, "w") as log_file:
+            bus.serve(keys.config("plant", 0), lambda payload=payload: payload)
+            pilot = subprocess.Popen(
+                [sys.executable, "-m", "orchestrator.px4_sitl", "--id", "1", "--run", run_id, "--connect", endpoint,
+                 "--sitl", str(BUILD), "--work", str(tmp_path / f"work-{int(over)}")],
+                stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True, cwd=ROOT)
+            try:
+                wait_for(lambda path=log_path: "PX4 SITL instance" in path.read_text(), 60, "the autopilot started PX4")
+                if over:
+                    bus.publish(keys.stop(), wire.encode(wire.StopMessage(id=0, seq=0, k=0, reason="completed")))
+                    wait_for(lambda path=log_path: "the run is over" in path.read_text(), 10, "the stop message heard")
+                pilot.send_signal(signal.SIGTERM)
+                assert pilot.wait(timeout=30) == (0 if over else 130), log_path.read_text()[-2000:]
+            finally:
+                if pilot.poll() is None:
+                    os.killpg(pilot.pid, signal.SIGKILL)
+                pilot.wait(timeout=10)
+        assert "stopping PX4 (SIGTERM" in log_path.read_text()

@@ -111,7 +111,7 @@ def test_realtime_and_px4_runs_have_no_deliveries_and_px4_has_its_autopilots() -
     assert keys.clock() not in rights[Identity("network", 0)].subscribes
     px4 = run_rights(keys, _resolved(clock="realtime", plant="px4"))
     pilot = px4[Identity("autopilot", 4)]
-    assert pilot.queries == (keys.config("plant", 0),) and pilot.puts == () and pilot.subscribes == ()
+    assert pilot.queries == (keys.config("plant", 0),) and pilot.puts == () and pilot.subscribes == (keys.stop(),)
     assert set(pilot.watches) == {keys.alive("plant", 0), keys.alive("orchestrator", "*")}
 
 

@@ -102,7 +102,8 @@ def run_rights(keys: KeySpace, resolved: Resolved) -> dict[Identity, Rights]:
     reads the controls and the orchestrator's start; the network reads the plans of the senders and (lockstep)
     the clock and puts the deliveries to every receiver, ``deliveries`` and the link records; the orchestrator
     serves every config slice, says start and stop, and reads what the recorder records. With the PX4 plant,
-    one ``autopilot-i`` per vehicle (``python -m orchestrator.px4_sitl`` started by hand) reads the plant's slice.
+    one ``autopilot-i`` per vehicle (``python -m orchestrator.px4_sitl`` started by hand) reads the plant's slice
+    and the stop message.
 
     Args:
         keys: the run's keys.
@@ -148,7 +149,7 @@ def run_rights(keys: KeySpace, resolved: Resolved) -> dict[Identity, Rights]:
     if resolved.plant.backend == "px4":
         for i in vehicles:
             me = Identity("autopilot", i)
-            rights[me] = Rights(queries=(keys.config("plant", 0),),
+            rights[me] = Rights(queries=(keys.config("plant", 0),), subscribes=(keys.stop(),),
                                 watches=(keys.alive("plant", 0), keys.alive(ORCHESTRATOR.role, "*")))
     return dict(sorted(rights.items()))
 
