@@ -116,18 +116,26 @@ class Agent(Controller):
         if store.offer(plan) and self.tracking is not None:
             self.tracking.observe_plan(held, plan)
 
-    def _others(self) -> list[Plan]:
-        """Every held plan of another agent: the in-neighbours' and the safety graph's."""
+    def _others(self, k: int) -> list[Plan]:
+        """Every held plan of another agent at step k: the in-neighbours' and the safety graph's; with sensing,
+        those of the vehicles sensed corrected by where they are (``separation.sensed_plan``)."""
         ids = [n.id for n in self.cfg.in_neighbours]
         held = [self.store.get(i) for i in ids] + [self.safety.get(i) for i in self.cfg.safety_in]
-        return [p for p in held if p is not None]
+        plans = [p for p in held if p is not None]
+        sc = self.cfg.sensing
+        if sc is None:
+            return plans
+        ahead = max(self.cfg.ocp.separation.steps if self.cfg.ocp.separation else 0,
+                    self.cfg.defence.lookahead_steps if self.cfg.defence else 0)
+        return [separation.sensed_plan(sc, p, k, self.sensed[p.sender], self.cfg.dt_s, ahead)
+                if p.sender in self.sensed else p for p in plans]
 
     def _conflict(self, k: int, states: np.ndarray | None) -> separation.Conflict | None:
         """The last line of defence's test: a predicted conflict between ``states`` (the own plan from k on)
         and a held plan (None without ``defence``)."""
         if self.cfg.defence is None or states is None or not len(states):
             return None
-        return separation.predicted_conflict(self.cfg.defence, k, states[:, list(POS)], self._others())
+        return separation.predicted_conflict(self.cfg.defence, k, states[:, list(POS)], self._others(k))
 
     def _separation(self, k: int, state: np.ndarray, guess: tuple[np.ndarray, np.ndarray] | None
                     ) -> tuple[np.ndarray | None, list[separation.Obstacle]]:
@@ -137,14 +145,14 @@ class Agent(Controller):
             return None, []
         own = (guess[0] if guess is not None else np.repeat(state[None, :], sc.steps + 1, axis=0))
         own_pos = own[1:sc.steps + 1][:, list(POS)]
-        others = self._others()
+        others = self._others(k)
         tracking = None
         if self.tracking is not None:  # e_i + e_j: the plans are kept apart, the vehicles fly off them
             mine = self.tracking.largest(self.cfg.id, k)
             tracking = {p.sender: mine + self.tracking.largest(p.sender, k) for p in others}
         obs = separation.obstacles(sc, k, others, own_pos, self.cfg.dt_s, self.cfg.neighbour_consistency_m,
                                    tracking)
-        return separation.parameters(sc, own_pos, obs), obs
+        return separation.parameters(sc, own_pos, obs, self.cfg.id), obs
 
     def _reference(self, steps: np.ndarray) -> Reference:
         cfg = self.cfg

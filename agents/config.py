@@ -65,6 +65,10 @@ class SeparationConfig:
         slots: at most this many other agents constrained per solve, the nearest first.
         radius_m: only agents whose held plan comes within this of the own warm start are constrained (m).
         penalty: exact-penalty weight on each stage's slack σ_s (per m).
+        vertical_tilt: where the warm start comes closer than ``distance_m`` to q_j(s), the row's normal n_js
+            is tilted by this × ẑ (up for the higher id of the pair, down for the lower; 0: never), so that an
+            escape uses collective thrust, which acts at once, and not only a tilt of the attitude, which takes
+            time (:func:`agents.separation.parameters`).
     """
 
     distance_m: float = 0.4
@@ -77,11 +81,12 @@ class SeparationConfig:
     slots: int = 4
     radius_m: float = 3.0
     penalty: float = 1000.0
+    vertical_tilt: float = 0.0
 
     def __post_init__(self) -> None:
         check(self.distance_m > 0, "distance_m", f"must be positive, got {self.distance_m}")
         for name in ("margin_m", "age_growth_mps", "max_margin_m", "max_tracking_m", "penalty",
-                     "tracking_window_steps"):
+                     "tracking_window_steps", "vertical_tilt"):
             check(getattr(self, name) >= 0, name, f"must be >= 0, got {getattr(self, name)}")
         check(self.max_margin_m >= self.margin_m, "max_margin_m",
               f"must be >= margin_m = {self.margin_m}, got {self.max_margin_m}")
@@ -89,6 +94,30 @@ class SeparationConfig:
         check(self.slots >= 1, "slots", f"must be >= 1, got {self.slots}")
         check(self.radius_m > self.distance_m, "radius_m", f"must exceed distance_m = {self.distance_m}, "
               f"got {self.radius_m}")
+
+
+@dataclass(frozen=True)
+class SensingConfig:
+    """Sensing the other vehicles (issue 20, beyond the paper, docs/safety.md): the measured states of the
+    vehicles within ``radius_m``, at the same step as the own (the plant's clock message carries them; a
+    motion-capture system or onboard relative localisation in a real flight), correct their held plans before
+    the separation rows and the conflict test use them. A held plan of j is shifted on the steps ahead by where
+    j is off it now: Δp + Δv min(s, ``extrapolate_steps``) Δt at step k + s, Δp and Δv the sensed position and
+    velocity minus the plan's at k. The plan says where j means to go; the sensing says where j is. A gust on j
+    is then seen at once, not one delay later with j's next plan.
+
+    Attributes:
+        radius_m: the vehicles within this distance of the own measured position are sensed (m).
+        extrapolate_steps: the steps over which the sensed velocity deviation is carried on (steps): j's own
+            controller corrects its motion after it re-plans, so the deviation does not grow without end.
+    """
+
+    radius_m: float = 2.0
+    extrapolate_steps: int = 2
+
+    def __post_init__(self) -> None:
+        check(self.radius_m > 0, "radius_m", f"must be positive, got {self.radius_m}")
+        check(self.extrapolate_steps >= 0, "extrapolate_steps", f"must be >= 0, got {self.extrapolate_steps}")
 
 
 @dataclass(frozen=True)
@@ -392,6 +421,7 @@ class AgentConfig:
         neighbour_consistency_m: Δ_j of (10) of the other agents, the bound their new plans keep to their
             previous broadcast (None: they impose none); the separation margin uses it.
         defence: the last line of defence (None: none).
+        sensing: sensing the other vehicles nearby, which corrects their held plans (None: none).
         flown_by_autopilot: the plant's autopilot (PX4) flies the plan's states as setpoints and the thrusts F
             are not applied: the one-step error of the measured trigger level is taken against the plan.
     """
@@ -419,6 +449,7 @@ class AgentConfig:
     safety_out: tuple[int, ...] = ()
     neighbour_consistency_m: float | None = None
     defence: DefenceConfig | None = None
+    sensing: SensingConfig | None = None
     flown_by_autopilot: bool = False
 
     def __post_init__(self) -> None:

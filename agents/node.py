@@ -21,7 +21,7 @@ from agents.reference import NeighbourStore, Plan, neighbour_mode
 from controllers.api import Controller, ControllerError, Output
 from network import wire
 from network.bus import Bus, KeySpace
-from plant.model import NU, NX
+from plant.model import NU, NX, POS
 
 log = logging.getLogger(__name__)
 
@@ -79,6 +79,7 @@ class AgentNode:
         self._rejoining = rejoin
         self.id = ctx.id
         self._states: dict[int, np.ndarray] = {}  # step -> ξ_i(k), from the plant's step messages
+        self._sensed: dict[int, dict[int, np.ndarray]] = {}  # step -> ξ̄_j(k) of the vehicles sensed (issue 20)
         # step -> the plans the network delivered for it; nothing is due at step 0 (τ ≥ 1, docs/method.md)
         self._named: dict[int, set[tuple[int, int]]] = {0: set()} if lockstep else {}
         # lockstep: (sender, seq) -> a delivered plan, in arrival order, held until the step that names it: the
@@ -114,10 +115,22 @@ class AgentNode:
             self._named[msg.k] = set(self._held)  # too late for the account of this step: what came, counts
         if msg.k >= self._k:
             self._states[msg.k] = state
+            if self.ctx.sensing_radius_m > 0:
+                self._sensed[msg.k] = self._nearby(msg, state)
             if self.lockstep:
                 self._advance()
             # realtime: stepped from poll(), once the bus has handed over everything queued, so a slow step
             # is followed by the newest state, not by the backlog behind it
+
+    def _nearby(self, msg: wire.ClockMessage, state: np.ndarray) -> dict[int, np.ndarray]:
+        """The measured states of the other vehicles within the sensing radius of ``state`` (the own)."""
+        out = {}
+        for v in msg.vehicles:
+            other = msg.state_of(int(v))
+            if int(v) != self.id and other is not None and \
+                    np.linalg.norm(other[list(POS)] - state[list(POS)]) <= self.ctx.sensing_radius_m:
+                out[int(v)] = other
+        return out
 
     def _on_plan(self, key: str, payload: bytes) -> None:
         try:
@@ -147,6 +160,7 @@ class AgentNode:
                 k = max(self._states)
                 newest = self._states.pop(k)
                 self._states.clear()
+                self._sensed = {k: self._sensed[k]} if k in self._sensed else {}
                 self._k = k + 1
                 if self._stale(k):
                     self.stale_states_skipped += 1
@@ -192,6 +206,9 @@ class AgentNode:
     def _step(self, k: int, state: np.ndarray) -> None:
         self.stepping = (k, time.monotonic())
         t0 = time.perf_counter()
+        if self.ctx.sensing_radius_m > 0:
+            sensed = self._sensed.pop(k, {})
+            self._guarded(lambda: self.agent.sense(k, sensed), "sense", k)
         out = self._guarded(lambda: self.agent.step(k, state), "step", k)
         self.step_s_total += time.perf_counter() - t0
         self.stepping = None

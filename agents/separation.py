@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from agents.config import DefenceConfig, SeparationConfig
+from agents.config import DefenceConfig, SensingConfig, SeparationConfig
 from agents.reference import Plan
 from plant.model import POS, VEL
 
@@ -113,6 +113,25 @@ class TrackingErrors:
             seen.popleft()
 
 
+def sensed_plan(cfg: SensingConfig, plan: Plan, k: int, sensed: np.ndarray, dt_s: float, ahead_steps: int) -> Plan:
+    """``plan`` (another agent's, held) corrected by its vehicle's sensed state ξ̄_j(k) (:class:`SensingConfig`):
+    from step k on, its positions move by Δp + Δv min(s, ``extrapolate_steps``) Δt at step k + s and its
+    velocities by Δv while s < ``extrapolate_steps``, Δp, Δv the sensed position and velocity minus the plan's
+    at k. It covers at least steps k … k + ``ahead_steps`` (past the plan's end, its last sample corrected).
+    Its step, seq and genuine part are the plan's: the age term still counts how old its intent is."""
+    i0 = k - plan.k
+    if i0 < 0:
+        return plan
+    idx = plan.indices(np.arange(plan.k, plan.k + max(len(plan.states), i0 + ahead_steps + 1)))
+    states = plan.states[idx].copy()
+    dp = sensed[list(POS)] - states[i0, list(POS)]
+    dv = sensed[list(VEL)] - states[i0, list(VEL)]
+    s = np.arange(len(states) - i0)
+    states[i0:, list(POS)] += dp + np.outer(np.minimum(s, cfg.extrapolate_steps) * dt_s, dv)
+    states[i0:, list(VEL)] += np.outer(s < cfg.extrapolate_steps, dv)
+    return dataclasses.replace(plan, states=states, frames=plan.frames[idx])
+
+
 def radius(cfg: SeparationConfig, age_steps: int, dt_s: float, consistency_m: float | None,
            tracking_m: float = 0.0) -> tuple[np.ndarray, bool]:
     """r_j(s), s = 1 … S, for a plan ``age_steps`` old: distance + min(cap, margin + min(Δ_j, g (a + s) Δt))
@@ -154,17 +173,27 @@ def obstacles(cfg: SeparationConfig, k: int, plans: list[Plan], own: np.ndarray,
     return [o for _, o in found[: cfg.slots]]
 
 
-def parameters(cfg: SeparationConfig, own: np.ndarray, obs: list[Obstacle]) -> np.ndarray:
+def parameters(cfg: SeparationConfig, own: np.ndarray, obs: list[Obstacle], own_id: int = 0) -> np.ndarray:
     """The parameter block of :class:`SeparationRows` (stage-major, then slot) for the obstacles.
 
     The normal is the unit vector from q_j(s) to the own warm start at s; where the two coincide (closer than
-    1 mm) it is the horizontal x axis (any unit vector keeps the half-plane inside the ball's outside).
+    1 mm) it is the horizontal x axis (any unit vector keeps the half-plane inside the ball's outside). Where
+    the warm start would collide (closer than ``distance_m``: an escape, not the margin's upkeep, which calm
+    flight grazes; tilted there, the paper formation staggered by 0.1 m in height), the normal is tilted by
+    ``vertical_tilt`` × ẑ, upwards for the higher id of the pair and downwards for the lower (``own_id``
+    against the obstacle's sender), so that the two escape apart vertically too: collective thrust moves a
+    quadrotor at once, a sideways escape waits for the attitude to turn.
     """
     block = np.zeros((cfg.steps, cfg.slots, ROW))
     for j, o in enumerate(obs[: cfg.slots]):
         d = own - o.positions
         norm = np.linalg.norm(d, axis=1)
         n = np.where(norm[:, None] > 1e-3, d / np.maximum(norm, 1e-3)[:, None], np.array([1.0, 0.0, 0.0]))
+        if cfg.vertical_tilt > 0:
+            inside = norm < cfg.distance_m
+            up = cfg.vertical_tilt * (1.0 if own_id > o.sender else -1.0)
+            tilted = n + np.array([0.0, 0.0, up])
+            n = np.where(inside[:, None], tilted / np.linalg.norm(tilted, axis=1)[:, None], n)
         block[:, j, 0:3] = n
         block[:, j, 3:6] = o.positions
         block[:, j, 6] = o.radius_m

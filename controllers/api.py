@@ -45,6 +45,8 @@ class Context:
         flown_by_autopilot: the plant's autopilot flies ``Output.prediction`` with its own attitude loop (the
             px4 plants, hil and sih): the thrusts are not applied, and without a prediction PX4 holds where it is.
             The measured state's attitude is then PX4's, not the result of the thrusts.
+        sensing_radius_m: the other vehicles within this distance of the own measured position are sensed:
+            their measured states are handed to :meth:`Controller.sense` before each ``step`` (0: none sensed).
         leader_path: the leader's predefined reference path, known to every agent (Section 5).
         silent_after_s: the scenario's ``neighbour_timeout_s``: an in-neighbour heard of no longer than this is
             silent (s).
@@ -66,6 +68,7 @@ class Context:
     safety_in: tuple[int, ...] = ()
     safety_out: tuple[int, ...] = ()
     flown_by_autopilot: bool = False
+    sensing_radius_m: float = 0.0
 
     @property
     def is_leader(self) -> bool:
@@ -171,6 +174,13 @@ class Controller(abc.ABC):
         self.ctx = ctx
         self.params: Any = build(self.Params, dict(ctx.params), "params") if self.Params else ctx.params
         self.plans: dict[int, Plan] = {}
+        self.sensed: dict[int, np.ndarray] = {}
+
+    def sense(self, k: int, states: Mapping[int, np.ndarray]) -> None:
+        """The measured states ξ̄_j(k) (12) of the other vehicles within ``ctx.sensing_radius_m`` at step k, by
+        vehicle id (possibly none); called before ``step(k)`` when the radius is positive. The default keeps
+        them in ``self.sensed``."""
+        self.sensed = dict(states)
 
     def receive(self, plan: Plan) -> None:
         """A plan delivered from an in-neighbour or a safety-graph neighbour (``plan.sender``), newer than any it

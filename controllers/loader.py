@@ -74,7 +74,8 @@ def context_of(cfg: AgentConfig) -> Context:
                    initial_state=cfg.initial_state, offset_m=cfg.offset_m, in_neighbours=cfg.in_neighbours,
                    out_neighbours=cfg.out_neighbours, leader_path=cfg.leader_path,
                    silent_after_s=cfg.silent_after_s, params=cfg.params, safety_in=cfg.safety_in,
-                   safety_out=cfg.safety_out, flown_by_autopilot=cfg.flown_by_autopilot)
+                   safety_out=cfg.safety_out, flown_by_autopilot=cfg.flown_by_autopilot,
+                   sensing_radius_m=cfg.sensing.radius_m if cfg.sensing is not None else 0.0)
 
 
 def make_controller(cfg: AgentConfig) -> Controller:

@@ -51,6 +51,24 @@ class NotAController:
     pass
 
 
+SENSED: list[tuple[int, int, tuple[int, ...], float]] = []  # (agent, k, sensed ids, the closest's distance)
+
+
+class Senses(Hover):
+    """Records what ``sense`` hands it before each step."""
+
+    def sense(self, k: int, states) -> None:  # noqa: ANN001
+        super().sense(k, states)
+        self.sensed_at = k
+
+    def step(self, k: int, state: np.ndarray) -> Output:
+        assert self.sensed_at == k  # sense(k) came first
+        near = min((float(np.linalg.norm(x[[0, 2, 4]] - state[[0, 2, 4]])) for x in self.sensed.values()),
+                   default=-1.0)
+        SENSED.append((self.ctx.id, k, tuple(sorted(self.sensed)), near))
+        return super().step(k, state)
+
+
 def _run(kind: str, *sets: str, duration_s: float = 2.0) -> dict[str, Any]:
     sc = load_scenario("paper", (f"controllers.mine.kind={kind!r}".replace("'", '"'), *sets), controller="mine",
                        duration_s=duration_s)
@@ -116,6 +134,33 @@ def test_the_context_tells_a_controller_that_px4_flies_its_prediction() -> None:
 
     sc = dataclasses.replace(load_scenario("paper", controller="consensus"), plant="px4")
     assert all(context_of(cfg).flown_by_autopilot for cfg in resolve(sc).agents)
+
+
+@pytest.mark.closed_loop
+def test_a_controller_with_sensing_is_handed_the_vehicles_within_its_radius_before_each_step() -> None:
+    """Table 2's starts: the leader at the origin, each follower 5 m from it and 7.07 m or more from the others.
+    A 6 m radius senses every follower from the leader and the leader from each follower, at the plant's
+    measured distance; a 1 m radius senses no one, and ``sense(k)`` still comes before ``step(k)``."""
+    SENSED.clear()
+    _run(f"{HERE}:Senses", "controllers.mine.sensing=true", "safety.sensing.radius_m=6.0")
+    first = {agent: (ids, near) for agent, k, ids, near in SENSED if k == 0}
+    assert first[1][0] == (2, 3, 4, 5) and all(first[i][0] == (1,) for i in (2, 3, 4, 5))
+    assert all(near == pytest.approx(5.0) for _, near in first.values())
+    assert {k for _, k, _, _ in SENSED} == set(range(10))
+    SENSED.clear()
+    _run(f"{HERE}:Senses", "controllers.mine.sensing=true", "safety.sensing.radius_m=1.0")
+    assert SENSED and all(ids == () for _, _, ids, _ in SENSED)
+
+
+def test_a_controller_without_sensing_is_never_sensed_for() -> None:
+    from controllers.loader import context_of
+
+    cfg = resolve(load_scenario("paper", controller="consensus")).agents[0]
+    assert context_of(cfg).sensing_radius_m == 0.0  # the node never calls sense
+    cfg = resolve(load_scenario("paper", controller="edmpc-safe")).agents[0]
+    assert context_of(cfg).sensing_radius_m == 0.0
+    cfg = resolve(load_scenario("paper", controller="edmpc-sensed")).agents[0]
+    assert context_of(cfg).sensing_radius_m == 2.0
 
 
 @pytest.mark.closed_loop

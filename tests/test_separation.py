@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from agents import separation as sep
-from agents.config import DefenceConfig, OcpConfig, SeparationConfig, SolverConfig
+from agents.config import DefenceConfig, OcpConfig, SensingConfig, SeparationConfig, SolverConfig
 from agents.ocp import LocalOcp
 from agents.reference import Plan
 from plant.model import load_airframe
@@ -89,6 +89,43 @@ def test_the_half_plane_implies_the_ball() -> None:
         if n @ (p - q) >= r:
             assert np.linalg.norm(p - q) >= r - 1e-12
     assert np.all(block[:, 1] == 0)  # the unused slot: the row reads σ ≥ 0
+
+
+def test_the_normal_tilts_vertically_only_where_the_warm_start_would_collide() -> None:
+    cfg = dataclasses.replace(CFG, vertical_tilt=1.0)
+    own = np.zeros((CFG.steps, 3))
+    q = np.zeros((CFG.steps, 3))
+    q[:, 0] = -np.linspace(0.2, 1.1, CFG.steps)  # behind along x: 0.2 m (a collision) to 1.1 m
+    obs = [sep.Obstacle(1, q, np.full(CFG.steps, 0.48), False)]
+    block = sep.parameters(cfg, own, obs, own_id=3).reshape(CFG.steps, CFG.slots, sep.ROW)
+    n = block[:, 0, 0:3]
+    colliding = np.linalg.norm(own - q, axis=1) < cfg.distance_m
+    assert colliding.any() and not colliding.all()
+    np.testing.assert_allclose(n[colliding], np.tile([1, 0, 1] / np.sqrt(2), (colliding.sum(), 1)))  # 3 > 1: up
+    np.testing.assert_allclose(n[~colliding], np.tile([1.0, 0, 0], ((~colliding).sum(), 1)))  # the margin: as is
+    low = sep.parameters(cfg, own, [dataclasses.replace(obs[0], sender=5)], own_id=3).reshape(block.shape)
+    assert np.all(low[colliding, 0, 2] < 0)  # the lower id of the pair escapes downwards
+    np.testing.assert_allclose(sep.parameters(CFG, own, obs, own_id=3), sep.parameters(CFG, own, obs))  # 0: off
+
+
+def test_a_sensed_vehicle_moves_its_held_plan_by_where_it_is_now() -> None:
+    cfg = SensingConfig(extrapolate_steps=2)
+    plan = _plan(2, 10, _line(np.zeros(3), np.array([1.0, 0.0, 0.0]), 8), np.array([1.0, 0.0, 0.0]))
+    sensed = np.zeros(12)
+    sensed[[0, 2, 4]] = [0.4 + 0.1, 0.0, 0.3]  # at k = 12 the plan says (0.4, 0, 0): 0.1 ahead, 0.3 up
+    sensed[[1, 3, 5]] = [1.0, 0.5, 0.0]  # and drifting sideways at 0.5 m/s
+    moved = sep.sensed_plan(cfg, plan, 12, sensed, 0.2, ahead_steps=10)
+    assert (moved.sender, moved.seq, moved.k, moved.genuine) == (plan.sender, plan.seq, plan.k, plan.genuine)
+    steps = np.arange(12, 23)
+    was, now = plan.sample(steps)[0], moved.sample(steps)[0]
+    shift = now[:, [0, 2, 4]] - was[:, [0, 2, 4]]
+    drift = np.minimum(np.arange(11), 2) * 0.2 * 0.5  # the velocity deviation, carried on for 2 steps
+    np.testing.assert_allclose(shift, np.column_stack([np.full(11, 0.1), drift, np.full(11, 0.3)]), atol=1e-12)
+    np.testing.assert_allclose(now[:2, 3] - was[:2, 3], 0.5)  # the velocity deviation while carried on
+    np.testing.assert_allclose(now[2:, 3], was[2:, 3])
+    assert len(moved.states) >= 12 - 10 + 10 + 1  # past the plan's end (8 samples) too
+    np.testing.assert_allclose(moved.states[:2], plan.states[:2])  # the steps before k are not touched
+    assert sep.sensed_plan(cfg, plan, 9, sensed, 0.2, 10) is plan  # a plan from after k: as it is
 
 
 @pytest.fixture(scope="module")
@@ -193,12 +230,18 @@ def test_edmpc_safe_switches_on_every_part_and_the_other_presets_none() -> None:
     assert leader.ocp.separation is not None and leader.ocp.separation.distance_m == 0.4
     assert leader.defence is not None and leader.defence.conflict_trigger and leader.defence.braking
     assert leader.neighbour_consistency_m == 3.58
+    assert leader.sensing is None and leader.ocp.separation.vertical_tilt == 0.0  # those are edmpc-sensed's
+    sensed = resolve(load_scenario("paper", controller="edmpc-sensed")).agents[0]
+    assert sensed.sensing is not None and sensed.ocp.separation is not None
+    assert sensed.ocp.separation.vertical_tilt == 1.0 and sensed.safety_in == leader.safety_in
+    assert dataclasses.replace(sensed, sensing=None, ocp=leader.ocp, controller="edmpc-safe") == leader  # the rest
     links = {(link.src, link.dst) for link in r.network.links}
     assert len(links) == 20 and set(r.info.links) == links  # listed and recorded like the formation links
     for name in ("edmpc", "dmpc", "decoupled", "edmpc-measured"):
         other = resolve(load_scenario("paper", controller=name))
         assert len(other.network.links) == 4 and other.info.links == other.scenario.topology.edges
-        assert all(a.safety_in == () and a.ocp.separation is None and a.defence is None for a in other.agents)
+        assert all(a.safety_in == () and a.ocp.separation is None and a.defence is None and a.sensing is None
+                   for a in other.agents)
 
 
 def test_each_part_is_its_own_switch_and_a_scenario_can_name_the_safety_links() -> None:
@@ -219,6 +262,10 @@ def test_each_part_is_its_own_switch_and_a_scenario_can_name_the_safety_links() 
     ("safety.separation.steps=25", "safety.separation.steps"),
     ("safety.separation.max_margin_m=0.01", "safety.separation.max_margin_m"),
     ("safety.defence.lookahead_steps=0", "safety.defence.lookahead_steps"),
+    ("safety.separation.vertical_tilt=-1.0", "safety.separation.vertical_tilt"),
+    ("safety.sensing.radius_m=0", "safety.sensing.radius_m"),
+    ("controllers.edmpc-safe.vertical_tilt=-1.0", "controllers.edmpc-safe.vertical_tilt"),
+    ("safety.sensing.extrapolate_steps=-1", "safety.sensing.extrapolate_steps"),
 ])
 def test_bad_safety_values_name_the_field(assignment: str, field: str) -> None:
     with pytest.raises(ConfigError) as exc:
@@ -240,6 +287,26 @@ def test_the_fly_in_keeps_clear_with_edmpc_safe_and_not_without() -> None:
     assert safe["near_misses"] == 0 and safe["min_separation_m"] >= 0.4
     c = safe["safety"]["constraint"]
     assert c["solves"] > 0 and c["active_rows"] > 0
+
+
+@pytest.mark.closed_loop
+def test_sensing_and_the_vertical_escape_keep_the_gust_further_apart_than_either_alone() -> None:
+    """edmpc-sensed on paper-gust to 33 s (the gust on the leader at 30-31 s; docs/safety.md has the whole runs):
+    without sensing follower 3 learns of the gust one delay late; sensing alone escapes sideways, behind the
+    attitude's turn; with both, the closest approach is past 0.3 m and the formation within 0.8 m."""
+    from orchestrator.processes.harness import run_in_memory
+    from orchestrator.results.metrics import compute_metrics
+
+    def run(*sets: str) -> dict:
+        sc = load_scenario("paper-gust", sets, controller="edmpc-sensed", duration_s=33.0)
+        return compute_metrics(run_in_memory(resolve(sc)))
+
+    both = run()
+    unsensed = run("controllers.edmpc-sensed.sensing=false")
+    untilted = run("controllers.edmpc-sensed.vertical_tilt=0")
+    figures = [(m["min_separation_m"], m["formation"]["distance_error_max_m"]) for m in (both, unsensed, untilted)]
+    assert both["min_separation_m"] > 0.3 and both["formation"]["distance_error_max_m"] <= 0.8, figures
+    assert unsensed["min_separation_m"] < 0.25 and untilted["formation"]["distance_error_max_m"] > 1.0, figures
 
 
 @pytest.mark.closed_loop

@@ -21,7 +21,7 @@ from orchestrator.results import stamped_folder
 from orchestrator.results.report import markdown_table, table_cell
 from orchestrator.scenarios import Scenario, load_scenario, resolve
 
-TABLE_CONTROLLERS = "dmpc,edmpc,decoupled,edmpc-measured,edmpc-safe"
+TABLE_CONTROLLERS = "dmpc,edmpc,decoupled,edmpc-measured,edmpc-safe,edmpc-sensed"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

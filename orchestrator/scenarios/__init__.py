@@ -29,6 +29,7 @@ from agents.config import (
     Padding,
     ReferenceConfig,
     ReferenceSource,
+    SensingConfig,
     SeparationConfig,
     TriggerConfig,
     TriggerKind,
@@ -198,12 +199,14 @@ class SafetySection:
         separation: the separation constraints' parameters (``distance_m`` is the scenario's
             ``collision_distance_m``).
         defence: the last line of defence's parameters (``distance_m`` is ``collision_distance_m``).
+        sensing: sensing the other vehicles nearby, which corrects their held plans.
     """
 
     graph: Literal["all", "edges"] = "all"
     edges: tuple[tuple[int, int], ...] = ()
     separation: SeparationConfig = field(default_factory=SeparationConfig)
     defence: DefenceConfig = field(default_factory=DefenceConfig)
+    sensing: SensingConfig = field(default_factory=SensingConfig)
 
 
 @dataclass(frozen=True)
@@ -229,6 +232,8 @@ class ControllerPreset:
         separation: the separation constraints on every held plan of another agent (``safety.separation``).
         conflict_trigger: solve at once on a predicted conflict with a held plan (reason ``conflict``).
         braking: fly the braking manoeuvre while the solve leaves a conflict (mode ``braking``).
+        sensing: sense the vehicles nearby and correct their held plans by where they are (``safety.sensing``).
+        vertical_tilt: the separation rows' ``vertical_tilt`` for this preset (None: ``safety.separation``'s).
     """
 
     kind: str = "edmpc"
@@ -246,8 +251,12 @@ class ControllerPreset:
     separation: bool = False
     conflict_trigger: bool = False
     braking: bool = False
+    sensing: bool = False
+    vertical_tilt: float | None = None
 
     def __post_init__(self) -> None:
+        check(self.vertical_tilt is None or self.vertical_tilt >= 0, "vertical_tilt",
+              f"must be >= 0, got {self.vertical_tilt}")
         check(self.bridged_losses >= 0, "bridged_losses", f"must be >= 0, got {self.bridged_losses}")
         check(self.step_timeout_s > 0, "step_timeout_s", f"must be positive, got {self.step_timeout_s}")
 
@@ -519,6 +528,8 @@ def resolve(sc: Scenario) -> Resolved:
     ocp = dataclasses.replace(ocp, solver=dataclasses.replace(ocp.solver, budget_s=budget))
     if preset.separation:
         separation = dataclasses.replace(sc.safety.separation, distance_m=sc.collision_distance_m)
+        if preset.vertical_tilt is not None:
+            separation = dataclasses.replace(separation, vertical_tilt=preset.vertical_tilt)
         ocp = _within("safety", lambda: dataclasses.replace(ocp, separation=separation))
     defence = dataclasses.replace(sc.safety.defence, distance_m=sc.collision_distance_m,
                                   conflict_trigger=preset.conflict_trigger, braking=preset.braking) \
@@ -552,6 +563,7 @@ def resolve(sc: Scenario) -> Resolved:
                 safety_out=tuple(dst for src, dst in safety if src == v.id),
                 neighbour_consistency_m=sc.ocp.consistency_bound_m if preset.consistency else None,
                 defence=defence,
+                sensing=sc.safety.sensing if preset.sensing else None,
                 flown_by_autopilot=sc.plant == "px4",  # PX4 flies the plan; the MPC's thrusts are not applied
             ))
     plant = PlantConfig(
