@@ -124,13 +124,9 @@ class AgentNode:
 
     def _nearby(self, msg: wire.ClockMessage, state: np.ndarray) -> dict[int, np.ndarray]:
         """The measured states of the other vehicles within the sensing radius of ``state`` (the own)."""
-        out = {}
-        for v in msg.vehicles:
-            other = msg.state_of(int(v))
-            if int(v) != self.id and other is not None and \
-                    np.linalg.norm(other[list(POS)] - state[list(POS)]) <= self.ctx.sensing_radius_m:
-                out[int(v)] = other
-        return out
+        states = msg.as_measured()
+        near = np.linalg.norm(states[:, list(POS)] - state[list(POS)], axis=1) <= self.ctx.sensing_radius_m
+        return {int(v): x for v, x, n in zip(msg.vehicles, states, near, strict=True) if n and int(v) != self.id}
 
     def _on_plan(self, key: str, payload: bytes) -> None:
         try:

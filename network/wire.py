@@ -105,12 +105,17 @@ class ClockMessage(Message):
         if self.measured.shape[0] not in (0, self.vehicles.shape[0]):
             raise WireError(f"clock: {self.measured.shape[0]} measured states for {self.vehicles.shape[0]} vehicles")
 
+    def as_measured(self) -> np.ndarray:
+        """(n, 12) every vehicle's state as its agent measures it: ``measured`` where the plant sent it, else
+        ``states``."""
+        return self.measured if self.measured.shape[0] else self.states
+
     def state_of(self, vehicle: int) -> np.ndarray | None:
         """ξ_i(k) of ``vehicle`` as its agent measures it, or None if the message has no row for it."""
         rows = np.flatnonzero(self.vehicles == vehicle)
         if not rows.size:
             return None
-        return self.measured[rows[0]] if self.measured.shape[0] else self.states[rows[0]]
+        return self.as_measured()[rows[0]]
 
 
 @dataclass(frozen=True, kw_only=True)
