@@ -323,6 +323,7 @@ class Agent(Controller):
             iterations=sol.iterations if sol else 0,
             solver_failed=bool(sol is not None and not sol.success and not sol.over_budget),
             over_budget=bool(sol is not None and sol.over_budget),
+            fallback=bool(sol is not None and sol.fallback),
             consistency_slack=bool(sol is not None and sol.success and sol.consistency_slack > 0),
             terminal_violation=bool(sol is not None and sol.success and sol.terminal_violation),
             plan_age_max=max(ages) if ages else -1,

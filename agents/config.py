@@ -186,6 +186,11 @@ class SolverConfig:
         line_search: ``sqp-*`` only: ``sqpmethod``'s backtracking line search on its merit function; off, every
             SQP step is taken whole (from the shifted warm start the Gauss–Newton step needs no shortening, and
             each backtracking trial costs an evaluation of the NLP). A diverging solve still falls back.
+        line_search_trials: ``sqp-*`` only: backtracking trials per SQP iteration (``sqpmethod``'s
+            ``max_iter_ls``; past them the last trial's step is taken). casadi's default of 3 shortens a step
+            at most to 0.51 of itself, too little far from the reference: the cold starts of large generated
+            formations then wander without converging (docs/speed.md). A warm solve's full step is accepted at
+            the first trial, so the limit costs nothing there.
         budget_s: the wall-clock budget of one solve in a realtime run (s); None: the plant's wall-clock step,
             Δt / ``realtime.factor``. A solve still running at its budget stops at its next iteration (an
             iteration is not interrupted) and the agent runs its shifted previous plan (11), counted as
@@ -202,10 +207,13 @@ class SolverConfig:
     jit: bool = True
     fallback: Literal["ipopt", "none"] = "ipopt"
     line_search: bool = True
+    line_search_trials: int = 3
     budget_s: float | None = None
 
     def __post_init__(self) -> None:
         check(self.max_iter >= 1, "max_iter", f"must be >= 1, got {self.max_iter}")
+        check(self.line_search_trials >= 1, "line_search_trials",
+              f"must be >= 1, got {self.line_search_trials}")
         check(self.budget_s is None or self.budget_s > 0, "budget_s", f"must be positive, got {self.budget_s}")
         check(self.tol > 0, "tol", f"must be positive, got {self.tol}")
         check(self.tol_du > 0, "tol_du", f"must be positive, got {self.tol_du}")

@@ -68,6 +68,7 @@ class AgentNode:
         self.rejected = 0
         self.solver_failures = 0
         self.budget_stops = 0
+        self.solver_fallbacks = 0
         self.stepping: tuple[int, float] | None = None  # (k, since when) while the controller's step runs
         self.step_s_total = 0.0  # wall time inside the controller's step, all steps (bench: the rest is ours)
         self.bus = bus
@@ -241,6 +242,8 @@ class AgentNode:
             self.solver_failures += 1
         if a.over_budget:
             self.budget_stops += 1
+        if a.fallback:
+            self.solver_fallbacks += 1
         mode = a.mode if a.mode is not None else neighbour_mode(
             k, [self.store.get(n.id) for n in self.ctx.in_neighbours], self._silent_steps)
         control = wire.ControlMessage(
@@ -286,6 +289,7 @@ class AgentNode:
             id=self.id, seq=0, k=self._k, role="agent", state=state,
             counters={"rejected": self.rejected, "discarded": self.store.discarded,
                       "solver_failures": self.solver_failures, "budget_stops": self.budget_stops,
+                      "solver_fallbacks": self.solver_fallbacks,
                       "stale_states_skipped": self.stale_states_skipped,
                       "states_queued": len(self._states), "deliveries_held": len(self._named),
                       "plans_held": len(self._held)},

@@ -73,6 +73,7 @@ class OcpSolution:
         consistency_slack: slack of (10) used (0 when the constraint held).
         terminal_violation: Ω_ε or the decaying bound violated (soft).
         over_budget: the solve was stopped at its wall-clock budget (``SolverConfig.budget_s``); not a success.
+        fallback: the configured solver failed and the fallback (IPOPT) solved it again, rescued or not.
         separation_slacks: (S,) the separation rows' slacks σ_s (empty without separation).
     """
 
@@ -85,6 +86,7 @@ class OcpSolution:
     consistency_slack: float
     terminal_violation: bool
     over_budget: bool = False
+    fallback: bool = False
     separation_slacks: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
 
 
@@ -250,6 +252,7 @@ class LocalOcp:
             consistency_slack=float(sigma) if sigma > tol else 0.0,
             terminal_violation=bool(s_term > tol or np.any(s_decay > tol)),
             over_budget=res.over_budget,
+            fallback=res.fallback,
             separation_slacks=w[pb.index["separation"]] if len(pb.index["separation"]) else np.zeros(0),
         )
 
@@ -435,6 +438,7 @@ class SolveResult:
         iterations: (SQP or interior-point) iterations.
         status: the solver's return status.
         over_budget: stopped at the deadline by :class:`SolveBudget`.
+        fallback: this is the fallback's result (the configured solver failed first).
     """
 
     w: np.ndarray
@@ -444,6 +448,7 @@ class SolveResult:
     iterations: int
     status: str
     over_budget: bool = False
+    fallback: bool = False
 
 
 STOPPED_AT_BUDGET = "User_Requested_Stop"  # what sqpmethod and IPOPT report when the iteration callback stops them
@@ -537,7 +542,7 @@ class NlpSolver:
                                                     tol=self.sc.tol, warm_start=self.sc.warm_start,
                                                     budget_s=self.sc.budget_s), self.pb)
         alt = self._fallback.solve(w0, p, lam, deadline=deadline)
-        return dataclasses.replace(alt, iterations=res.iterations + alt.iterations,
+        return dataclasses.replace(alt, iterations=res.iterations + alt.iterations, fallback=True,
                                    status=f"{res.status} -> ipopt: {alt.status}")
 
     def _infeasibility(self, w: np.ndarray, g: np.ndarray) -> float:
@@ -710,8 +715,7 @@ def solver_options(sc: SolverConfig, pb: StagedProblem, jac_fg: ca.Function | No
         "print_iteration": False,
         "print_status": False,
     }
-    if sc.rti or not sc.line_search:
-        opts["max_iter_ls"] = 0
+    opts["max_iter_ls"] = 0 if sc.rti or not sc.line_search else sc.line_search_trials
     if jac_fg is not None:
         opts["jac_fg"] = jac_fg
     return "sqpmethod", opts

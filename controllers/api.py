@@ -103,6 +103,8 @@ class Account:
         solver_failed: the solve failed (counted: the run's ``solver_failures``).
         over_budget: the solve was stopped at its wall-clock budget, a realtime run's (counted: the run's
             ``budget_stops``; not a failure).
+        fallback: the solve needed a fallback solver (counted: the run's ``solver_fallbacks``; a failure too if
+            the fallback failed as well).
         consistency_slack: a constraint needed its slack. terminal_violation: a terminal set was violated.
         plan_age_max: the oldest in-neighbour plan used, in steps since it was made (−1: none).
         plan_age_mean: the mean age of those plans (−1: none).
@@ -123,6 +125,7 @@ class Account:
     iterations: int = 0
     solver_failed: bool = False
     over_budget: bool = False
+    fallback: bool = False
     consistency_slack: bool = False
     terminal_violation: bool = False
     plan_age_max: int = -1

@@ -131,3 +131,16 @@ def test_same_seed_same_metrics_other_seed_other_metrics() -> None:
     c = compute_metrics(run_in_memory(resolve(load_scenario("paper", duration_s=20.0, seed=1))))
     assert without_timing(a) != without_timing(c)
     assert not math.isnan(a["formation"]["whole_run"]["distance_error_max_m"])
+
+
+def test_solves_rescued_by_the_fallback_are_counted_per_agent_and_in_total() -> None:
+    # an iteration limit of 1: every SQP solve fails and IPOPT solves it again, so each solve is a fallback and
+    # none a failure; the default limit needs none on the paper scenario
+    limited = load_scenario("paper", ("ocp.solver.max_iter=1",), duration_s=2.0)
+    m = compute_metrics(run_in_memory(resolve(limited)))
+    assert m["totals"]["solves"] > 0
+    assert m["totals"]["solver_fallbacks"] == m["totals"]["solves"]
+    assert m["totals"]["solver_failures"] == 0
+    assert all(a["solver_fallbacks"] == a["solves"] for a in m["per_agent"].values())
+    plain = compute_metrics(run_in_memory(resolve(load_scenario("paper", duration_s=2.0))))
+    assert plain["totals"]["solver_fallbacks"] == 0 and plain["totals"]["solves"] > 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ import pytest
 from agents.config import OcpConfig, SolverConfig
 from agents.ocp import LocalOcp, OcpSolution, compiled_jacobian, recording_instances
 from common.config import ConfigError
+from orchestrator.scenarios import load_scenario
 from plant.model import POS, load_airframe
 
 pytestmark = pytest.mark.unit
@@ -114,7 +116,30 @@ def test_a_failed_solve_falls_back_to_ipopt(reference: OcpSolution) -> None:
     sol = ocp.solve(*_instance(), None)
     assert sol.success
     assert sol.status == "Maximum_Iterations_Exceeded -> ipopt: Solve_Succeeded"
+    assert sol.fallback  # counted by the node as solver_fallbacks
     np.testing.assert_allclose(sol.states, reference.states, atol=1e-6)
+    assert not _ocp(SolverConfig(name="sqp-hpipm")).solve(*_instance(), None).fallback
+
+
+def test_a_far_cold_start_needs_more_line_search_trials_than_casadis_three() -> None:
+    # a cold start of gen:v:100's fly-in (recorded): 2.2 m from a reference that sweeps round with the V's
+    # frame. With sqpmethod's default of 3 backtracking trials the SQP wanders to its iteration limit; with
+    # the scenarios' 30 it converges to IPOPT's solution (docs/speed.md)
+    data = np.load(Path(__file__).parent / "data" / "gen-v100-cold-start.npz")
+    inst = (data["x0"], data["reference"], data["previous_positions"], data["consistency_mask"])
+    paper = load_scenario("paper").ocp
+
+    def solve(**solver: object) -> OcpSolution:
+        cfg = dataclasses.replace(paper, solver=dataclasses.replace(paper.solver, fallback="none", **solver))
+        return LocalOcp(cfg, AF, 0.2, 2).solve(*inst, None)
+
+    assert paper.solver.line_search_trials == 30
+    three, thirty, ipopt = solve(line_search_trials=3), solve(), solve(name="ipopt")
+    assert not three.success and three.iterations == paper.solver.max_iter
+    assert thirty.success and ipopt.success, (thirty.status, ipopt.status)
+    np.testing.assert_allclose(thirty.states, ipopt.states, atol=1e-4)
+    with pytest.raises(ConfigError, match="line_search_trials"):
+        SolverConfig(name="sqp-hpipm", line_search_trials=0)
 
 
 @pytest.mark.parametrize("solver", [SolverConfig(name="sqp-hpipm"), SolverConfig(name="sqp-hpipm", rti=True),

@@ -10,6 +10,8 @@ rounded. Conventions (the keys are described where the run folder is, docs/proce
 - ``plan_age_steps``, ``reference_padding_fraction`` and ``stale_solves`` are over the agent's solves;
 - ``rejected``/``discarded`` of an agent: the larger of its last telemetry count and its final status counter;
   the network's add the ``rejected``/``discarded`` counters of the network and plant processes;
+- ``solver_fallbacks``: the agent's status counter, solves its configured solver failed and the fallback
+  (IPOPT) solved again; a failure too (``solver_failures``) only if the fallback failed as well;
 - ``budget_stops``: the agent's status counter, solves stopped at their wall-clock budget (realtime; the
   agent then ran its shifted plan, and the plant usually counts the step's control as a deadline miss);
 - ``deadline_misses``: the agent's status counter ``deadline_misses`` plus the plant's
@@ -46,8 +48,9 @@ from agents.trigger import REASONS
 from orchestrator.results.record import Recording
 from plant.model import POS
 
-COUNTS = ("solves", "broadcasts", "bytes_sent", "solver_failures", "budget_stops", "deadline_misses",
-          "failsafe_steps", "consistency_slack_used", "terminal_violations", "rejected", "discarded", "stale_solves")
+COUNTS = ("solves", "broadcasts", "bytes_sent", "solver_failures", "solver_fallbacks", "budget_stops",
+          "deadline_misses", "failsafe_steps", "consistency_slack_used", "terminal_violations", "rejected",
+          "discarded", "stale_solves")
 _EPS = 1e-9
 
 
@@ -159,6 +162,7 @@ def agent_metrics(rec: Recording, vid: int) -> dict[str, Any]:
         "broadcasts": int(np.sum(tel["broadcast_bytes"] > 0)),
         "bytes_sent": int(np.nansum(tel["broadcast_bytes"])),
         "solver_failures": int(np.nansum(tel["solver_failed"])),
+        "solver_fallbacks": rec.counter("agent", vid, "solver_fallbacks"),
         "budget_stops": rec.counter("agent", vid, "budget_stops"),
         "deadline_misses": rec.counter("agent", vid, "deadline_misses")
         + rec.counter("plant", 0, f"deadline_misses/{vid}"),
