@@ -12,12 +12,15 @@ import tomllib
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from agents.reference import leader_path_state, path_frames
 from common.config import ConfigError
 from orchestrator.experiments import bench
 from orchestrator.scenarios import load_scenario, resolve
 from orchestrator.scenarios.generate import FormationSpec, formation_mapping, main, offsets, to_toml, tree_edges
+from plant.model import POS
 
 STATS = ("name", "first_ms", "median_ms", "p95_ms", "max_ms", "iterations_median", "failures")
 
@@ -188,6 +191,34 @@ def test_generated_scenario_inherits_the_paper_and_takes_options() -> None:
 def test_bad_generated_names_are_config_errors(name: str) -> None:
     with pytest.raises(ConfigError):
         load_scenario(name)
+
+
+def _fastest_slot_mps(sc) -> float:
+    """The fastest any slot p_L(t) + R_path(t) e flies over one period of the scenario's leader path (numeric)."""
+    path = sc.leader_path
+    t = np.linspace(0.0, 2.0 * math.pi / path.rate_radps, 20001)
+    lead = leader_path_state(t, path)[:, list(POS)]
+    frames = path_frames(np.arange(len(t)), t[1], path, 1e-6)
+    slots = lead[:, None, :] + np.einsum("tij,vj->tvi", frames, np.array([v.offset_m for v in sc.vehicles]))
+    return float(np.linalg.norm(np.diff(slots, axis=0), axis=2).max() / t[1])
+
+
+@pytest.mark.unit
+def test_the_leaders_path_is_widened_until_no_slot_flies_faster_than_slot_speed() -> None:
+    paper = load_scenario("paper").leader_path
+    assert load_scenario("gen:v:5").leader_path == paper  # 2 m from the leader at most: not widened
+    wide = load_scenario("gen:v:100")
+    old = load_scenario("gen:v:100:slot_speed=0")  # the base's path, as before slot_speed
+    assert old.leader_path == paper
+    k = wide.leader_path.amplitude_m / paper.amplitude_m
+    assert k > 10 and wide.leader_path.rate_radps == pytest.approx(paper.rate_radps / k, rel=1e-6)
+    assert _fastest_slot_mps(old) > 20.0  # the V's tips, 50 m out, on the paper's turns
+    # v_L + |ω| R bounds the slot's speed (the two add at right angles behind the leader): within it, not far
+    assert 1.6 < _fastest_slot_mps(wide) <= 2.0
+    assert 2.4 < _fastest_slot_mps(load_scenario("gen:v:40:slot_speed=3")) <= 3.0
+    for bad in ("gen:v:40:slot_speed=-1", "gen:v:40:slot_speed=0.9"):  # the leader alone flies at 1.0 m/s
+        with pytest.raises(ConfigError, match="slot_speed_mps"):
+            load_scenario(bad)
 
 
 @pytest.mark.unit

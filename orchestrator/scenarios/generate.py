@@ -10,7 +10,16 @@ error by its length (the shallowest tree links across the V, 20 m): the trade-of
 for ``v`` at N = 40, 4 hops and 2.8 m for ``grid``. Followers start on the ground at ``start_scale`` times
 their offset (the paper's start 10 offsets out; the leader's path heads along +x at t = 0, so the formation
 frame starts aligned with the world's x and y). Everything else (OCP, trigger, delays, duration) comes from
-the base scenario through ``extends``.
+the base scenario through ``extends``, but the leader's path, which is widened where the formation is wide:
+
+A rigid formation turns with its frame, so a slot R from the leader flies at up to v_L + ω R, ω the heading
+rate of the leader's path (the paper's path turns at up to 0.5 rad/s). At R = 50 m (the tips of a 100-vehicle
+V) that is 25.5 m/s, far outside what the OCP's model and any formation flight is meant for: the cold starts
+of such scenarios took the SQP hundreds of iterations and the formation did not hold (docs/speed.md). So the
+path is widened k times (amplitude × k, rate / k: the leader's speed is the same, its turns k times wider),
+with the smallest k ≥ 1 that keeps v_L + |ω| R_max, a bound on every slot's speed, within ``slot_speed_mps`` all
+along (2 m/s; the paper's formation, 0.5 m offsets, stays within 1.1 m/s). ``slot_speed=0`` keeps the base's
+path as it is.
 
 On the command line a generated scenario is named ``gen:SHAPE:N`` with optional ``:key=value,...``
 (``--scenario gen:v:40``, ``--scenario gen:grid:20:spacing=1.5,fanout=2``);
@@ -26,8 +35,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from common.config import ConfigError, check
-from orchestrator.scenarios import Scenario, load_scenario
+import numpy as np
+
+from agents.config import LeaderPath
+from agents.reference import leader_path_state
+from common.config import ConfigError, build, check
+from orchestrator.scenarios import Scenario, load_mapping, load_scenario
+from plant.model import VEL
 
 SHAPES = ("v", "grid")
 PREFIX = "gen:"
@@ -44,6 +58,8 @@ class FormationSpec:
         fanout: largest out-degree of the topology tree (1 … 3).
         start_scale: initial positions are this many times the offsets (on the ground).
         v_half_angle_deg: half opening angle of the V (degrees).
+        slot_speed_mps: the fastest a slot may fly on the leader's path (m/s): the path is widened until it
+            does (module docstring); 0: the base's path unchanged.
         base: the scenario the generated one extends.
     """
 
@@ -53,6 +69,7 @@ class FormationSpec:
     fanout: int = 3
     start_scale: float = 2.0
     v_half_angle_deg: float = 40.0
+    slot_speed_mps: float = 2.0
     base: str = "paper"
 
     def __post_init__(self) -> None:
@@ -63,6 +80,7 @@ class FormationSpec:
         check(self.start_scale >= 1, "start_scale", f"must be >= 1, got {self.start_scale}")
         check(0 < self.v_half_angle_deg < 90, "v_half_angle_deg",
               f"must lie in (0, 90), got {self.v_half_angle_deg}")
+        check(self.slot_speed_mps >= 0, "slot_speed_mps", f"must be >= 0, got {self.slot_speed_mps}")
 
     @property
     def name(self) -> str:
@@ -86,6 +104,35 @@ def offsets(spec: FormationSpec) -> list[tuple[float, float, float]]:
     # the leader takes the slot of the front row's middle; the others keep row-major order
     order = [lead] + [k for k in range(n) if k != lead]
     return [(slots[k][0], slots[k][1], 0.0) for k in order]
+
+
+def path_widening(path: LeaderPath, radius_m: float, slot_speed_mps: float) -> float:
+    """The smallest k ≥ 1 with max_t (v_L(t) + |ω(t)| R / k) ≤ ``slot_speed_mps`` on ``path`` widened k times.
+
+    Widened k times (amplitude × k, rate / k) the path keeps its speeds v_L and its heading rate ω is divided
+    by k; both are sampled over one period of the base path. ``slot_speed_mps`` 0: 1 (no widening).
+    """
+    if slot_speed_mps == 0 or radius_m == 0:
+        return 1.0
+    t = np.linspace(0.0, 2.0 * math.pi / path.rate_radps, 4001)
+    ref = leader_path_state(t, path)
+    v = np.linalg.norm(ref[:, list(VEL)], axis=1)
+    omega = np.abs(np.gradient(np.unwrap(np.arctan2(ref[:, VEL[1]], ref[:, VEL[0]])), t))
+    check(slot_speed_mps > v.max(), "slot_speed_mps",
+          f"{slot_speed_mps:g} m/s is not above the leader's own speed on its path, {v.max():.3g} m/s")
+
+    def fastest(k: float) -> float:
+        return float(np.max(v + omega * radius_m / k))
+
+    lo, hi = 1.0, 2.0
+    if fastest(lo) <= slot_speed_mps:
+        return 1.0
+    while fastest(hi) > slot_speed_mps:
+        lo, hi = hi, 2.0 * hi
+    for _ in range(60):  # bisection: fastest() falls with k
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if fastest(mid) > slot_speed_mps else (lo, mid)
+    return hi
 
 
 def tree_edges(points: list[tuple[float, float, float]], fanout: int,
@@ -121,6 +168,10 @@ def formation_mapping(spec: FormationSpec) -> dict[str, Any]:
         for i, o in enumerate(e)
     ]
     edges = [[p + 1, c + 1] for p, c in tree_edges(e, spec.fanout, 2.0 * spec.spacing_m)]
+    base = build(LeaderPath, load_mapping(spec.base).get("leader_path", {}))
+    k = path_widening(base, max(math.hypot(o[0], o[1]) for o in e), spec.slot_speed_mps)
+    widened = {} if k == 1.0 else {"leader_path": {"amplitude_m": round(base.amplitude_m * k, 6),
+                                                   "rate_radps": round(base.rate_radps / k, 9)}}
     return {
         "extends": spec.base,
         "name": spec.name,
@@ -128,6 +179,7 @@ def formation_mapping(spec: FormationSpec) -> dict[str, Any]:
                         f"{spec.spacing_m:g} m apart, tree topology of out-degree <= {spec.fanout}"),
         "vehicles": vehicles,
         "topology": {"edges": edges},
+        **widened,
     }
 
 
@@ -138,7 +190,11 @@ def to_toml(mapping: dict[str, Any]) -> str:
         lines.append(f"{key} = {_toml_value(mapping[key])}")
     for v in mapping["vehicles"]:
         lines += ["", "[[vehicles]]"] + [f"{k} = {_toml_value(val)}" for k, val in v.items()]
-    lines += ["", "[topology]", f"edges = {_toml_value(mapping['topology']['edges'])}", ""]
+    lines += ["", "[topology]", f"edges = {_toml_value(mapping['topology']['edges'])}"]
+    if "leader_path" in mapping:
+        lines += ["", "[leader_path]  # widened: the formation's outer slots keep their speed (slot_speed_mps)"]
+        lines += [f"{k} = {_toml_value(v)}" for k, v in mapping["leader_path"].items()]
+    lines.append("")
     return "\n".join(lines)
 
 
@@ -162,12 +218,12 @@ def parse_name(name: str) -> FormationSpec:
           f"{name!r} is not gen:SHAPE:N[:key=value,...] with SHAPE one of {', '.join(SHAPES)}")
     fields: dict[str, Any] = {"shape": parts[0], "vehicles": int(parts[1])}
     types = {"spacing_m": float, "spacing": float, "fanout": int, "start_scale": float,
-             "v_half_angle_deg": float, "base": str}
+             "v_half_angle_deg": float, "slot_speed_mps": float, "slot_speed": float, "base": str}
     for item in filter(None, (parts[2].split(",") if len(parts) == 3 else [])):
         key, sep, raw = item.partition("=")
         check(bool(sep) and key in types, "scenario", f"{item!r}: keys are {', '.join(types)}")
         try:
-            fields["spacing_m" if key == "spacing" else key] = types[key](raw)
+            fields[{"spacing": "spacing_m", "slot_speed": "slot_speed_mps"}.get(key, key)] = types[key](raw)
         except ValueError:
             raise ConfigError("scenario", f"{item!r}: {raw!r} is not a {types[key].__name__}") from None
     return FormationSpec(**fields)
@@ -181,7 +237,8 @@ def scenario_text(name: str) -> str:
 def generate(spec: FormationSpec, overrides: tuple[str, ...] = (), **fields: Any) -> Scenario:
     """The validated scenario of ``spec`` (``overrides`` and ``fields`` as for :func:`load_scenario`)."""
     name = f"{PREFIX}{spec.shape}:{spec.vehicles}:" + ",".join(
-        f"{k}={getattr(spec, k)}" for k in ("spacing_m", "fanout", "start_scale", "v_half_angle_deg", "base"))
+        f"{k}={getattr(spec, k)}" for k in ("spacing_m", "fanout", "start_scale", "v_half_angle_deg",
+                                            "slot_speed_mps", "base"))
     return load_scenario(name, overrides, **fields)
 
 
@@ -194,14 +251,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--spacing", type=float, default=1.0, help="slot spacing (m, default 1)")
     parser.add_argument("--fanout", type=int, default=3, help="largest out-degree (default 3)")
     parser.add_argument("--start-scale", type=float, default=2.0, help="start position / offset (default 2)")
+    parser.add_argument("--slot-speed", type=float, default=2.0,
+                        help="widen the leader's path until no slot flies faster (m/s, default 2; 0: as the base's)")
     parser.add_argument("--base", default="paper", help="scenario to extend (default paper)")
     parser.add_argument("--out", type=Path, help="write the TOML here (default: stdout)")
     ns = parser.parse_args(argv)
     try:
-        spec = FormationSpec(ns.shape, ns.vehicles, ns.spacing, ns.fanout, ns.start_scale, base=ns.base)
+        spec = FormationSpec(ns.shape, ns.vehicles, ns.spacing, ns.fanout, ns.start_scale,
+                             slot_speed_mps=ns.slot_speed, base=ns.base)
         text = to_toml(formation_mapping(spec))
-        load_scenario(f"{PREFIX}{spec.shape}:{spec.vehicles}:spacing={spec.spacing_m},fanout={spec.fanout},"
-                      f"start_scale={spec.start_scale},base={spec.base}")  # validate before writing
+        generate(spec)  # validate before writing
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
