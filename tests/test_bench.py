@@ -109,12 +109,17 @@ def test_targets_are_reported_met_or_missed() -> None:
     marks = {t["name"]: t["met"] for t in bench.targets(result)}
     assert marks == {"solver median": True, "solver p95 / median": False, "speedup over IPOPT": True,
                      "RTI median": True, "plan publish->receive median": True, "two-router wall ratio": False}
-    row = {"profile": "none", "peak_rss_mb_per_agent": 80.0, "status": "completed"}
-    scaled = {"scaling": [{**row, "n": 40, "rtf": 2.5}, {**row, "n": 100, "rtf": 0.4, "status": "failed"},
+    row = {"profile": "none", "peak_rss_mb_per_agent": 80.0, "status": "completed", "distance_error_m": [-0.1, 0.2],
+           "solves": 1000, "solver_fallbacks": 10}
+    scaled = {"scaling": [{**row, "n": 40, "rtf": 2.5, "solver_fallbacks": 11},
+                          {**row, "n": 100, "rtf": 0.4, "status": "failed", "distance_error_m": [-5.5, 0.8]},
                           {**row, "n": 100, "rtf": 0.2, "status": "diverged"}],
               "scaling_settings": {"profiles": ["none"]}, "scaling_exponent": 1.5, "memory_mb_total": 7000.0}
     marks = {t["name"]: t["met"] for t in bench.targets(scaled)}
     assert marks == {"RTF at N = 40 (none)": True, "RTF at N = 100 (none)": False,
+                     "fallbacks at N = 40 (none)": False, "fallbacks at N = 100 (none)": True,
+                     "distance error at N = 40 (none)": True,
+                     "distance error at N = 100 (none)": False,
                      "wall-time exponent in N (none)": False,
                      "N = 100 runs finished": False, "peak RSS per agent": True,
                      "memory of the largest run (PSS)": True}

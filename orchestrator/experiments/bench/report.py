@@ -51,7 +51,14 @@ def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
         peaks = [row["peak_rss_mb_per_agent"] for row in rows if row["peak_rss_mb_per_agent"] is not None]
         at_100 = [row for row in rows if row["n"] == 100 and row["profile"] == first]
         out += [_target(f"RTF at N = 40 ({first})", at_40[0]["rtf"] if at_40 else None, ">=", 2, ""),
-                _target(f"RTF at N = 100 ({first})", at_100[0]["rtf"] if at_100 else None, ">=", 0.5, ""),
+                _target(f"RTF at N = 100 ({first})", at_100[0]["rtf"] if at_100 else None, ">=", 0.5, "")]
+        for row in at_40[:1] + at_100[:1]:  # issue 21: no fallback at scale, the formation held
+            lo, hi = row["distance_error_m"]
+            share = 100 * row["solver_fallbacks"] / row["solves"] if row.get("solves") else None
+            out += [_target(f"fallbacks at N = {row['n']} ({first})", share, "<=", 1, " % of solves"),
+                    _target(f"distance error at N = {row['n']} ({first})",
+                            max(abs(lo), abs(hi)) if lo is not None and hi is not None else None, "<=", 0.3, " m")]
+        out += [
                 _target(f"wall-time exponent in N ({first})", result.get("scaling_exponent"), "<=", 1.2, ""),
                 # the target "finish a 60 s run": a run that lost its formation (diverged) has finished too
                 _target(f"N = {big['n']} runs finished", float(all(row["status"] in FINISHED for row in rows
@@ -145,14 +152,16 @@ def format_table(result: dict[str, Any]) -> str:
         settings = result["scaling_settings"]
         lines.append(f"scaling: EDMPC, {settings['shape']} formations, {settings['duration_s']:g} s runs")
         lines.append(f"  {'N':>4s} {'profile':22s} {'status':9s} {'wall/sim s':>10s} {'RTF':>6s} {'start-up s':>10s} "
-                     f"{'overhead ms':>11s} {'RSS MB/agent':>12s} {'PSS MB all':>10s} {'distance error m':>17s}")
+                     f"{'overhead ms':>11s} {'RSS MB/agent':>12s} {'PSS MB all':>10s} {'distance error m':>17s} "
+                     f"{'fallbacks':>15s}")
         for row in result["scaling"]:
             lo, hi = row["distance_error_m"]
             lines.append(f"  {row['n']:4d} {row['profile']:22s} {row['status']:9s} "
                          f"{_f(row['wall_per_sim_s'], '10.3f')} {_f(row['rtf'], '6.2f')} "
                          f"{_f(row['startup_s'], '10.2f')} {_f(row['overhead_ms_per_step'], '11.2f')} "
                          f"{_f(row['peak_rss_mb_per_agent'], '12.0f')} {_f(row['memory_mb_total'], '10.0f')} "
-                         f"  [{_f(lo, '+.2f')}, {_f(hi, '+.2f')}]")
+                         f"  [{_f(lo, '+.2f')}, {_f(hi, '+.2f')}] "
+                         f"{_f(row.get('solver_fallbacks'), '7.0f')} of {_f(row.get('solves'), '<6.0f')}")
         lines += ["  fitted exponent of wall time in N: " + ", ".join(
             f"{p} {_f(x)}" for p, x in result["scaling_exponents"].items()), ""]
     t = result.get("transport")

@@ -187,6 +187,7 @@ def bench_scaling(sc: Scenario, cfg: BenchConfig, root: Path) -> dict[str, Any]:
             r = _execute(run, root / f"scaling-{tag}", f"bench-n{tag}-{os.getpid()}", sample_rss=True,
                          keep_metrics=True)
             formation = (r.get("metrics") or {}).get("formation") or {}
+            totals = (r.get("metrics") or {}).get("totals") or {}
             rows.append({"n": n, "profile": profile, "scenario": run.name, "wall_s": r["wall_s"],
                          "wall_per_sim_s": r["wall_s"] / run.duration_s if r["wall_s"] else None, "rtf": r["rtf"],
                          "startup_s": r["startup_s"], "peak_rss_mb_per_agent": r.get("peak_rss_mb_per_agent"),
@@ -194,7 +195,8 @@ def bench_scaling(sc: Scenario, cfg: BenchConfig, root: Path) -> dict[str, Any]:
                          "status": r["status"], "transport_ms_per_step": r["transport_ms_per_step"],
                          "overhead_ms_per_step": r["transport_ms_per_step"],
                          "distance_error_m": [formation.get("distance_error_min_m"),
-                                              formation.get("distance_error_max_m")]})
+                                              formation.get("distance_error_max_m")],
+                         "solves": totals.get("solves"), "solver_fallbacks": totals.get("solver_fallbacks")})
     exponents = {p: fit_exponent([r["n"] for r in rows if r["profile"] == p],
                                  [r["wall_per_sim_s"] for r in rows if r["profile"] == p]) for p in profiles}
     totals = [r["memory_mb_total"] for r in rows if r["memory_mb_total"] is not None]
