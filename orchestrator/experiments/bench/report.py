@@ -54,7 +54,8 @@ def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
                 _target(f"RTF at N = 100 ({first})", at_100[0]["rtf"] if at_100 else None, ">=", 0.5, "")]
         for row in at_40[:1] + at_100[:1]:  # issue 21: no fallback at scale, the formation held
             lo, hi = row["distance_error_m"]
-            share = 100 * row["solver_fallbacks"] / row["solves"] if row.get("solves") else None
+            known = row.get("solves") and row.get("solver_fallbacks") is not None  # a run without metrics: none
+            share = 100 * row["solver_fallbacks"] / row["solves"] if known else None
             out += [_target(f"fallbacks at N = {row['n']} ({first})", share, "<=", 1, " % of solves"),
                     _target(f"distance error at N = {row['n']} ({first})",
                             max(abs(lo), abs(hi)) if lo is not None and hi is not None else None, "<=", 0.3, " m")]
