@@ -16,6 +16,13 @@ from typing import Any
 
 import pytest
 
+# The CLI tests send SIGINT as a terminal's Ctrl-C does. A shell without job control starts a background command
+# with SIGINT ignored, and every child inherits that (a sweep started so rightly keeps ignoring it, and such a test
+# would see a sweep that runs to its end): give this process a handler, so that its children start with SIGINT's
+# default, as under a terminal
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
 # The realtime factor of the five-vehicle flights on PX4's own SIH physics (realtime.factor, PX4_SIM_SPEED_FACTOR);
 # the hil plant flies in lockstep and needs none. Five PX4 SIH
 # instances take about 21 % of a core each on the 2-core test machines (two thirds of it kernel time, their timers:

@@ -50,6 +50,19 @@ def test_defaults_are_the_full_sweep() -> None:
 
 
 @pytest.mark.unit
+@pytest.mark.parametrize(("extra", "in_memory"), [
+    ((), True),  # the default: lockstep, sim plant
+    (("--processes",), False),
+    (("--set", "clock=realtime"), False),  # realtime needs the processes' own clocks
+])
+def test_lockstep_sim_runs_go_on_the_in_memory_harness_unless_processes_is_given(
+        extra: tuple[str, ...], in_memory: bool, tmp_path: Path) -> None:
+    cfg = parse("--max-delay", "1,4", "--loss", "0", "--seeds", "1", "--controllers", "edmpc", *extra)
+    tasks, _ = pool.plan_tasks(cfg, grid.expand(cfg), tmp_path)
+    assert len(tasks) == 2 and {t.in_memory for t in tasks} == {in_memory}
+
+
+@pytest.mark.unit
 def test_each_law_is_instantiated_with_tau_bar_and_composed_with_loss() -> None:
     cfg = parse("--profiles", "uniform,spikes:p=0.1,reorder,constant", "--max-delay", "1,4",
                 "--loss", "0,0.2", "--controllers", "edmpc", "--seeds", "2")
@@ -191,7 +204,8 @@ def test_a_sweep_that_never_broke_says_so_and_counts_in_words(tmp_path: Path, mo
     assert main(["stress", "--out", str(out), "--max-delay", "1,4", "--loss", "0", "--seeds", "1", "--jobs", "1",
                  "--controllers", "edmpc", "--tolerance", "0.3", "--quiet"]) == 0
     md = (out / "stress.md").read_text()
-    assert "2 grid points, 2 runs (2 completed" in md and "with 1 job at a time." in md and "; seed 0;" in md
+    assert "2 grid points, 2 runs (2 completed" in md and "with 1 job at a time, lockstep sim runs" in md
+    assert "; seed 0;" in md
     assert ("- edmpc, loss 0: holds (max |e| ≤ 0.3 m) at every τ̄ tried, up to 4 (the largest: where it breaks "
             "is not known)") in md
     rows = [tables.Row(grid.GridPoint("uniform", tau, 0.0, (), "edmpc", 0, f"uniform:min=1,max={tau}"),
@@ -205,8 +219,8 @@ def test_a_sweep_that_never_broke_says_so_and_counts_in_words(tmp_path: Path, mo
 @pytest.mark.stress
 def test_reduced_sweep_through_real_processes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "sweep"
-    code = main(["stress", "--controllers", "edmpc", "--max-delay", "1,4", "--loss", "0,0.3", "--seeds", "1",
-                 "--jobs", "2", "--duration", "20", "--set", "keeping_from_s=10", "--out", str(out)])
+    code = main(["stress", "--processes", "--controllers", "edmpc", "--max-delay", "1,4", "--loss", "0,0.3",
+                 "--seeds", "1", "--jobs", "2", "--duration", "20", "--set", "keeping_from_s=10", "--out", str(out)])
     progress = capsys.readouterr().out
     assert code == 0, progress
     assert progress.count("/4] edmpc uniform") == 4
@@ -223,13 +237,58 @@ def test_reduced_sweep_through_real_processes(tmp_path: Path, capsys: pytest.Cap
         assert int(r["solves"]) == metrics["totals"]["solves"] > 0
         assert int(r["dropped"]) > 0 if r["loss"] == "0.3" else int(r["dropped"]) == 0
         manifest = json.loads((run_dir / "manifest.json").read_text())
-        assert manifest["status"] == r["status"]
+        assert manifest["status"] == r["status"] and manifest["transport"] == "zenoh"
+        assert {p["role"] for p in manifest["processes"]} >= {"router", "network", "plant", "agent"}
         assert not [p["pid"] for p in manifest["processes"] if p["pid"] and pid_alive(p["pid"])]
     ideal = next(r for r in rows if r["delay_profile"] == "none")
     assert float(ideal["distance_error_abs_max_m"]) < 0.2
     md = (out / "stress.md").read_text()
     assert "| τ̄ (steps) | loss 0 | loss 0.3 |" in md and "### edmpc" in md
     assert (out / "stress.png").stat().st_size > 10_000
+
+
+@pytest.mark.stress
+def test_the_in_memory_sweep_gives_the_processes_stress_csv(tmp_path: Path) -> None:
+    # the default sweep's lockstep runs go on the in-memory harness: the same rows as through the processes
+    grid_ = ("--controllers", "edmpc,dmpc", "--max-delay", "4", "--loss", "0.3", "--seeds", "1", "--duration", "6",
+             "--set", "keeping_from_s=3", "--quiet")
+    memory, processes = tmp_path / "memory" / "sweep", tmp_path / "processes" / "sweep"  # same name: same run ids
+    assert main(["stress", *grid_, "--out", str(memory)]) == 0
+    assert main(["stress", *grid_, "--processes", "--out", str(processes)]) == 0
+    rows = _without_wall_time(memory / "stress.csv")
+    assert len(rows) == 2 and {r["status"] for r in rows} == {"completed"} and int(rows[0]["dropped"]) > 0
+    assert rows == _without_wall_time(processes / "stress.csv")
+    for r in rows:
+        run_dir = memory / r["run_dir"]
+        manifest = json.loads((run_dir / "manifest.json").read_text())
+        assert (manifest["transport"], manifest["processes"], manifest["status"]) == ("in-memory", [], "completed")
+        assert (run_dir / "metrics.json").exists() and (run_dir / "timeseries.csv").exists()
+    assert "lockstep sim runs on the in-memory harness" in (memory / "stress.md").read_text()
+    assert "every run through the processes" in (processes / "stress.md").read_text()
+
+
+def _running_in_memory(out: Path) -> bool:
+    for path in out.glob("runs/*/manifest.json"):
+        with contextlib.suppress(json.JSONDecodeError, KeyError):
+            manifest = json.loads(path.read_text())
+            if manifest["transport"] == "in-memory" and manifest["status"] == "running":
+                return True
+    return False
+
+
+@pytest.mark.stress
+def test_sigterm_stops_an_in_memory_sweep_and_writes_what_finished(tmp_path: Path, cli: Callable[..., Cli]) -> None:
+    out = tmp_path / "sweep"
+    c = cli("stress", "--controllers", "dmpc", "--max-delay", "1", "--loss", "0", "--seeds", "3", "--jobs", "1",
+            out=out)
+    wait_for(lambda: _running_in_memory(out), 120, "the first run on the in-memory harness")
+    os.kill(c.proc.pid, signal.SIGTERM)
+    assert c.wait(60) == 130
+    assert "interrupted: 0 of 3 runs finished" in c.output()
+    rows = read_csv(out / "stress.csv")
+    assert [r["status"] for r in rows] == ["interrupted"]
+    manifest = json.loads(next(out.glob("runs/*/manifest.json")).read_text())
+    assert manifest["status"] == "interrupted"
 
 
 def _pids_by_run(out: Path) -> dict[str, list[int]]:
@@ -250,7 +309,7 @@ def _run_pids(out: Path) -> list[int]:
 @pytest.mark.stress
 def test_sigterm_stops_the_runs_and_writes_what_finished(tmp_path: Path, cli: Callable[..., Cli]) -> None:
     out = tmp_path / "sweep"
-    c = cli("stress", "--controllers", "edmpc", "--max-delay", "1", "--loss", "0", "--seeds", "3",
+    c = cli("stress", "--processes", "--controllers", "edmpc", "--max-delay", "1", "--loss", "0", "--seeds", "3",
             "--jobs", "1", "--duration", "20", out=out)
     wait_for(lambda: any(p for p in _run_pids(out)), 180, "the first run's processes")
     os.kill(c.proc.pid, signal.SIGTERM)
@@ -318,7 +377,7 @@ def test_ctrl_c_stops_the_runs_on_the_cluster(tmp_path: Path, dask_cluster: tupl
                                                cli: Callable[..., Cli]) -> None:
     cluster, client = dask_cluster
     out = tmp_path / "sweep"
-    c = cli("stress", "--controllers", "edmpc", "--max-delay", "1", "--loss", "0", "--seeds", "3",
+    c = cli("stress", "--processes", "--controllers", "edmpc", "--max-delay", "1", "--loss", "0", "--seeds", "3",
             "--duration", "30", "--scheduler", cluster.scheduler_address, out=out)
     wait_for(lambda: sum(bool(p) for p in _pids_by_run(out).values()) == 2, 120, "a run under way on each worker")
     os.killpg(c.proc.pid, signal.SIGINT)  # what Ctrl-C in its terminal sends

@@ -160,6 +160,7 @@ class Manifest:
             "plant": scenario.plant,
             "clock": scenario.clock,
             # secure: the run's certificates are in secrets/ (never their keys here, only where they are)
+            "transport": "zenoh",  # or "in-memory": execute_in_memory
             "zenoh": {"endpoint": None, "routers": [], "prefix": f"edmpc/{run_id}", "secure": secure,
                       **({"tls_dir": "secrets"} if secure else {})},
             "processes": [],
@@ -325,6 +326,53 @@ def execute(req: RunRequest) -> RunOutcome:
                       written_s=time.monotonic() - t_ran)
 
 
+def in_memory_capable(sc: Scenario) -> bool:
+    """Whether a run of ``sc`` can go on the in-memory harness: the sim plant in lockstep, where a run through
+    the processes gives the same metrics (docs/processes.md)."""
+    return sc.clock == "lockstep" and sc.plant == "sim"
+
+
+def execute_in_memory(req: RunRequest) -> RunOutcome:
+    """Make one run on the in-memory harness (the processes' nodes on an in-memory bus, in this process) and
+    write its folder as :func:`execute` does, but for what only processes leave: ``logs/``, the journal.
+
+    The manifest says ``"transport": "in-memory"`` and lists no processes. SIGINT or SIGTERM while it runs
+    (raised as KeyboardInterrupt by the caller's handlers) makes an ``interrupted`` run.
+    """
+    from orchestrator.processes.harness import run_in_memory
+
+    sc = req.scenario
+    if not in_memory_capable(sc):
+        raise ConfigError("--processes", f"a {sc.clock} run of the {sc.plant} plant needs the processes")
+    run_dir = req.out or default_run_dir(sc)
+    run_id = req.run_id or _run_id(run_dir)
+    resolved = resolve(sc)
+    make_run_dir(run_dir)
+    t0 = time.monotonic()
+    manifest = Manifest(run_dir / "manifest.json", sc, run_id)
+    manifest.data["transport"] = "in-memory"  # no router, no processes: zenoh's endpoint stays null
+    manifest.write()
+    try:
+        rec = run_in_memory(resolved, run_id)
+    except KeyboardInterrupt:
+        manifest.finish("interrupted", "stopped before the end")
+        return RunOutcome(EXIT_INTERRUPTED, run_dir, "interrupted", {}, None, "stopped before the end",
+                          run_s=time.monotonic() - t0)
+    except Exception as exc:  # a controller that raises, a run that stalls: a failed run, named
+        failure = f"{type(exc).__name__}: {exc}"
+        manifest.finish("failed", failure)
+        return RunOutcome(EXIT_FAILED, run_dir, "failed", {}, None, failure, run_s=time.monotonic() - t0)
+    t_ran = time.monotonic()
+    metrics = write_metrics(run_dir, rec)
+    status = "diverged" if metrics.get("diverged") else "completed"
+    manifest.finish(status)
+    if req.plots:
+        write_report(run_dir, rec, metrics, manifest.data)
+        write_mcap(run_dir, rec, manifest.data)
+    code = EXIT_DIVERGED if status == "diverged" else EXIT_OK
+    return RunOutcome(code, run_dir, status, metrics, rec, run_s=t_ran - t0, written_s=time.monotonic() - t_ran)
+
+
 MISSED_DEADLINES_HINT = 0.05  # realtime: beyond this share of missed deadlines the summary names the way out
 
 
@@ -361,4 +409,5 @@ def _fmt(v: float | None) -> str:
     return "n/a" if v is None else f"{v:+.3f}"
 
 
-__all__ = ["EXIT_CONFIG", "RunOutcome", "RunRequest", "execute", "recover_run", "summary", "write_metrics"]
+__all__ = ["EXIT_CONFIG", "RunOutcome", "RunRequest", "execute", "execute_in_memory", "in_memory_capable",
+           "recover_run", "summary", "write_metrics"]

@@ -1,13 +1,15 @@
-"""Stress sweeps: a grid of real multi-process runs over delay laws, loss and any scenario field.
+"""Stress sweeps: a grid of runs over delay laws, loss and any scenario field.
 
 The grid is the cartesian product of ``--profiles`` (delay laws, each instantiated with the largest delay τ̄
 of every ``--max-delay`` value: ``uniform`` → ``uniform:min=1,max=τ̄``), ``--max-delay``, ``--loss`` (a
 ``loss:p`` part composed with the delay law; 0 adds none), every ``--sweep KEY=V1;V2;...`` (TOML literals
 applied like ``--set``), ``--controllers`` and ``--seeds N`` (seeds 0 … N−1). τ̄ = 1 is the ideal network
-``none`` whatever the law. Each run goes through the processes with its own router, port and key prefix
-(``execute``), ``--jobs`` at a time in a pool of worker processes, or with ``--scheduler`` on the workers of a
-Dask distributed cluster (``orchestrator.experiments.stress.cluster``); grid points that resolve to the same run
-(``none`` reached from two laws) share it.
+``none`` whatever the law. A lockstep run of the sim plant goes on the in-memory harness in a worker process
+(``execute_in_memory``: the processes' nodes on an in-memory bus, the same metrics, one core a run); with
+``--processes``, and for any other clock or plant, each run goes through the processes with its own router, port
+and key prefix (``execute``). ``--jobs`` runs at a time in a pool of worker processes, or with ``--scheduler`` on
+the workers of a Dask distributed cluster (``orchestrator.experiments.stress.cluster``); grid points that resolve
+to the same run (``none`` reached from two laws) share it.
 
 Writes into ``--out``: one folder per run, ``stress.csv`` (one row per grid point), ``stress.md`` (pivot
 tables τ̄ × loss per controller, profile and sweep value) and ``stress.png`` (formation-error band and
@@ -79,6 +81,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tolerance", type=float, default=DEFAULT_TOLERANCE_M, metavar="M",
                         help="max |distance error| above which stress.md says the formation broke "
                              f"(default: {DEFAULT_TOLERANCE_M} m)")
+    parser.add_argument("--processes", action="store_true",
+                        help="make every run through the processes (router, network, plant, an agent each) as up "
+                             "does; by default a lockstep sim run goes on the in-memory harness: the same nodes "
+                             "and metrics, about half the CPU")
     parser.add_argument("--run-plots", action="store_true", help="write every run's figures and report.md")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
 

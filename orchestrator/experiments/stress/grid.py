@@ -110,6 +110,9 @@ class StressConfig:
         run_plots: write every run's figures and report.
         quiet: no progress lines.
         scheduler: address of the Dask scheduler to run on (None: the local pool).
+        processes: make every run through the processes (router, network, plant, an agent each), as ``up``
+            does; otherwise a lockstep run of the sim plant goes on the in-memory harness (the same nodes and
+            metrics, a core a run) and only the others through the processes.
     """
 
     scenario: str = "paper"
@@ -127,6 +130,7 @@ class StressConfig:
     run_plots: bool = False
     quiet: bool = False
     scheduler: str | None = None
+    processes: bool = False
 
     def __post_init__(self) -> None:
         """Check the values that the option parser cannot."""
@@ -256,6 +260,7 @@ def config_from_args(ns: argparse.Namespace) -> StressConfig:
         run_plots=ns.run_plots,
         quiet=ns.quiet,
         scheduler=ns.scheduler,
+        processes=ns.processes,
     )
     check_scenarios(cfg, expand(cfg))
     return cfg

@@ -21,6 +21,7 @@ from typing import Any
 from network.runtime import EXIT_INTERRUPTED
 from orchestrator.experiments.stress.grid import GridPoint, StressConfig, scenario_of
 from orchestrator.experiments.stress.tables import STATUSES, row_metrics
+from orchestrator.processes.run import in_memory_capable
 from orchestrator.scenarios import Scenario
 
 log = logging.getLogger(__name__)
@@ -42,6 +43,8 @@ class RunTask:
         run_dir: its folder.
         run_id: its run id (key prefix ``edmpc/<run_id>``).
         plots: write its figures and report.
+        in_memory: make it on the in-memory harness in the worker itself, not through the processes (a
+            lockstep run of the sim plant: the same nodes, the same metrics).
     """
 
     index: int
@@ -49,6 +52,7 @@ class RunTask:
     run_dir: Path
     run_id: str
     plots: bool
+    in_memory: bool = False
 
 
 @dataclass(frozen=True)
@@ -94,14 +98,20 @@ def _watch_parent(parent_pid: int) -> None:
 
 
 def execute_task(task: RunTask) -> RunResult:
-    """Make one run through the processes (in a worker process: the launcher needs its main thread)."""
-    from orchestrator.processes.run import RunRequest, execute
+    """Make one run, through the processes or on the in-memory harness (in a worker process's main thread: the
+    launcher and the signal handlers need it)."""
+    from orchestrator.processes.run import RunRequest, execute, execute_in_memory
 
     t0 = time.monotonic()
     _IDLE.clear()
+    request = RunRequest(scenario=task.scenario, out=task.run_dir, run_id=task.run_id, quiet=True,
+                         plots=task.plots)
     try:
-        outcome = execute(RunRequest(scenario=task.scenario, out=task.run_dir, run_id=task.run_id, quiet=True,
-                                     plots=task.plots))
+        if task.in_memory:
+            with stoppable():
+                outcome = execute_in_memory(request)
+        else:
+            outcome = execute(request)
     except Exception as exc:  # a run that raises is a failed run, not a failed sweep
         log.exception("run %s raised", task.run_dir)
         return RunResult(task.index, "failed", f"{type(exc).__name__}: {exc}", {}, time.monotonic() - t0)
@@ -135,7 +145,9 @@ def plan_tasks(cfg: StressConfig, points: Sequence[GridPoint], out: Path) -> tup
         index = len(tasks)
         name = _folder(index, point, combos.index(point.sweep) if cfg.sweeps else None)
         run_id = re.sub(r"[^A-Za-z0-9_.-]", "_", f"{out.name}-{name}")
-        tasks.append(RunTask(index, scenario_of(cfg, point), out / "runs" / name, run_id, cfg.run_plots))
+        scenario = scenario_of(cfg, point)
+        in_memory = not cfg.processes and in_memory_capable(scenario)
+        tasks.append(RunTask(index, scenario, out / "runs" / name, run_id, cfg.run_plots, in_memory))
         by_key[point.run_key] = index
     return tasks, [by_key[p.run_key] for p in points]
 
@@ -191,6 +203,22 @@ def run_tasks(tasks: Sequence[RunTask], jobs: int, on_result: Callable[[RunResul
             exc.results = results  # type: ignore[attr-defined]
             raise
     return results
+
+
+@contextlib.contextmanager
+def stoppable() -> Iterator[None]:
+    """SIGINT and SIGTERM raise KeyboardInterrupt, even where the worker ignores SIGINT: an in-memory run has no
+    processes of its own to take the signal (``run_processes`` sets up the same for a run through them)."""
+
+    def interrupt(signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    previous = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 @contextlib.contextmanager

@@ -208,7 +208,9 @@ def write_markdown(path: Path, cfg: StressConfig, rows: Sequence[Row], seconds: 
         + (f", {counts['interrupted']} interrupted" if counts["interrupted"] else "")
         + f") in {seconds / 60:.1f} min "
         f"with {_plural(cfg.jobs, 'job')} at a time"
-        + (f" on the Dask cluster at {cfg.scheduler}" if cfg.scheduler else "") + ". "
+        + (f" on the Dask cluster at {cfg.scheduler}" if cfg.scheduler else "")
+        + (", every run through the processes" if cfg.processes
+           else ", lockstep sim runs on the in-memory harness (--processes: through the processes)") + ". "
         f"Controllers {', '.join(cfg.controllers)}; {'seed 0' if cfg.seeds == 1 else f'seeds 0–{cfg.seeds - 1}'}; "
         f"duration {'the scenario’s' if cfg.duration_s is None else f'{cfg.duration_s:g} s'}"
         + (f"; --set {' '.join(cfg.overrides)}" if cfg.overrides else "") + ".", "",
