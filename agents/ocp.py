@@ -487,6 +487,51 @@ class SolveBudget(ca.Callback):
         return [1 if time.perf_counter() >= self.deadline else 0]
 
 
+class BufferedCall:
+    """A casadi Function called through its ``FunctionBuffer``: it reads its inputs from, and writes its outputs
+    into, numpy arrays it holds, so a call converts nothing to or from ``DM``.
+
+    Converting the vectors of one solve (x0, p, the multipliers in; x, g and the multipliers out) cost about
+    0.45 ms of a 2.5 ms solve, each 466-vector 0.05-0.1 ms (docs/speed.md); the solutions are the same to the bit.
+    The outputs are overwritten by the next call: copy what is kept.
+    """
+
+    def __init__(self, fn: ca.Function, fixed: dict[str, np.ndarray]) -> None:
+        """``fixed``: inputs that never change (the bounds), written once."""
+        self.fn = fn
+        self.buffer, self._eval = fn.buffer()
+        self.inputs = {name: np.zeros(fn.nnz_in(i)) for i, name in enumerate(fn.name_in())}
+        self.outputs = {name: np.zeros(fn.nnz_out(i)) for i, name in enumerate(fn.name_out())}
+        for i, name in enumerate(fn.name_in()):
+            self.buffer.set_arg(i, memoryview(self.inputs[name]))
+        for i, name in enumerate(fn.name_out()):
+            self.buffer.set_res(i, memoryview(self.outputs[name]))
+        for name, value in fixed.items():
+            self.inputs[name][:] = value
+        self._varying = [name for name in self.inputs if name not in fixed]
+
+    def __call__(self, **args: np.ndarray) -> dict[str, np.ndarray]:
+        """Evaluate with ``args`` (an input not given and not fixed is zero, as in a ``Function`` call).
+
+        Raises:
+            RuntimeError: the evaluation failed (casadi's own error, or a nonzero return code).
+        """
+        for name in self._varying:
+            value = args.get(name)
+            if value is None:
+                self.inputs[name].fill(0.0)
+            else:
+                self.inputs[name][:] = value
+        self._eval()
+        if self.buffer.ret() != 0:
+            raise RuntimeError(f"{self.fn.name()}: evaluation failed (return code {self.buffer.ret()})")
+        return self.outputs
+
+    def stats(self) -> dict:
+        """The last call's statistics (``Function.stats`` of the buffer's own memory)."""
+        return self.buffer.stats()
+
+
 class NlpSolver:
     """The ``nlpsol`` of the stage-wise problem that :class:`SolverConfig` names.
 
@@ -508,15 +553,13 @@ class NlpSolver:
         self.budget = SolveBudget(pb) if sc.budget_s is not None else None
         name = "K_i_" + sc.name.replace("-", "_")
         plugin, opts = solver_options(sc, pb, jac_fg, self.budget)
-        self.function = ca.nlpsol(name, plugin, pb.nlp, opts)
-        self.cold = self.function
-        # the bounds never change: convert them once (a numpy argument is converted on every call)
-        self._bounds = {k: ca.DM(v) for k, v in (("lbx", pb.lbw), ("ubx", pb.ubw), ("lbg", pb.lbg),
-                                                  ("ubg", pb.ubg))}
+        bounds = {"lbx": pb.lbw, "ubx": pb.ubw, "lbg": pb.lbg, "ubg": pb.ubg}  # they never change
+        self._warm = BufferedCall(ca.nlpsol(name, plugin, pb.nlp, opts), bounds)
+        self._cold = self._warm
         if sc.rti:
             full = dataclasses.replace(sc, rti=False)
             plugin, opts = solver_options(full, pb, jac_fg, self.budget)
-            self.cold = ca.nlpsol(name + "_cold", plugin, pb.nlp, opts)
+            self._cold = BufferedCall(ca.nlpsol(name + "_cold", plugin, pb.nlp, opts), bounds)
 
     def solve(self, w0: np.ndarray, p: np.ndarray, lam: tuple[np.ndarray, np.ndarray] | None,
               cold: bool = False, deadline: float | None = None) -> SolveResult:
@@ -552,32 +595,32 @@ class NlpSolver:
     def _solve(self, w0: np.ndarray, p: np.ndarray, lam: tuple[np.ndarray, np.ndarray] | None,
                cold: bool) -> SolveResult:
         pb = self.pb
-        fn = self.cold if cold else self.function
-        args = {"x0": w0, "p": p, **self._bounds}
+        call = self._cold if cold else self._warm
+        args = {"x0": w0, "p": p}
         if lam is not None:
             args["lam_x0"], args["lam_g0"] = lam
         try:
-            out = fn(**args)
-            stats = fn.stats()
+            out = call(**args)
+            stats = call.stats()
         except RuntimeError as exc:  # e.g. a QP that fails inside sqpmethod: a failed solve, not an error
             log.debug("%s raised: %s", self.sc.name, exc)
             nan = np.full(len(w0), np.nan)
             return SolveResult(nan, nan, np.full(len(pb.lbg), np.nan), False, 0, _first_line(exc))
         status = str(stats.get("return_status", ""))
-        w = np.array(out["x"]).ravel()
+        w = out["x"].copy()
         success = bool(stats.get("success", False)) or status == "Solved_To_Acceptable_Level"
         if status == "Search_Direction_Becomes_Too_Small":
             # sqpmethod: a zero QP step at a feasible point is a KKT point of the NLP (the step's optimality
             # conditions do not involve the Hessian); it stops there when the dual estimate lags, e.g. a cold
             # start that already sits at the optimum (hover on the reference)
-            success = self._infeasibility(w, np.array(out["g"]).ravel()) <= 10 * self.sc.tol
+            success = self._infeasibility(w, out["g"]) <= 10 * self.sc.tol
         if self.sc.rti and not cold:
             success = status in ("Maximum_Iterations_Exceeded", "Solve_Succeeded")
         over_budget = status == STOPPED_AT_BUDGET
         return SolveResult(
             w=w,
-            lam_x=np.array(out["lam_x"]).ravel(),
-            lam_g=np.array(out["lam_g"]).ravel(),
+            lam_x=out["lam_x"].copy(),
+            lam_g=out["lam_g"].copy(),
             success=success and not over_budget,
             iterations=int(stats.get("iter_count", 0)),
             status=status,
