@@ -5,11 +5,12 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 import pytest
 
 from agents.config import OcpConfig, SolverConfig
-from agents.ocp import LocalOcp, OcpSolution, compiled_jacobian, recording_instances
+from agents.ocp import BufferedCall, LocalOcp, OcpSolution, compiled_jacobian, recording_instances
 from common.config import ConfigError
 from orchestrator.scenarios import load_scenario
 from plant.model import POS, load_airframe
@@ -215,3 +216,29 @@ def test_recording_instances_replays_the_same_solve() -> None:
     np.testing.assert_allclose(again.states, sol.states, atol=1e-10)
     ocp.solve(*_instance(), None)
     assert len(log) == 1  # outside the block nothing is recorded
+
+
+def test_a_buffered_call_is_the_function_call_without_conversions() -> None:
+    x, y, z = ca.SX.sym("x", 3), ca.SX.sym("y", 3), ca.SX.sym("z")
+    f = ca.Function("f", [x, y, z], [2 * x + y * z, ca.sum1(x)], ["x", "y", "z"], ["a", "b"])
+    call = BufferedCall(f, {"z": np.array([3.0])})  # z fixed once, as the bounds are
+    out = call(x=np.array([1.0, 2.0, 3.0]), y=np.array([1.0, 0.0, -1.0]))
+    np.testing.assert_array_equal(out["a"], [5.0, 4.0, 3.0])
+    np.testing.assert_array_equal(out["b"], [6.0])
+    assert call(x=np.ones(3))["a"].tolist() == [2.0, 2.0, 2.0]  # y not given: zero, as in a Function call
+
+
+def test_a_buffered_call_that_fails_raises_runtime_error() -> None:
+    class Failing(ca.Callback):
+        def __init__(self) -> None:
+            ca.Callback.__init__(self)
+            self.construct("failing", {})
+
+        def eval(self, arg: list) -> list:
+            raise ValueError("no value here")
+
+    failing = Failing()
+    x = ca.MX.sym("x")
+    call = BufferedCall(ca.Function("g", [x], [failing(x)], ["x"], ["y"]), {})
+    with pytest.raises(RuntimeError, match="no value here"):
+        call(x=np.array([1.0]))
