@@ -306,24 +306,33 @@ def execute(req: RunRequest) -> RunOutcome:
     t_ran = time.monotonic()
     with _sigterm_deferred():
         manifest.processes(result.processes, result.endpoints)
-        metrics: dict[str, Any] = {}
-        recorded = result.recording.steps_recorded > 0
-        if recorded:
-            metrics = write_metrics(run_dir, result.recording)
-        status = result.status
-        if status == "completed" and metrics.get("diverged"):
-            status = "diverged"
-        manifest.finish(status, result.failure)
-        if recorded and req.plots:
-            write_report(run_dir, result.recording, metrics, manifest.data)  # draws the figures too
-            write_mcap(run_dir, result.recording, manifest.data)
+        status, metrics = _write_folder(run_dir, result.recording, manifest, result.status, result.failure,
+                                        req.plots)
         if req.trace:
             write_trace(run_dir)
         # all it holds is in the folder now: it is there for a killed orchestrator, and the folder stays as before
         (run_dir / JOURNAL).unlink(missing_ok=True)
-    code = {"completed": EXIT_OK, "diverged": EXIT_DIVERGED, "interrupted": EXIT_INTERRUPTED}.get(status, EXIT_FAILED)
-    return RunOutcome(code, run_dir, status, metrics, result.recording, result.failure, run_s=t_ran - t0,
-                      written_s=time.monotonic() - t_ran)
+    return RunOutcome(_EXIT_CODES.get(status, EXIT_FAILED), run_dir, status, metrics, result.recording,
+                      result.failure, run_s=t_ran - t0, written_s=time.monotonic() - t_ran)
+
+
+_EXIT_CODES = {"completed": EXIT_OK, "diverged": EXIT_DIVERGED, "interrupted": EXIT_INTERRUPTED}  # else failed
+
+
+def _write_folder(run_dir: Path, rec: Recording | None, manifest: Manifest, status: str, failure: str,
+                  plots: bool) -> tuple[str, dict[str, Any]]:
+    """What a run recorded into its folder (metrics and data; with ``plots`` the report and run.mcap) and the
+    manifest completed; a completed run whose formation was lost is ``diverged``. Returns the status and the
+    metrics (empty when nothing was recorded)."""
+    recorded = rec is not None and rec.steps_recorded > 0
+    metrics = write_metrics(run_dir, rec) if recorded else {}
+    if status == "completed" and metrics.get("diverged"):
+        status = "diverged"
+    manifest.finish(status, failure)
+    if recorded and plots:
+        write_report(run_dir, rec, metrics, manifest.data)  # draws the figures too
+        write_mcap(run_dir, rec, manifest.data)
+    return status, metrics
 
 
 def in_memory_capable(sc: Scenario) -> bool:
@@ -352,25 +361,18 @@ def execute_in_memory(req: RunRequest) -> RunOutcome:
     manifest = Manifest(run_dir / "manifest.json", sc, run_id)
     manifest.data["transport"] = "in-memory"  # no router, no processes: zenoh's endpoint stays null
     manifest.write()
+    rec: Recording | None = None
+    status, failure = "completed", ""
     try:
         rec = run_in_memory(resolved, run_id)
     except KeyboardInterrupt:
-        manifest.finish("interrupted", "stopped before the end")
-        return RunOutcome(EXIT_INTERRUPTED, run_dir, "interrupted", {}, None, "stopped before the end",
-                          run_s=time.monotonic() - t0)
+        status, failure = "interrupted", "stopped before the end"
     except Exception as exc:  # a controller that raises, a run that stalls: a failed run, named
-        failure = f"{type(exc).__name__}: {exc}"
-        manifest.finish("failed", failure)
-        return RunOutcome(EXIT_FAILED, run_dir, "failed", {}, None, failure, run_s=time.monotonic() - t0)
+        status, failure = "failed", f"{type(exc).__name__}: {exc}"
     t_ran = time.monotonic()
-    metrics = write_metrics(run_dir, rec)
-    status = "diverged" if metrics.get("diverged") else "completed"
-    manifest.finish(status)
-    if req.plots:
-        write_report(run_dir, rec, metrics, manifest.data)
-        write_mcap(run_dir, rec, manifest.data)
-    code = EXIT_DIVERGED if status == "diverged" else EXIT_OK
-    return RunOutcome(code, run_dir, status, metrics, rec, run_s=t_ran - t0, written_s=time.monotonic() - t_ran)
+    status, metrics = _write_folder(run_dir, rec, manifest, status, failure, req.plots)
+    return RunOutcome(_EXIT_CODES.get(status, EXIT_FAILED), run_dir, status, metrics, rec, failure,
+                      run_s=t_ran - t0, written_s=time.monotonic() - t_ran)
 
 
 MISSED_DEADLINES_HINT = 0.05  # realtime: beyond this share of missed deadlines the summary names the way out

@@ -21,7 +21,7 @@ from typing import Any
 from network.runtime import EXIT_INTERRUPTED
 from orchestrator.experiments.stress.grid import GridPoint, StressConfig, scenario_of
 from orchestrator.experiments.stress.tables import STATUSES, row_metrics
-from orchestrator.processes.run import in_memory_capable
+from orchestrator.processes.run import RunRequest, execute, execute_in_memory, in_memory_capable
 from orchestrator.scenarios import Scenario
 
 log = logging.getLogger(__name__)
@@ -100,15 +100,13 @@ def _watch_parent(parent_pid: int) -> None:
 def execute_task(task: RunTask) -> RunResult:
     """Make one run, through the processes or on the in-memory harness (in a worker process's main thread: the
     launcher and the signal handlers need it)."""
-    from orchestrator.processes.run import RunRequest, execute, execute_in_memory
-
     t0 = time.monotonic()
     _IDLE.clear()
     request = RunRequest(scenario=task.scenario, out=task.run_dir, run_id=task.run_id, quiet=True,
                          plots=task.plots)
     try:
         if task.in_memory:
-            with stoppable():
+            with interruptible(even_ignored=True):
                 outcome = execute_in_memory(request)
         else:
             outcome = execute(request)
@@ -206,31 +204,19 @@ def run_tasks(tasks: Sequence[RunTask], jobs: int, on_result: Callable[[RunResul
 
 
 @contextlib.contextmanager
-def stoppable() -> Iterator[None]:
-    """SIGINT and SIGTERM raise KeyboardInterrupt, even where the worker ignores SIGINT: an in-memory run has no
-    processes of its own to take the signal (``run_processes`` sets up the same for a run through them)."""
+def interruptible(even_ignored: bool = False) -> Iterator[None]:
+    """SIGTERM (and SIGINT, unless the shell started the sweep with it ignored) raise KeyboardInterrupt.
 
-    def interrupt(signum: int, _frame: object) -> None:
-        raise KeyboardInterrupt(signal.Signals(signum).name)
-
-    previous = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-
-
-@contextlib.contextmanager
-def interruptible() -> Iterator[None]:
-    """SIGTERM (and SIGINT, unless the shell started the sweep with it ignored) raise KeyboardInterrupt."""
+    ``even_ignored``: an ignored signal too, as a worker ignores SIGINT: an in-memory run has no processes of its
+    own to take the signal (``run_processes`` sets up the same for a run through them).
+    """
 
     def interrupt(signum: int, _frame: object) -> None:
         raise KeyboardInterrupt(signal.Signals(signum).name)
 
     previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     for sig, handler in previous.items():
-        if handler is not signal.SIG_IGN:
+        if even_ignored or handler is not signal.SIG_IGN:
             signal.signal(sig, interrupt)
     try:
         yield
