@@ -279,8 +279,9 @@ def _running_in_memory(out: Path) -> bool:
 @pytest.mark.stress
 def test_sigterm_stops_an_in_memory_sweep_and_writes_what_finished(tmp_path: Path, cli: Callable[..., Cli]) -> None:
     out = tmp_path / "sweep"
+    # an hour of simulated flight: an in-memory run is fast enough to finish between the poll and the signal
     c = cli("stress", "--controllers", "dmpc", "--max-delay", "1", "--loss", "0", "--seeds", "3", "--jobs", "1",
-            out=out)
+            "--duration", "3600", out=out)
     wait_for(lambda: _running_in_memory(out), 120, "the first run on the in-memory harness")
     os.kill(c.proc.pid, signal.SIGTERM)
     assert c.wait(60) == 130
@@ -310,7 +311,7 @@ def _run_pids(out: Path) -> list[int]:
 def test_sigterm_stops_the_runs_and_writes_what_finished(tmp_path: Path, cli: Callable[..., Cli]) -> None:
     out = tmp_path / "sweep"
     c = cli("stress", "--processes", "--controllers", "edmpc", "--max-delay", "1", "--loss", "0", "--seeds", "3",
-            "--jobs", "1", "--duration", "20", out=out)
+            "--jobs", "1", "--duration", "3600", out=out)
     wait_for(lambda: any(p for p in _run_pids(out)), 180, "the first run's processes")
     os.kill(c.proc.pid, signal.SIGTERM)
     assert c.wait(60) == 130
