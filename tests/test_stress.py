@@ -379,7 +379,7 @@ def test_ctrl_c_stops_the_runs_on_the_cluster(tmp_path: Path, dask_cluster: tupl
     cluster, client = dask_cluster
     out = tmp_path / "sweep"
     c = cli("stress", "--processes", "--controllers", "edmpc", "--max-delay", "1", "--loss", "0", "--seeds", "3",
-            "--duration", "30", "--scheduler", cluster.scheduler_address, out=out)
+            "--duration", "3600", "--scheduler", cluster.scheduler_address, out=out)
     wait_for(lambda: sum(bool(p) for p in _pids_by_run(out).values()) == 2, 120, "a run under way on each worker")
     os.killpg(c.proc.pid, signal.SIGINT)  # what Ctrl-C in its terminal sends
     assert c.wait(60) == 130
