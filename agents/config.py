@@ -194,8 +194,10 @@ class SolverConfig:
         budget_s: the wall-clock budget of one solve in a realtime run (s); None: the plant's wall-clock step,
             Δt / ``realtime.factor``. A solve still running at its budget stops at its next iteration (an
             iteration is not interrupted) and the agent runs its shifted previous plan (11), counted as
-            ``budget_stops``; the IPOPT fallback runs only within what is left of the budget. Lockstep runs
-            solve without one: their time is simulated, and their results must not depend on the machine.
+            ``budget_stops``; the IPOPT fallback runs only within what is left of the budget. A cold solve
+            (the agent's first plan: there is no plan to shift) runs to its end, the plant counting the late
+            steps as deadline misses. Lockstep runs solve without one: their time is simulated, and their results
+            must not depend on the machine.
     """
 
     name: SolverName = "ipopt"

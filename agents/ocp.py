@@ -569,9 +569,14 @@ class NlpSolver:
         on the first failure); the status then reads ``<own status> -> ipopt: <IPOPT's status>``. With
         ``budget_s`` the solve stops at the first iteration that ends past its deadline (``time.perf_counter()``
         seconds; by default ``budget_s`` from now), and the fallback runs only if time is left, to the same one.
+        A ``cold`` solve (no plan to shift: the agent's first) has no budget: stopped, it would leave the agent
+        with no plan to run and the next step's solve as far from done (a cold start takes the same iterations
+        from its own stopped iterate, measured), so the formation would never start.
         """
         if self.budget is not None and self.sc.budget_s is not None:
-            if deadline is None:
+            if cold:
+                deadline = float("inf")
+            elif deadline is None:
                 deadline = time.perf_counter() + self.sc.budget_s
             self.budget.deadline = deadline
         res = self._solve(w0, p, lam, cold)

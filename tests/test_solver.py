@@ -160,9 +160,19 @@ def test_a_solver_error_is_a_reported_failure_not_an_exception(solver: SolverCon
 def test_a_solve_stops_at_its_budget_and_says_so(name: str) -> None:
     # a budget shorter than one iteration: the solve stops after its first one, and no IPOPT fallback runs
     ocp = _ocp(SolverConfig(name=name, budget_s=1e-9))
-    sol = ocp.solve(*_instance(), None)
+    x0, ref, prev, mask = _instance()
+    guess = (np.repeat(x0[None], N + 1, axis=0), np.full((N, 4), AF.hover_thrust_n))
+    sol = ocp.solve(x0, ref, prev, mask, guess)
     assert sol.over_budget and not sol.success
     assert sol.status == "User_Requested_Stop" and sol.iterations <= 1
+
+
+@pytest.mark.parametrize("name", ["sqp-hpipm", "ipopt"])
+def test_a_cold_solve_runs_past_its_budget_to_the_first_plan(name: str, reference: OcpSolution) -> None:
+    # no plan to shift yet: stopped, the agent would have nothing to fly and the formation would never start
+    sol = _ocp(SolverConfig(name=name, budget_s=1e-9)).solve(*_instance(), None)
+    assert sol.success and not sol.over_budget and not sol.fallback, sol.status
+    np.testing.assert_allclose(sol.states, reference.states, atol=1e-4)
 
 
 def test_a_failed_solve_falls_back_to_ipopt_only_within_its_budget(reference: OcpSolution) -> None:
