@@ -186,6 +186,28 @@ def test_outputs_and_exit_3_naming_the_failed_run(tmp_path: Path, monkeypatch: p
 
 
 @pytest.mark.unit
+@pytest.mark.parametrize(("args", "jobs"), [((), 5), (("--processes",), grid.DEFAULT_JOBS), (("--jobs", "3"), 3),
+                                            (("--set", 'clock="realtime"'), grid.DEFAULT_JOBS)],
+                         ids=["in-memory: a core each", "processes", "given", "realtime: through the processes"])
+def test_the_default_jobs_are_one_a_core_when_every_run_goes_in_memory(
+        args: tuple[str, ...], jobs: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    seen: list[int] = []
+
+    def fake_runs(tasks: Sequence[pool.RunTask], jobs: int,
+                  on_result: Callable[[pool.RunResult], None]) -> list[pool.RunResult]:
+        seen.append(jobs)
+        return [pool.RunResult(t.index, "completed", "", fake_fields(0.05), 1.0) for t in tasks]
+
+    monkeypatch.setattr(pool, "run_tasks", fake_runs)
+    monkeypatch.setattr(pool, "usable_cores", lambda: 5)  # a bigger machine than this one
+    out = tmp_path / "s"
+    assert main(["stress", "--out", str(out), "--max-delay", "1", "--loss", "0", "--seeds", "1",
+                 "--controllers", "edmpc", "--quiet", *args]) == 0
+    assert seen == [jobs]
+    assert f"with {jobs} jobs at a time" in (out / "stress.md").read_text()
+
+
+@pytest.mark.unit
 def test_a_sweep_that_never_broke_says_so_and_counts_in_words(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                               capsys: pytest.CaptureFixture[str]) -> None:
     """One job, one seed, every run within the tolerance: stress.md says "1 job", "seed 0" and that where the

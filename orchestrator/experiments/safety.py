@@ -4,9 +4,10 @@ Every ``--scenarios`` × ``--controllers`` run once (seed 0), and with ``--stres
 (the ``stress`` command's: uniform delays, ``--max-delay`` × ``--loss`` × ``--seeds``) for every
 ``--stress-controllers``. Each run is a run folder under ``--out``/``runs`` (metrics, data, manifest; no figures),
 made on the in-memory harness (the same nodes as the processes, the same metrics in lockstep:
-docs/processes.md) by the stress command's pool, ``--jobs`` at a time. Separation is counted from the scenarios'
-``separation_from_s`` (0 in the paper's). Writes ``safety.md`` (the tables) and ``safety.json`` (every run's
-figures and folder) into ``--out``; every figure is read from the run's ``metrics.json``.
+docs/processes.md) by the stress command's pool, ``--jobs`` at a time (one a core by default). Separation is
+counted from the scenarios' ``separation_from_s`` (0 in the paper's). Writes ``safety.md`` (the tables) and
+``safety.json`` (every run's figures and folder) into ``--out``; every figure is read from the run's
+``metrics.json``.
 
 Exit codes: 0; 2 a bad option (before any run); 3 a run failed (the others are still in the tables); 130
 interrupted (SIGINT/SIGTERM: the runs that finished are written).
@@ -26,7 +27,6 @@ from common.config import check
 from network.runtime import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
 from orchestrator.experiments.stress import pool
 from orchestrator.experiments.stress.grid import (
-    DEFAULT_JOBS,
     StressConfig,
     _float_list,
     _int_list,
@@ -53,8 +53,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-delay", default="1,2,4,6,8", help="stress: tau_bar values (steps)")
     parser.add_argument("--loss", default="0,0.1,0.3", help="stress: loss probabilities")
     parser.add_argument("--seeds", type=int, default=3, help="stress: seeds 0 .. N-1")
-    parser.add_argument("--jobs", type=int, default=DEFAULT_JOBS, metavar="J",
-                        help=f"runs at a time, one core each (default: {DEFAULT_JOBS})")
+    parser.add_argument("--jobs", type=int, metavar="J",
+                        help=f"runs at a time, one core each (default: one a core, {pool.usable_cores()} here)")
     parser.add_argument("--out", type=Path, help="folder (default: runs/<UTC time>-safety)")
 
 
@@ -102,7 +102,7 @@ class SafetyRun:
 
 def plan(ns: argparse.Namespace) -> list[SafetyRun]:
     """Every run of the command line, the table's first (a bad value raises ConfigError naming the option)."""
-    check(ns.jobs >= 1, "--jobs", f"must be ≥ 1, got {ns.jobs}")
+    check(ns.jobs is None or ns.jobs >= 1, "--jobs", f"must be ≥ 1, got {ns.jobs}")
     controllers = [c.strip() for c in ns.controllers.split(",") if c.strip()]
     runs = [SafetyRun({"scenario": name, "controller": c}, load_scenario(name, tuple(ns.overrides), controller=c),
                       False)
@@ -157,7 +157,7 @@ def run(ns: argparse.Namespace) -> int:
 
     interrupted = False
     try:
-        pool.run_tasks(tasks, ns.jobs, on_result)
+        pool.run_tasks(tasks, ns.jobs or pool.default_jobs(tasks), on_result)
     except KeyboardInterrupt as exc:
         interrupted = True
         for result in getattr(exc, "results", []):  # the runs stopped: interrupted, or finished just in time

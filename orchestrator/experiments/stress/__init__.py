@@ -23,6 +23,7 @@ import argparse
 import dataclasses
 import sys
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from network.runtime import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
@@ -69,8 +70,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", type=int, default=DEFAULT_SEEDS, metavar="N",
                         help=f"seeds 0 … N−1 (default: {DEFAULT_SEEDS})")
     parser.add_argument("--jobs", type=int, metavar="J",
-                        help=f"runs at a time (default: {DEFAULT_JOBS}; with --scheduler, at most J, default every "
-                             "worker thread of the cluster)")
+                        help=f"runs at a time (default: one a core, {pool.usable_cores()} here, when every run goes "
+                             f"in memory, else {DEFAULT_JOBS}; with --scheduler, at most J, default every worker "
+                             "thread of the cluster)")
     parser.add_argument("--scheduler", metavar="ADDRESS",
                         help="run on the workers of this Dask distributed scheduler, e.g. tcp://HOST:8786 "
                              "(needs the cluster extra; --out on a filesystem the workers share)")
@@ -152,24 +154,26 @@ def sweep(cfg: StressConfig) -> tuple[list[Row], int]:
     ``stress.csv`` is rewritten as each run ends, so an interrupted or killed sweep leaves what it made.
     """
     if cfg.scheduler is None:
-        jobs = cfg.jobs or DEFAULT_JOBS
-        return _sweep(dataclasses.replace(cfg, jobs=jobs),
-                      lambda tasks, on_result: pool.run_tasks(tasks, jobs, on_result))
+        return _sweep(cfg, lambda tasks: cfg.jobs or pool.default_jobs(tasks),
+                      lambda tasks, jobs, on_result: pool.run_tasks(tasks, jobs, on_result))
     from orchestrator.experiments.stress import cluster
 
     with cluster.connect(cfg.scheduler) as client:  # before anything is written
         out = (cfg.out or default_out(cfg.scenario)).resolve()  # a worker's folder is not ours
-        return _sweep(dataclasses.replace(cfg, out=out, jobs=cluster.capacity(client, cfg.jobs)),
-                      lambda tasks, on_result: cluster.run_tasks(client, tasks, cfg.jobs, on_result))
+        capacity = cluster.capacity(client, cfg.jobs)
+        return _sweep(dataclasses.replace(cfg, out=out), lambda _tasks: capacity,
+                      lambda tasks, _jobs, on_result: cluster.run_tasks(client, tasks, cfg.jobs, on_result))
 
 
-def _sweep(cfg: StressConfig, run_tasks: pool.Runner) -> tuple[list[Row], int]:
-    """:func:`sweep` with ``cfg.jobs`` resolved (runs at a time, for the progress and stress.md), the runs made
-    by ``run_tasks``."""
+def _sweep(cfg: StressConfig, jobs_for: Callable[[Sequence[pool.RunTask]], int],
+           run_tasks: pool.Runner) -> tuple[list[Row], int]:
+    """:func:`sweep` with the runs at a time given by ``jobs_for`` (of the planned runs: for the progress and
+    stress.md, and the pool), the runs made by ``run_tasks``."""
     points = expand(cfg)
     out = cfg.out or default_out(cfg.scenario)
     out.mkdir(parents=True, exist_ok=True)
     tasks, run_of = pool.plan_tasks(cfg, points, out)
+    cfg = dataclasses.replace(cfg, jobs=jobs_for(tasks))
     labels = [""] * len(tasks)
     for point, index in zip(points, run_of, strict=True):
         labels[index] = labels[index] or point_label(point)
@@ -188,7 +192,7 @@ def _sweep(cfg: StressConfig, run_tasks: pool.Runner) -> tuple[list[Row], int]:
 
     interrupted = False
     try:
-        results = run_tasks(tasks, on_result)
+        results = run_tasks(tasks, cfg.jobs, on_result)
     except KeyboardInterrupt as exc:
         results, interrupted = getattr(exc, "results", []), True
     finally:

@@ -21,7 +21,7 @@ DEFAULT_MAX_DELAYS = "1,2,4,6,8,12"
 DEFAULT_LOSSES = "0,0.1,0.3"
 DEFAULT_CONTROLLERS = "edmpc,dmpc"
 DEFAULT_SEEDS = 3
-DEFAULT_JOBS = 2  # runs at a time in the local pool
+DEFAULT_JOBS = 2  # runs at a time in the local pool when one of them goes through the processes
 DEFAULT_TOLERANCE_M = 0.5
 SPIKE_P = 0.2  # the spike probability of ``spikes`` when the item does not give one
 RESERVED = {"network.profile": "--profiles/--max-delay/--loss", "controller": "--controllers",
@@ -102,7 +102,8 @@ class StressConfig:
         sweeps: ``(dotted key, (TOML literal, ...))`` per ``--sweep``.
         controllers: controllers to run.
         seeds: number of seeds (0 … seeds − 1).
-        jobs: runs at a time (None: :data:`DEFAULT_JOBS` in the local pool, every worker thread of a cluster).
+        jobs: runs at a time (None: :func:`pool.default_jobs` in the local pool, every worker thread of a
+            cluster).
         out: the sweep folder (None: ``runs/<UTC time>-stress-<scenario>``).
         duration_s: simulated seconds per run (None: the scenario's).
         overrides: ``--set`` assignments applied to every run.

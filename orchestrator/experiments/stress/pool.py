@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from network.runtime import EXIT_INTERRUPTED
-from orchestrator.experiments.stress.grid import GridPoint, StressConfig, scenario_of
+from orchestrator.experiments.stress.grid import DEFAULT_JOBS, GridPoint, StressConfig, scenario_of
 from orchestrator.experiments.stress.tables import STATUSES, row_metrics
 from orchestrator.processes.run import RunRequest, execute, execute_in_memory, in_memory_capable
 from orchestrator.scenarios import Scenario
@@ -74,7 +74,21 @@ class RunResult:
     elapsed_s: float
 
 
-Runner = Callable[[Sequence[RunTask], Callable[[RunResult], None]], list[RunResult]]  # makes the runs of a sweep
+Runner = Callable[[Sequence[RunTask], int, Callable[[RunResult], None]], list[RunResult]]  # makes a sweep's runs
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity where the system has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def default_jobs(tasks: Sequence[RunTask]) -> int:
+    """Runs at a time when ``--jobs`` is not given: one a usable core when every run goes on the in-memory
+    harness (a run takes one core and about 140 MB), else :data:`DEFAULT_JOBS` (a run through the processes
+    holds about two cores, and a realtime one must keep to the wall clock)."""
+    if tasks and all(t.in_memory for t in tasks):
+        return usable_cores()
+    return DEFAULT_JOBS
 
 
 def worker_init(parent_pid: int) -> None:
