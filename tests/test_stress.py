@@ -185,6 +185,20 @@ def test_outputs_and_exit_3_naming_the_failed_run(tmp_path: Path, monkeypatch: p
     assert (out / "stress.png").stat().st_size > 10_000
 
 
+@pytest.mark.stress
+def test_a_worker_keeps_nothing_of_a_run_it_made(tmp_path: Path) -> None:
+    # a run's nodes and bus hold each other: the worker frees them at once, or its memory grows run by run
+    import gc
+
+    from agents.node import AgentNode
+    from orchestrator.scenarios import load_scenario
+
+    task = pool.RunTask(0, load_scenario("paper", ("duration_s=4.0",), controller="edmpc"), tmp_path / "r", "r",
+                        plots=False, in_memory=True)
+    assert pool.execute_task(task).status == "completed"
+    assert not [o for o in gc.get_objects() if isinstance(o, AgentNode)]
+
+
 @pytest.mark.unit
 @pytest.mark.parametrize(("args", "jobs"), [((), 5), (("--processes",), grid.DEFAULT_JOBS), (("--jobs", "3"), 3),
                                             (("--set", 'clock="realtime"'), grid.DEFAULT_JOBS)],
