@@ -187,7 +187,7 @@ def test_outputs_and_exit_3_naming_the_failed_run(tmp_path: Path, monkeypatch: p
 
 @pytest.mark.stress
 def test_a_worker_keeps_nothing_of_a_run_it_made(tmp_path: Path) -> None:
-    # a run's nodes and bus hold each other: the worker frees them at once, or its memory grows run by run
+    # a run's nodes and bus hold each other: the harness closes its bus, or a worker's memory grows run by run
     import gc
 
     from agents.node import AgentNode

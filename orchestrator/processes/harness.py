@@ -85,13 +85,16 @@ def run_in_memory(resolved: Resolved, run_id: str = "harness") -> Recording:
     network = NetworkNode(resolved.network, bus, keys)
     plant = PlantNode(resolved.plant, bus, keys, SimPlant(resolved.plant))
     t1 = time.perf_counter()
-    plant.start()
-    bus.pump()
-    if not plant.done:
-        raise RuntimeError(f"the in-memory run stalled at step {plant.k}")
-    recording.add(network.status())
-    for node in agents:
-        recording.add(node.status())
+    try:
+        plant.start()
+        bus.pump()
+        if not plant.done:
+            raise RuntimeError(f"the in-memory run stalled at step {plant.k}")
+        recording.add(network.status())
+        for node in agents:
+            recording.add(node.status())
+    finally:
+        bus.close()  # the nodes and the bus hold each other (subscribed callbacks): freed now, not at a full gc
     wall_s = time.perf_counter() - t1
     record_timing(recording, wall_s, t1 - t0)
     # one thread runs everything here: what the controllers' steps did not take is the testbed's (bench)

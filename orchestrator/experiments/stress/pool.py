@@ -4,7 +4,6 @@ stopping its run when the sweep is interrupted or dies."""
 from __future__ import annotations
 
 import contextlib
-import gc
 import itertools
 import logging
 import multiprocessing
@@ -130,10 +129,6 @@ def execute_task(task: RunTask) -> RunResult:
         return RunResult(task.index, "failed", f"{type(exc).__name__}: {exc}", {}, time.monotonic() - t0)
     finally:
         _IDLE.set()
-        # a run's nodes and its bus hold each other (subscribed callbacks): free them now, not at the next full
-        # collection, which a worker reached only every few runs (measured: 140 MB a worker, else 330 MB after
-        # 12 runs)
-        gc.collect()
     status, failure = outcome.status, outcome.failure
     if status == "completed" and not outcome.metrics:
         status, failure = "failed", "nothing recorded"
