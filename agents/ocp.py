@@ -515,6 +515,9 @@ class BufferedCall:
 
         Raises:
             RuntimeError: the evaluation failed (casadi's own error, or a nonzero return code).
+            KeyboardInterrupt: a signal handler raised it during the evaluation (SIGINT, or a sweep's SIGTERM).
+                casadi checks for signals while it evaluates and turns the handler's KeyboardInterrupt into a
+                RuntimeError, which would make a stopped run one more failed solve.
         """
         for name in self._varying:
             value = args.get(name)
@@ -522,7 +525,12 @@ class BufferedCall:
                 self.inputs[name].fill(0.0)
             else:
                 self.inputs[name][:] = value
-        self._eval()
+        try:
+            self._eval()
+        except RuntimeError as exc:
+            if str(exc).splitlines()[-1:] == ["KeyboardInterrupt"]:
+                raise KeyboardInterrupt(f"{self.fn.name()}: interrupted") from None
+            raise
         if self.buffer.ret() != 0:
             raise RuntimeError(f"{self.fn.name()}: evaluation failed (return code {self.buffer.ret()})")
         return self.outputs

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import os
+import signal
 from pathlib import Path
 
 import casadi as ca
@@ -252,3 +254,26 @@ def test_a_buffered_call_that_fails_raises_runtime_error() -> None:
     call = BufferedCall(ca.Function("g", [x], [failing(x)], ["x"], ["y"]), {})
     with pytest.raises(RuntimeError, match="no value here"):
         call(x=np.array([1.0]))
+
+
+def test_a_buffered_call_interrupted_by_a_signal_raises_keyboard_interrupt() -> None:
+    # casadi turns a handler's KeyboardInterrupt during an evaluation into a RuntimeError: a Ctrl-C (or a sweep's
+    # SIGTERM) in the middle of a solve would otherwise be one more failed solve, and the run would go on
+    class Interrupted(ca.Callback):
+        def __init__(self) -> None:
+            ca.Callback.__init__(self)
+            self.construct("interrupted", {})
+
+        def eval(self, arg: list) -> list:
+            os.kill(os.getpid(), signal.SIGINT)  # Python's default handler raises KeyboardInterrupt
+            return [arg[0]]
+
+    interrupted = Interrupted()
+    x = ca.MX.sym("x")
+    call = BufferedCall(ca.Function("h", [x], [interrupted(x)], ["x"], ["y"]), {})
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt, match="h: interrupted"):
+            call(x=np.array([1.0]))
+    finally:
+        signal.signal(signal.SIGINT, previous)
