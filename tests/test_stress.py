@@ -315,7 +315,7 @@ def _running_in_memory(out: Path) -> bool:
 @pytest.mark.stress
 def test_sigterm_stops_an_in_memory_sweep_and_writes_what_finished(tmp_path: Path, cli: Callable[..., Cli]) -> None:
     out = tmp_path / "sweep"
-    # an hour of simulated flight: an in-memory run is fast enough to finish between the poll and the signal
+    # an hour of simulated flight: a run that missed the signal (casadi once swallowed it mid-solve) hangs here
     c = cli("stress", "--controllers", "dmpc", "--max-delay", "1", "--loss", "0", "--seeds", "3", "--jobs", "1",
             "--duration", "3600", out=out)
     wait_for(lambda: _running_in_memory(out), 120, "the first run on the in-memory harness")
