@@ -156,22 +156,25 @@ class DefenceConfig:
             check(getattr(self, name) >= 0, name, f"must be >= 0, got {getattr(self, name)}")
 
 
-SolverName = Literal["ipopt", "fatrop", "sqp-hpipm", "sqp-osqp", "sqp-qrqp"]
+SolverName = Literal["ipopt", "fatrop", "sqp-native", "sqp-hpipm", "sqp-osqp", "sqp-qrqp"]
 
 
 @dataclass(frozen=True)
 class SolverConfig:
     """NLP solver behind the OCP (one OCP definition, laid out stage-wise, for all of them).
 
-    The scenarios run ``sqp-hpipm`` with the compiled Jacobian (``orchestrator/scenarios/paper.toml``), chosen
-    on ``python -m orchestrator bench``: about 4x faster than IPOPT on the same instances, the same
-    closed-loop formation metrics (to 1e-6 m). The dataclass default stays the IPOPT reference.
+    The scenarios run ``sqp-native`` (``orchestrator/scenarios/paper.toml``), chosen on ``python -m orchestrator
+    bench``: the iteration of ``sqp-hpipm`` in compiled C, about 1.4x faster than it on
+    the same instances, the same closed-loop formation metrics (to 1e-6 m). The dataclass default stays the
+    IPOPT reference.
 
     Attributes:
         name: ``ipopt`` (interior point, MUMPS, through ``nlpsol``: the reference); ``fatrop`` (the
             structure-exploiting interior point of the same NLP); ``sqp-hpipm``, ``sqp-osqp``, ``sqp-qrqp``
-            (``sqpmethod`` with a Gauss–Newton Hessian — the cost's, without the constraints' curvature — and
-            that QP solver; hpipm exploits the stage structure).
+            (``sqpmethod`` with a Gauss–Newton Hessian — the cost's and the convex inequality rows', without the
+            dynamics' curvature — and that QP solver; hpipm exploits the stage structure); ``sqp-native``
+            (:mod:`agents.sqp`: the same SQP as ``sqp-hpipm``, compiled to C around hpipm's own interface, always
+            compiled whatever ``jit`` says; without a working compiler it runs as ``sqp-hpipm``, with a warning).
         rti: real-time iteration: one SQP step per solve from the warm start, no line search (``sqp-*`` only);
             the solve counts as successful when its QP was solved.
         max_iter: iteration limit per solve.

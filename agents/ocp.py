@@ -54,6 +54,7 @@ import numpy as np
 
 from agents.config import OcpConfig, SolverConfig
 from agents.separation import SeparationRows
+from agents.sqp import NativeSqp, NativeSqpUnavailable
 from plant.model import NU, NX, POS, Airframe, casadi_step, hover_linearisation
 
 log = logging.getLogger(__name__)
@@ -553,6 +554,16 @@ class NlpSolver:
         self.sc, self.pb = sc, pb
         self.compiled = False
         self._fallback: NlpSolver | None = None
+        self._native: NativeSqp | None = None
+        if sc.name == "sqp-native":
+            try:
+                self._native = NativeSqp(pb, sc.tol, sc.tol_du)
+                self.compiled = True
+                self.budget = None
+                return
+            except NativeSqpUnavailable as exc:  # e.g. no compiler on the machine: casadi's sqpmethod instead
+                log.warning("sqp-native unavailable (%s); solving with sqp-hpipm", exc)
+                self.sc = sc = dataclasses.replace(sc, name="sqp-hpipm")
         jac_fg = None
         if sc.jit and sc.name.startswith("sqp-"):
             jac_fg = compiled_jacobian(pb)
@@ -581,13 +592,15 @@ class NlpSolver:
         with no plan to run and the next step's solve as far from done (a cold start takes the same iterations
         from its own stopped iterate, measured), so the formation would never start.
         """
-        if self.budget is not None and self.sc.budget_s is not None:
+        if self.sc.budget_s is not None and (self.budget is not None or self._native is not None):
             if cold:
                 deadline = float("inf")
             elif deadline is None:
                 deadline = time.perf_counter() + self.sc.budget_s
-            self.budget.deadline = deadline
-        res = self._solve(w0, p, lam, cold)
+            if self.budget is not None:
+                self.budget.deadline = deadline
+        res = self._solve_native(w0, p, lam, cold, deadline) if self._native is not None else \
+            self._solve(w0, p, lam, cold)
         if res.success or res.over_budget or self.sc.fallback == "none" or self.sc.name == "ipopt":
             return res
         if deadline is not None and time.perf_counter() >= deadline:
@@ -605,6 +618,30 @@ class NlpSolver:
         pb = self.pb
         return max(_violation(w, pb.lbw, pb.ubw), _violation(g, pb.lbg, pb.ubg))
 
+    def _solve_native(self, w0: np.ndarray, p: np.ndarray, lam: tuple[np.ndarray, np.ndarray] | None,
+                      cold: bool, deadline: float | None) -> SolveResult:
+        sc = self.sc
+        rti = sc.rti and not cold
+        trials = 0 if rti or not sc.line_search else sc.line_search_trials
+        out = self._native.solve(w0, p, lam, 1 if rti else sc.max_iter, trials,  # type: ignore[union-attr]
+                                 float("inf") if deadline is None else deadline)
+        return self._result(out.w, out.lam_x, out.lam_g, out.g, out.status, out.iterations, cold)
+
+    def _result(self, w: np.ndarray, lam_x: np.ndarray, lam_g: np.ndarray, g: np.ndarray, status: str,
+                iterations: int, cold: bool, success: bool = False) -> SolveResult:
+        """A solve's result from sqpmethod's (or sqp-native's) status, read the same way for both."""
+        success = success or status == "Solve_Succeeded"
+        if status == "Search_Direction_Becomes_Too_Small":
+            # sqpmethod: a zero QP step at a feasible point is a KKT point of the NLP (the step's optimality
+            # conditions do not involve the Hessian); it stops there when the dual estimate lags, e.g. a cold
+            # start that already sits at the optimum (hover on the reference)
+            success = self._infeasibility(w, g) <= 10 * self.sc.tol
+        if self.sc.rti and not cold:
+            success = status in ("Maximum_Iterations_Exceeded", "Solve_Succeeded")
+        over_budget = status == STOPPED_AT_BUDGET
+        return SolveResult(w=w, lam_x=lam_x, lam_g=lam_g, success=success and not over_budget,
+                           iterations=iterations, status=status, over_budget=over_budget)
+
     def _solve(self, w0: np.ndarray, p: np.ndarray, lam: tuple[np.ndarray, np.ndarray] | None,
                cold: bool) -> SolveResult:
         pb = self.pb
@@ -620,25 +657,9 @@ class NlpSolver:
             nan = np.full(len(w0), np.nan)
             return SolveResult(nan, nan, np.full(len(pb.lbg), np.nan), False, 0, _first_line(exc))
         status = str(stats.get("return_status", ""))
-        w = out["x"].copy()
         success = bool(stats.get("success", False)) or status == "Solved_To_Acceptable_Level"
-        if status == "Search_Direction_Becomes_Too_Small":
-            # sqpmethod: a zero QP step at a feasible point is a KKT point of the NLP (the step's optimality
-            # conditions do not involve the Hessian); it stops there when the dual estimate lags, e.g. a cold
-            # start that already sits at the optimum (hover on the reference)
-            success = self._infeasibility(w, out["g"]) <= 10 * self.sc.tol
-        if self.sc.rti and not cold:
-            success = status in ("Maximum_Iterations_Exceeded", "Solve_Succeeded")
-        over_budget = status == STOPPED_AT_BUDGET
-        return SolveResult(
-            w=w,
-            lam_x=out["lam_x"].copy(),
-            lam_g=out["lam_g"].copy(),
-            success=success and not over_budget,
-            iterations=int(stats.get("iter_count", 0)),
-            status=status,
-            over_budget=over_budget,
-        )
+        return self._result(out["x"].copy(), out["lam_x"].copy(), out["lam_g"].copy(), out["g"], status,
+                            int(stats.get("iter_count", 0)), cold, success)
 
 
 def _violation(value: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:

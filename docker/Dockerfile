@@ -16,8 +16,8 @@ ENV PYTHONUNBUFFERED=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     MPLBACKEND=Agg \
     PATH=/opt/edmpc/bin:$PATH
-# gcc compiles the MPC's Jacobian once per OCP (agents/ocp.py, `jit`): without it the agents solve slower and
-# not bit for bit like a host run that has a compiler.
+# gcc compiles the MPC's solver once per OCP (agents/sqp.py, `sqp-native`; the Jacobian of the others, `jit`):
+# without it the agents solve with sqp-hpipm, slower and not bit for bit like a host run that has a compiler.
 RUN if ! command -v gcc >/dev/null; then \
         apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev && rm -rf /var/lib/apt/lists/*; \
     fi
@@ -40,7 +40,7 @@ RUN python3 -m venv /opt/edmpc \
 
 FROM base
 COPY --from=install /opt/edmpc /opt/edmpc
-# The paper scenario's compiled Jacobian, so that the first run does not compile it while PX4 boots; a new
+# The paper scenario's compiled solver, so that the first run does not compile it while PX4 boots; a new
 # jit-cache volume starts as a copy of this folder.
 RUN python -c "from orchestrator.scenarios import load_scenario, resolve; from agents.ocp import LocalOcp; \
 a = resolve(load_scenario('paper')).agents[0]; LocalOcp(a.ocp, a.airframe, a.dt_s, a.rk4_substeps)"

@@ -52,6 +52,7 @@ def reference() -> OcpSolution:
 
 @pytest.mark.parametrize("solver", [
     SolverConfig(name="fatrop"),
+    SolverConfig(name="sqp-native"),
     SolverConfig(name="sqp-hpipm"),
     SolverConfig(name="sqp-hpipm", tol_du=1e-3),
     SolverConfig(name="sqp-osqp"),
@@ -68,7 +69,8 @@ def test_each_solver_agrees_with_ipopt(solver: SolverConfig, reference: OcpSolut
 
 
 @pytest.mark.parametrize("solver", [SolverConfig(name="ipopt"), SolverConfig(name="fatrop"),
-                                    SolverConfig(name="sqp-hpipm"), SolverConfig(name="sqp-hpipm", rti=True)],
+                                    SolverConfig(name="sqp-hpipm"), SolverConfig(name="sqp-hpipm", rti=True),
+                                    SolverConfig(name="sqp-native"), SolverConfig(name="sqp-native", rti=True)],
                          ids=lambda s: solver_id(s))
 def test_a_cold_start_at_the_optimum_is_a_success(solver: SolverConfig) -> None:
     # hovering on the reference: the guess is the solution; sqpmethod stops on a zero step, not its tolerances
@@ -84,8 +86,9 @@ def solver_id(s: SolverConfig) -> str:
     return s.name + ("-rti" if s.rti else "")
 
 
-def test_real_time_iteration_is_one_step_close_to_the_converged_solve() -> None:
-    ocp = _ocp(SolverConfig(name="sqp-hpipm", rti=True))
+@pytest.mark.parametrize("name", ["sqp-hpipm", "sqp-native"])
+def test_real_time_iteration_is_one_step_close_to_the_converged_solve(name: str) -> None:
+    ocp = _ocp(SolverConfig(name=name, rti=True))
     cold = ocp.solve(*_instance(), None)  # a cold start runs the full SQP
     assert cold.success and cold.iterations > 1
     shifted = _shifted(cold)
@@ -97,8 +100,9 @@ def test_real_time_iteration_is_one_step_close_to_the_converged_solve() -> None:
     assert np.abs(step.states[:, list(POS)] - converged.states[:, list(POS)]).max() < 0.05
 
 
-def test_warm_start_cuts_iterations() -> None:
-    ocp = _ocp(SolverConfig(name="sqp-hpipm", tol_du=1e-3))
+@pytest.mark.parametrize("name", ["sqp-hpipm", "sqp-native"])
+def test_warm_start_cuts_iterations(name: str) -> None:
+    ocp = _ocp(SolverConfig(name=name, tol_du=1e-3))
     first = ocp.solve(*_instance(), None)
     shifted = _shifted(first)
     x0, ref, prev, mask = _instance(shift=1)
@@ -106,7 +110,7 @@ def test_warm_start_cuts_iterations() -> None:
     assert again.success and again.iterations < first.iterations
 
 
-@pytest.mark.parametrize("name", ["ipopt", "fatrop", "sqp-hpipm"])
+@pytest.mark.parametrize("name", ["ipopt", "fatrop", "sqp-hpipm", "sqp-native"])
 def test_an_iteration_limit_is_a_reported_failure(name: str) -> None:
     sol = _ocp(SolverConfig(name=name, max_iter=1, fallback="none")).solve(*_instance(), None)
     assert not sol.success
@@ -114,14 +118,15 @@ def test_an_iteration_limit_is_a_reported_failure(name: str) -> None:
     assert np.all(np.isfinite(sol.states)) and np.all(np.isfinite(sol.thrusts))
 
 
-def test_a_failed_solve_falls_back_to_ipopt(reference: OcpSolution) -> None:
-    ocp = _ocp(SolverConfig(name="sqp-hpipm", max_iter=1))  # fallback = "ipopt" by default
+@pytest.mark.parametrize("name", ["sqp-hpipm", "sqp-native"])
+def test_a_failed_solve_falls_back_to_ipopt(name: str, reference: OcpSolution) -> None:
+    ocp = _ocp(SolverConfig(name=name, max_iter=1))  # fallback = "ipopt" by default
     sol = ocp.solve(*_instance(), None)
     assert sol.success
     assert sol.status == "Maximum_Iterations_Exceeded -> ipopt: Solve_Succeeded"
     assert sol.fallback  # counted by the node as solver_fallbacks
     np.testing.assert_allclose(sol.states, reference.states, atol=1e-6)
-    assert not _ocp(SolverConfig(name="sqp-hpipm")).solve(*_instance(), None).fallback
+    assert not _ocp(SolverConfig(name=name)).solve(*_instance(), None).fallback
 
 
 def test_a_far_cold_start_needs_more_line_search_trials_than_casadis_three() -> None:
@@ -146,8 +151,10 @@ def test_a_far_cold_start_needs_more_line_search_trials_than_casadis_three() -> 
 
 
 @pytest.mark.parametrize("solver", [SolverConfig(name="sqp-hpipm"), SolverConfig(name="sqp-hpipm", rti=True),
-                                    SolverConfig(name="sqp-hpipm", fallback="none")],
-                         ids=["sqp", "rti", "no-fallback"])
+                                    SolverConfig(name="sqp-hpipm", fallback="none"),
+                                    SolverConfig(name="sqp-native", fallback="none"),
+                                    SolverConfig(name="sqp-native", rti=True, fallback="none")],
+                         ids=["sqp", "rti", "no-fallback", "native", "native-rti"])
 def test_a_solver_error_is_a_reported_failure_not_an_exception(solver: SolverConfig) -> None:
     x0, ref, prev, mask = _instance()
     ref[3, 0] = np.nan  # casadi refuses NaN inputs: the solve fails, the agent runs its shifted plan
@@ -158,7 +165,7 @@ def test_a_solver_error_is_a_reported_failure_not_an_exception(solver: SolverCon
     assert np.all(np.isfinite(sol.states)) and np.all(np.isfinite(sol.thrusts))
 
 
-@pytest.mark.parametrize("name", ["sqp-hpipm", "ipopt"])
+@pytest.mark.parametrize("name", ["sqp-hpipm", "sqp-native", "ipopt"])
 def test_a_solve_stops_at_its_budget_and_says_so(name: str) -> None:
     # a budget shorter than one iteration: the solve stops after its first one, and no IPOPT fallback runs
     ocp = _ocp(SolverConfig(name=name, budget_s=1e-9))
@@ -169,7 +176,7 @@ def test_a_solve_stops_at_its_budget_and_says_so(name: str) -> None:
     assert sol.status == "User_Requested_Stop" and sol.iterations <= 1
 
 
-@pytest.mark.parametrize("name", ["sqp-hpipm", "ipopt"])
+@pytest.mark.parametrize("name", ["sqp-hpipm", "sqp-native", "ipopt"])
 def test_a_cold_solve_runs_past_its_budget_to_the_first_plan(name: str, reference: OcpSolution) -> None:
     # no plan to shift yet: stopped, the agent would have nothing to fly and the formation would never start
     sol = _ocp(SolverConfig(name=name, budget_s=1e-9)).solve(*_instance(), None)
@@ -177,9 +184,10 @@ def test_a_cold_solve_runs_past_its_budget_to_the_first_plan(name: str, referenc
     np.testing.assert_allclose(sol.states, reference.states, atol=1e-4)
 
 
-def test_a_failed_solve_falls_back_to_ipopt_only_within_its_budget(reference: OcpSolution) -> None:
+@pytest.mark.parametrize("name", ["sqp-hpipm", "sqp-native"])
+def test_a_failed_solve_falls_back_to_ipopt_only_within_its_budget(name: str, reference: OcpSolution) -> None:
     # a generous budget: the failure falls back as without one, and IPOPT's solve is the reference's
-    sol = _ocp(SolverConfig(name="sqp-hpipm", max_iter=1, budget_s=60.0)).solve(*_instance(), None)
+    sol = _ocp(SolverConfig(name=name, max_iter=1, budget_s=60.0)).solve(*_instance(), None)
     assert sol.success and not sol.over_budget
     assert sol.status == "Maximum_Iterations_Exceeded -> ipopt: Solve_Succeeded"
     np.testing.assert_allclose(sol.states, reference.states, atol=1e-6)
@@ -277,3 +285,47 @@ def test_a_buffered_call_interrupted_by_a_signal_raises_keyboard_interrupt() -> 
             call(x=np.array([1.0]))
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+def test_sqp_native_is_sqp_hpipm_compiled() -> None:
+    # the same iteration: from the same starts, the same iterates and iteration counts, a cold solve and the
+    # warm solves that follow it (the multipliers carried over)
+    hpipm, native = _ocp(SolverConfig(name="sqp-hpipm")), _ocp(SolverConfig(name="sqp-native"))
+    assert native.compiled and native._solver.sc.name == "sqp-native"
+    guess = None
+    x0, ref, prev, mask = _instance()
+    for shift in range(4):
+        a, b = hpipm.solve(x0, ref, prev, mask, guess), native.solve(x0, ref, prev, mask, guess)
+        assert a.success and b.success, (a.status, b.status)
+        assert a.iterations == b.iterations and a.status == b.status
+        np.testing.assert_allclose(b.states, a.states, atol=1e-8)
+        np.testing.assert_allclose(b.thrusts, a.thrusts, atol=1e-7)
+        guess = _shifted(b)
+        x0, ref, prev, mask = _instance(shift=shift + 1)
+        x0 = b.states[1]
+
+
+def test_sqp_native_without_a_compiler_runs_as_sqp_hpipm(tmp_path, monkeypatch, caplog) -> None:
+    monkeypatch.setenv("EDMPC_CACHE", str(tmp_path))
+    monkeypatch.setenv("CC", "false")  # a compiler that always fails
+    with caplog.at_level("WARNING", logger="agents.ocp"):
+        ocp = _ocp(SolverConfig(name="sqp-native"), horizon=4)
+    assert ocp._solver.sc.name == "sqp-hpipm" and not ocp.compiled
+    assert "sqp-native unavailable" in caplog.text and "could not compile" in caplog.text
+    assert ocp.solve(*_instance(horizon=4), None).success
+    assert not list(tmp_path.glob("sqp-*.so"))
+
+
+def test_sqp_native_is_cached_per_problem(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("EDMPC_CACHE", str(tmp_path))
+    short = 4
+    first = _ocp(SolverConfig(name="sqp-native"), horizon=short)
+    libs = list(tmp_path.glob("sqp-*.so"))
+    assert first.compiled and len(libs) == 1
+    stamp = libs[0].stat().st_mtime_ns
+    again = _ocp(SolverConfig(name="sqp-native", max_iter=10), horizon=short)  # solver options: the same library
+    assert again.compiled and libs[0].stat().st_mtime_ns == stamp
+    other = dataclasses.replace(OcpConfig(), horizon_steps=short, consistency_bound_m=2.0,
+                                solver=SolverConfig(name="sqp-native"))
+    assert LocalOcp(other, AF, 0.2, 2).compiled
+    assert len(list(tmp_path.glob("sqp-*.so"))) == 2  # another OCP, another key

@@ -3,7 +3,9 @@
 Made once from the code before the controller interface (``controllers/``: EDMPC moved behind it) and committed;
 ``tests/test_golden.py`` checks that every later commit reproduces them exactly. Rerun only on purpose (a change of
 the algorithm's results). One key was added to the files since, by hand, without a change of any value:
-``formation.keeping_from_s`` (20.0, the keeping phase's start that the formation keys are over).
+``formation.keeping_from_s`` (20.0, the keeping phase's start that the formation keys are over). Rewritten once
+on purpose, when the scenarios' solver became ``sqp-native`` (2026-12-23): no count, trigger or event moved, and
+486 figures by at most 6.3e-7 (m), float rounding of the same SQP iterates.
 """
 
 from __future__ import annotations

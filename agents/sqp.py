@@ -1,0 +1,326 @@
+"""``sqp-native``: the testbed's own Gauss–Newton SQP of the stage-wise OCP, in C, on hpipm's own interface.
+
+The same iteration as ``sqp-hpipm`` (casadi's ``sqpmethod`` with hpipm): the Gauss–Newton Hessian of
+:func:`agents.ocp.gauss_newton_hessian`, the L1 merit, the Armijo backtracking and the convergence test on the
+primal and dual infeasibility. What differs is where it runs: ``agents/sqp_native.c`` is compiled once per OCP
+together with the casadi-generated Jacobian, Hessian and (f, g) functions, and reads and writes the stage
+blocks of hpipm's QP in place. ``sqpmethod`` converts its sparse QP into hpipm's stages on every QP (about
+0.2 ms of a 0.6–0.7 ms QP, docs/speed.md) and calls back into Python on every evaluation; here a solve is one
+call.
+
+The library is built with gcc and cached like the compiled Jacobian (``agents.ocp.cache_dir``), keyed by the
+NLP, the casadi version, the C source and the flags. It links the ``libhpipm`` and ``libblasfeo`` of casadi's own
+wheel (its BLASFEO is the generic, portable build: hpipm there takes about 0.14 ms an interior-point
+iteration on this QP, docs/speed.md).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import fcntl
+import hashlib
+import logging
+import os
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+SOURCE = Path(__file__).with_name("sqp_native.c")
+CASADI_DIR = Path(ca.__file__).parent
+_FLAGS = ("-O1", "-fPIC", "-shared")
+
+# sqp_native.c's return codes, as the statuses of casadi's sqpmethod (NlpSolver reads them the same way)
+STATUS = {
+    0: "Solve_Succeeded",
+    1: "Maximum_Iterations_Exceeded",
+    2: "Search_Direction_Becomes_Too_Small",
+    3: "User_Requested_Stop",
+    4: "QP_Failed",
+    5: "Evaluation_Failed",
+}
+
+
+class NativeSqpUnavailable(RuntimeError):
+    """The library could not be built or loaded (no compiler, no hpipm in casadi's wheel)."""
+
+
+_I = ctypes.c_int
+_D = ctypes.c_double
+_PI = ctypes.POINTER(ctypes.c_int)
+_PD = ctypes.POINTER(ctypes.c_double)
+
+
+class _Problem(ctypes.Structure):
+    """``problem`` of sqp_native.c, field for field."""
+
+    _fields_ = [
+        ("N", _I), ("nw", _I), ("ng_rows", _I), ("np", _I),
+        ("nx", _PI), ("nu", _PI), ("nbx", _PI), ("nbu", _PI), ("ng", _PI),
+        ("xo", _PI), ("uo", _PI), ("go", _PI), ("co", _PI),
+        ("lbw", _PD), ("ubw", _PD), ("lbg", _PD), ("ubg", _PD),
+        ("nbox", _I), ("box_w", _PI), ("box_lb_mask", _PD), ("box_ub_mask", _PD),
+        ("idxbx", _PI), ("idxbu", _PI),
+        ("ncon", _I), ("con_rows", _PI), ("con_lb_mask", _PD), ("con_ub_mask", _PD),
+        ("jac_nnz", _I), ("hess_nnz", _I), ("jac_col", _PI), ("jac_row", _PI),
+        ("jac_dest", _PI), ("hess_dest", _PI), ("jac_sign", _PD),
+        ("nblk", _I),
+        ("A_off", _PI), ("B_off", _PI), ("Q_off", _PI), ("S_off", _PI), ("R_off", _PI), ("C_off", _PI),
+        ("D_off", _PI),
+    ]
+
+
+@dataclass(frozen=True)
+class NativeResult:
+    """One solve: the last iterate, its multipliers and constraints, and how it ended."""
+
+    w: np.ndarray
+    lam_x: np.ndarray
+    lam_g: np.ndarray
+    g: np.ndarray
+    status: str
+    iterations: int
+    qp_iterations: int
+
+
+def _functions(pb) -> list[ca.Function]:  # noqa: ANN001 (agents.ocp.StagedProblem; ocp imports this module)
+    from agents.ocp import gauss_newton_hessian
+
+    w, p, f, g = pb.nlp["x"], pb.nlp["p"], pb.nlp["f"], pb.nlp["g"]
+    jac = ca.Function("sqp_jac", [w, p], [f, ca.gradient(f, w), g, ca.jacobian(g, w)])
+    lam_f = ca.SX.sym("lam_f")
+    lam_g = ca.SX.sym("lam_g", g.numel())
+    hess = ca.Function("sqp_hess", [w, p, lam_f, lam_g], [gauss_newton_hessian(pb)(w, p, lam_f, lam_g)])
+    fg = ca.Function("sqp_fg", [w, p], [f, g])
+    return [jac, hess, fg]
+
+
+def _library(functions: list[ca.Function]) -> Path:
+    """The compiled library of ``functions`` and sqp_native.c, from the cache or built now (under a lock)."""
+    from agents.ocp import cache_dir
+
+    source = SOURCE.read_text()
+    digest = hashlib.sha256("|".join([*(fn.serialize() for fn in functions), ca.__version__, source,
+                                      *_FLAGS]).encode())
+    root = cache_dir()
+    lib = root / f"sqp-{digest.hexdigest()[:20]}.so"
+    if lib.exists():
+        return lib
+    root.mkdir(parents=True, exist_ok=True)
+    with open(lib.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # the agents of a run start together: one compiles, the others wait
+        if lib.exists():
+            return lib
+        t0 = time.perf_counter()
+        with tempfile.TemporaryDirectory(dir=root) as tmp:
+            gen = ca.CodeGenerator("sqp_functions.c", {"with_header": False})
+            for fn in functions:
+                gen.add(fn)
+            gen.generate(tmp + os.sep)
+            out = Path(tmp) / lib.name
+            cmd = [os.environ.get("CC", "gcc"), *_FLAGS, str(SOURCE), str(Path(tmp) / "sqp_functions.c"),
+                   f"-I{CASADI_DIR / 'include'}", f"-L{CASADI_DIR}", "-lhpipm", "-lblasfeo", "-lm",
+                   f"-Wl,-rpath,{CASADI_DIR}", "-o", str(out)]
+            try:
+                subprocess.run(cmd, check=True, capture_output=True, text=True)
+            except (OSError, subprocess.CalledProcessError) as exc:
+                raise NativeSqpUnavailable(f"could not compile {SOURCE.name}: "
+                                           f"{getattr(exc, 'stderr', None) or exc}") from None
+            os.replace(out, lib)  # atomic: a reader sees no library or a whole one
+    log.info("compiled %s in %.1f s", lib.name, time.perf_counter() - t0)
+    return lib
+
+
+class NativeSqp:
+    """The compiled SQP of one :class:`agents.ocp.StagedProblem`.
+
+    Raises:
+        NativeSqpUnavailable: no library (no compiler, or casadi without hpipm).
+        ValueError: the problem is not stage-wise as hpipm needs it (a Jacobian or Hessian entry across stages).
+    """
+
+    def __init__(self, pb, tol_pr: float, tol_du: float) -> None:  # noqa: ANN001 (StagedProblem)
+        self.tol_pr, self.tol_du = tol_pr, tol_du
+        functions = _functions(pb)
+        try:
+            self._lib = ctypes.CDLL(str(_library(functions)))
+        except OSError as exc:
+            raise NativeSqpUnavailable(str(exc)) from None
+        self._lib.sqp_new.restype = ctypes.c_void_p
+        self._lib.sqp_new.argtypes = [ctypes.POINTER(_Problem), _I, _I, _D, _D, _D, _D]
+        self._lib.sqp_solve.restype = _I
+        self._lib.sqp_solve.argtypes = [ctypes.c_void_p, _PD, _PD, _PD, _PD, _I, _I, _D, _D, _D, _PD, _PI]
+        self._lib.sqp_free.argtypes = [ctypes.c_void_p]
+        self._keep: list[np.ndarray] = []
+        self._problem = self._layout(pb, functions)
+        # hpipm in speed mode with casadi's residual tolerances of sqp-hpipm (agents.ocp.solver_options)
+        self._handle = self._lib.sqp_new(ctypes.byref(self._problem), 1, 50, 1e-5, 1e-6, 1e-5, 1e-5)
+        if not self._handle:
+            raise NativeSqpUnavailable("sqp_new failed")
+        nw, nr = len(pb.lbw), len(pb.lbg)
+        self._w, self._lam_x, self._lam_g = np.zeros(nw), np.zeros(nw), np.zeros(nr)
+        self._g, self._p = np.zeros(nr), np.zeros(int(pb.nlp["p"].numel()))
+        self._info = np.zeros(3, dtype=np.int32)
+
+    def __del__(self) -> None:
+        handle = getattr(self, "_handle", None)
+        if handle:
+            self._lib.sqp_free(handle)
+            self._handle = None
+
+    def _ints(self, values) -> _PI:  # noqa: ANN001
+        arr = np.ascontiguousarray(values, dtype=np.int32)
+        self._keep.append(arr)
+        return arr.ctypes.data_as(_PI)
+
+    def _doubles(self, values) -> _PD:  # noqa: ANN001
+        arr = np.ascontiguousarray(values, dtype=np.float64)
+        self._keep.append(arr)
+        return arr.ctypes.data_as(_PD)
+
+    def _layout(self, pb, functions: list[ca.Function]) -> _Problem:  # noqa: ANN001
+        n, nx, nu, ng = pb.n, pb.nx, pb.nu, pb.ng
+        xo, uo, go, co = [], [], [], []
+        var = row = 0
+        for k in range(n + 1):
+            xo.append(var)
+            var += nx[k]
+            uo.append(var)
+            var += nu[k]
+            if k < n:
+                go.append(row)
+                row += nx[k + 1]
+            co.append(row)
+            row += ng[k]
+        nw, nr = len(pb.lbw), len(pb.lbg)
+        if var != nw or row != nr:
+            raise ValueError(f"stage layout covers {var} of {nw} variables and {row} of {nr} rows")
+        stage_of = np.empty(nw, dtype=int)
+        local = np.empty(nw, dtype=int)
+        is_u = np.zeros(nw, dtype=bool)
+        for k in range(n + 1):
+            stage_of[xo[k]:xo[k] + nx[k]], local[xo[k]:xo[k] + nx[k]] = k, np.arange(nx[k])
+            stage_of[uo[k]:uo[k] + nu[k]], local[uo[k]:uo[k] + nu[k]] = k, np.arange(nu[k])
+            is_u[uo[k]:uo[k] + nu[k]] = True
+        # the block buffer: per stage A (nx+ × nx), B (nx+ × nu), Q, S (nu × nx), R, C (ng × nx), D (ng × nu)
+        offsets: dict[str, list[int]] = {name: [] for name in "ABQSRCD"}
+        size = 0
+        for k in range(n + 1):
+            nxn = nx[k + 1] if k < n else 0
+            for name, rows, cols in (("A", nxn, nx[k]), ("B", nxn, nu[k]), ("Q", nx[k], nx[k]),
+                                     ("S", nu[k], nx[k]), ("R", nu[k], nu[k]), ("C", ng[k], nx[k]),
+                                     ("D", ng[k], nu[k])):
+                offsets[name].append(size)
+                size += rows * cols
+        # where each Jacobian nonzero goes: gap rows of stage k: -A, -B, +I on x_k+1 (checked); stage rows: C, D
+        jac_sp = functions[0].sparsity_out(3)
+        jrow, jcol = np.array(jac_sp.get_triplet()[0]), np.array(jac_sp.get_triplet()[1])
+        row_stage = np.empty(nr, dtype=int)
+        row_local = np.empty(nr, dtype=int)
+        row_gap = np.zeros(nr, dtype=bool)
+        for k in range(n + 1):
+            if k < n:
+                row_stage[go[k]:go[k] + nx[k + 1]], row_local[go[k]:go[k] + nx[k + 1]] = k, np.arange(nx[k + 1])
+                row_gap[go[k]:go[k] + nx[k + 1]] = True
+            row_stage[co[k]:co[k] + ng[k]], row_local[co[k]:co[k] + ng[k]] = k, np.arange(ng[k])
+        jac_dest = np.full(len(jrow), -1)
+        jac_sign = np.ones(len(jrow))
+        identity: list[int] = []
+        for i, (r, c) in enumerate(zip(jrow, jcol, strict=True)):
+            k, kc, rl, cl = row_stage[r], stage_of[c], row_local[r], local[c]
+            if row_gap[r] and kc == k + 1 and not is_u[c]:
+                identity.append(i)  # the +I of x_(k+1): hpipm's dynamics carry it implicitly
+            elif kc != k:
+                raise ValueError(f"constraint row {r} (stage {k}) touches variable {c} of stage {kc}")
+            elif row_gap[r]:
+                height = nx[k + 1]
+                jac_dest[i] = (offsets["B" if is_u[c] else "A"][k]) + rl + cl * height
+                jac_sign[i] = -1.0
+            else:
+                jac_dest[i] = offsets["D" if is_u[c] else "C"][k] + rl + cl * ng[k]
+        # hpipm's dynamics are x_(k+1) = A x_k + B u_k + b: the gap rows must be x_(k+1) - step(x_k, u_k), +I
+        values = np.array(functions[0](np.zeros(nw), np.zeros(int(pb.nlp["p"].numel())))[3].nonzeros())
+        diagonal = [i for i in identity if row_local[jrow[i]] == local[jcol[i]]]
+        if (len(diagonal) != len(identity) or len(identity) != sum(nx[1:])
+                or not np.all(values[identity] == 1.0)):
+            raise ValueError("the gap rows are not x_(k+1) - step(x_k, u_k)")
+        hess_sp = functions[1].sparsity_out(0)
+        hrow, hcol = np.array(hess_sp.get_triplet()[0]), np.array(hess_sp.get_triplet()[1])
+        if not hess_sp.is_symmetric():
+            raise ValueError("the Gauss-Newton Hessian's sparsity is not symmetric")
+        hess_dest = np.full(len(hrow), -1)
+        for i, (r, c) in enumerate(zip(hrow, hcol, strict=True)):
+            k = stage_of[r]
+            if stage_of[c] != k:
+                raise ValueError(f"the Hessian couples variable {r} (stage {k}) and {c} (stage {stage_of[c]})")
+            rl, cl = local[r], local[c]
+            if is_u[r] and is_u[c]:
+                hess_dest[i] = offsets["R"][k] + rl + cl * nu[k]
+            elif is_u[r]:
+                hess_dest[i] = offsets["S"][k] + rl + cl * nu[k]
+            elif not is_u[c]:
+                hess_dest[i] = offsets["Q"][k] + rl + cl * nx[k]
+            # x-row, u-column: the transpose of S, which hpipm takes once
+        # boxes: the finite bounds of each stage's controls then states (hpipm's order)
+        lbw, ubw = pb.lbw, pb.ubw
+        bounded = np.isfinite(lbw) | np.isfinite(ubw)
+        idxbx, idxbu, nbx, nbu, box_w = [], [], [], [], []
+        for k in range(n + 1):
+            bu = [i for i in range(uo[k], uo[k] + nu[k]) if bounded[i]]
+            bx = [i for i in range(xo[k], xo[k] + nx[k]) if bounded[i]]
+            idxbu += [i - uo[k] for i in bu]
+            idxbx += [i - xo[k] for i in bx]
+            nbu.append(len(bu))
+            nbx.append(len(bx))
+            box_w += bu + bx
+        con_rows = np.concatenate([np.arange(co[k], co[k] + ng[k]) for k in range(n + 1)])
+        pr = _Problem()
+        pr.N, pr.nw, pr.ng_rows, pr.np = n, nw, nr, int(pb.nlp["p"].numel())
+        pr.nx, pr.nu, pr.nbx, pr.nbu, pr.ng = (self._ints(v) for v in (nx, nu, nbx, nbu, ng))
+        pr.xo, pr.uo, pr.go, pr.co = (self._ints(v) for v in (xo, uo, go + [0], co))
+        pr.lbw, pr.ubw, pr.lbg, pr.ubg = (self._doubles(v) for v in (lbw, ubw, pb.lbg, pb.ubg))
+        pr.nbox = len(box_w)
+        pr.box_w = self._ints(box_w)
+        pr.box_lb_mask = self._doubles(np.isfinite(lbw[box_w]))
+        pr.box_ub_mask = self._doubles(np.isfinite(ubw[box_w]))
+        pr.idxbx, pr.idxbu = self._ints(idxbx or [0]), self._ints(idxbu or [0])
+        pr.ncon = len(con_rows)
+        pr.con_rows = self._ints(con_rows)
+        pr.con_lb_mask = self._doubles(np.isfinite(pb.lbg[con_rows]))
+        pr.con_ub_mask = self._doubles(np.isfinite(pb.ubg[con_rows]))
+        pr.jac_nnz, pr.hess_nnz = len(jrow), len(hrow)
+        pr.jac_col, pr.jac_row = self._ints(jcol), self._ints(jrow)
+        pr.jac_dest, pr.hess_dest = self._ints(jac_dest), self._ints(hess_dest)
+        pr.jac_sign = self._doubles(jac_sign)
+        pr.nblk = size
+        pr.A_off, pr.B_off, pr.Q_off, pr.S_off, pr.R_off, pr.C_off, pr.D_off = (
+            self._ints(offsets[name]) for name in "ABQSRCD")
+        return pr
+
+    def solve(self, w0: np.ndarray, p: np.ndarray, lam: tuple[np.ndarray, np.ndarray] | None, max_iter: int,
+              line_search_trials: int, deadline: float = float("inf")) -> NativeResult:
+        """One SQP solve from ``w0`` (``lam``: the previous solve's multipliers, else zero); ``line_search_trials``
+        0 takes every step whole; ``deadline`` (``time.perf_counter()`` s) stops it after the iteration past it."""
+        self._w[:] = w0
+        self._p[:] = p
+        if lam is None:
+            self._lam_x.fill(0.0)
+            self._lam_g.fill(0.0)
+        else:
+            self._lam_x[:], self._lam_g[:] = lam
+        pd = _PD
+        code = self._lib.sqp_solve(self._handle, self._w.ctypes.data_as(pd), self._p.ctypes.data_as(pd),
+                                   self._lam_x.ctypes.data_as(pd), self._lam_g.ctypes.data_as(pd), max_iter,
+                                   line_search_trials, self.tol_pr, self.tol_du, deadline,
+                                   self._g.ctypes.data_as(pd), self._info.ctypes.data_as(_PI))
+        status = STATUS.get(code, f"status {code}")
+        if code == 4:
+            status = f"QP_Failed (hpipm status {int(self._info[2])})"
+        return NativeResult(self._w.copy(), self._lam_x.copy(), self._lam_g.copy(), self._g.copy(), status,
+                            int(self._info[0]), int(self._info[1]))
