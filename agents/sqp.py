@@ -148,6 +148,8 @@ class NativeSqp:
     def __init__(self, pb, tol_pr: float, tol_du: float) -> None:  # noqa: ANN001 (StagedProblem)
         self.tol_pr, self.tol_du = tol_pr, tol_du
         functions = _functions(pb)
+        self._keep: list[np.ndarray] = []
+        self._problem = self._layout(pb, functions)  # refuses a problem hpipm cannot take before compiling it
         try:
             self._lib = ctypes.CDLL(str(_library(functions)))
         except OSError as exc:
@@ -157,8 +159,6 @@ class NativeSqp:
         self._lib.sqp_solve.restype = _I
         self._lib.sqp_solve.argtypes = [ctypes.c_void_p, _PD, _PD, _PD, _PD, _I, _I, _D, _D, _D, _PD, _PI]
         self._lib.sqp_free.argtypes = [ctypes.c_void_p]
-        self._keep: list[np.ndarray] = []
-        self._problem = self._layout(pb, functions)
         # hpipm in speed mode with casadi's residual tolerances of sqp-hpipm (agents.ocp.solver_options)
         self._handle = self._lib.sqp_new(ctypes.byref(self._problem), 1, 50, 1e-5, 1e-6, 1e-5, 1e-5)
         if not self._handle:

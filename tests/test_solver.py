@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from agents.config import OcpConfig, SolverConfig
-from agents.ocp import BufferedCall, LocalOcp, OcpSolution, compiled_jacobian, recording_instances
+from agents.ocp import BufferedCall, LocalOcp, OcpSolution, StagedProblem, compiled_jacobian, recording_instances
+from agents.sqp import NativeSqp
 from common.config import ConfigError
 from orchestrator.scenarios import load_scenario
 from plant.model import POS, load_airframe
@@ -329,3 +330,29 @@ def test_sqp_native_is_cached_per_problem(tmp_path, monkeypatch) -> None:
                                 solver=SolverConfig(name="sqp-native"))
     assert LocalOcp(other, AF, 0.2, 2).compiled
     assert len(list(tmp_path.glob("sqp-*.so"))) == 2  # another OCP, another key
+
+
+def _tiny_problem(coupled: bool) -> StagedProblem:
+    """N = 1: x0, u0, x1 with x1 = x0 + u0, x0 fixed by its stage row; stage 1's row on x1 (or, coupled, on x0)."""
+    w = ca.SX.sym("w", 3)
+    x0, u0, x1 = w[0], w[1], w[2]
+    p = ca.SX.sym("p")
+    g = ca.vertcat(x1 - (x0 + u0), x0 - p, (x0 if coupled else x1) - 1.0)
+    return StagedProblem(nlp={"x": w, "p": p, "f": u0**2 + (x1 - 2.0) ** 2, "g": g},
+                         lbw=np.array([-np.inf, -1.0, -np.inf]), ubw=np.array([np.inf, 1.0, np.inf]),
+                         lbg=np.array([0.0, 0.0, -np.inf]), ubg=np.array([0.0, 0.0, 0.0]),
+                         equality=[True, True, False], nx=[1, 1], nu=[1, 0], ng=[1, 1], n=1,
+                         index={"states": np.array([[0], [2]]), "thrusts": np.array([[1]])})
+
+
+def test_sqp_native_solves_a_stage_wise_problem_and_refuses_one_that_is_not(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("EDMPC_CACHE", str(tmp_path))
+    # min u² + (x1 − 2)² with x1 = x0 + u, x0 = 0.5, x1 ≤ 1, |u| ≤ 1: x1 = 1 on its bound, u = 0.5
+    native = NativeSqp(_tiny_problem(coupled=False), tol_pr=1e-9, tol_du=1e-9)
+    out = native.solve(np.zeros(3), np.array([0.5]), None, max_iter=20, line_search_trials=30)
+    assert out.status == "Solve_Succeeded", out.status
+    np.testing.assert_allclose(out.w, [0.5, 0.5, 1.0], atol=1e-6)
+    assert out.lam_g[2] > 0  # the bound x1 ≤ 1 is active: an upper bound's multiplier is positive (casadi's sign)
+    with pytest.raises(ValueError, match="touches variable 0 of stage 0"):
+        NativeSqp(_tiny_problem(coupled=True), tol_pr=1e-9, tol_du=1e-9)
+    assert len(list(tmp_path.glob("sqp-*.so"))) == 1  # the refused one was not compiled
