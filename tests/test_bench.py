@@ -32,11 +32,15 @@ def test_quick_bench_json_has_every_key(cli: Callable[..., object]) -> None:
     out = run.output()  # type: ignore[attr-defined]
     assert code == 0, out
     result = json.loads(next(line for line in reversed(out.splitlines()) if line.startswith("{")))
-    for key in ("solver", "reference", "rti"):
+    for key in ("solver", "reference", "rti", "sqpmethod"):
         assert set(STATS) <= set(result[key]), key
         assert result[key]["failures"] == 0
     assert result["reference"]["name"] == "ipopt"
     assert result["speedup"] > 0
+    # the scenarios' sqp-native, and casadi's sqpmethod with the same SQP beside it
+    assert result["solver"]["name"] == "sqp-native" and result["sqpmethod"]["name"] == "sqp-hpipm+jit"
+    assert result["speedup_sqpmethod"] > 0
+    assert result["solver"]["iterations_median"] == result["sqpmethod"]["iterations_median"]
     assert {"wall_s", "rtf_edmpc", "rtf_dmpc", "transport_ms_per_step"} <= set(result["run"])
     assert [row["n"] for row in result["scaling"]] == [5, 10]
     for row in result["scaling"]:

@@ -133,7 +133,7 @@ def bench(cfg: BenchConfig) -> dict[str, Any]:
     progress = _Progress(todo)
     t0 = time.perf_counter()
     if "solver" in todo:
-        with progress.section("solver", f"{cfg.instance_duration_s:g} s of DMPC solves, replayed by 3 solvers"):
+        with progress.section("solver", f"{cfg.instance_duration_s:g} s of DMPC solves, replayed by 3-4 solvers"):
             result.update(bench_solver(sc, cfg.instance_duration_s))
     else:  # warm the compiled-solver cache so the runs' start-up is measured warm
         agent = resolve(sc).agents[0]

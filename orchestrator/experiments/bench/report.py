@@ -99,13 +99,16 @@ def format_table(result: dict[str, Any]) -> str:
                   f"{s['instances']['source']}), wall ms per solve",
                   f"  {'':10s} {'name':22s} {'first':>8s} {'median':>8s} {'p95':>8s} {'max':>8s} "
                   f"{'iter':>5s} {'fail':>5s} {'fallb':>5s} {'build s':>8s}"]
-        for key in ("solver", "reference", "rti"):
+        for key in [k for k in ("solver", "reference", "rti", "sqpmethod") if k in s]:
             r = s[key]
             lines.append(f"  {key:10s} {r['name']:22s} {_f(r['first_ms'], '8.2f')} "
                          f"{_f(r['median_ms'], '8.2f')} {_f(r['p95_ms'], '8.2f')} {_f(r['max_ms'], '8.2f')} "
                          f"{_f(r['iterations_median'], '5.1f')} {r['failures']:5d} {r['fallbacks']:5d} "
                          f"{_f(r['build_s'], '8.2f')}")
-        lines += [f"  speedup (reference median / solver median): {s['speedup']:.1f}x", ""]
+        lines += [f"  speedup (reference median / solver median): {s['speedup']:.1f}x"]
+        if "speedup_sqpmethod" in s:
+            lines.append(f"  speedup over sqpmethod (the same SQP through casadi): {s['speedup_sqpmethod']:.2f}x")
+        lines.append("")
     a = result.get("accuracy")
     if a:
         lines.append("closed-loop formation metrics, solver vs IPOPT (m): "

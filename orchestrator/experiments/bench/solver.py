@@ -27,8 +27,9 @@ def _stats(name: str, ms: Sequence[float], iterations: Sequence[int], failures: 
 
 
 def solver_label(sc: SolverConfig) -> str:
-    """``sqp-hpipm+rti+jit``-style name of a solver configuration."""
-    return sc.name + ("+rti" if sc.rti else "") + ("+jit" if sc.jit and sc.name.startswith("sqp-") else "")
+    """``sqp-hpipm+rti+jit``-style name of a solver configuration (``sqp-native`` is always compiled)."""
+    jit = sc.jit and sc.name.startswith("sqp-") and sc.name != "sqp-native"
+    return sc.name + ("+rti" if sc.rti else "") + ("+jit" if jit else "")
 
 
 def reference_solver(sc: SolverConfig) -> SolverConfig:
@@ -55,10 +56,14 @@ def record_instances(sc: Scenario, duration_s: float) -> list[OcpInstance]:
 
 
 def bench_solver(sc: Scenario, duration_s: float) -> dict[str, Any]:
-    """Replay recorded instances through the configured solver, the IPOPT reference and the RTI option."""
+    """Replay recorded instances through the configured solver, the IPOPT reference and the RTI option; for
+    ``sqp-native`` also through ``sqp-hpipm`` (casadi's sqpmethod: the same SQP), so that what the compiled loop
+    buys is measured in the same run."""
     agent = resolve(sc).agents[0]
     configured = sc.ocp.solver
     solvers = {"solver": configured, "reference": reference_solver(configured), "rti": rti_solver(configured)}
+    if configured.name == "sqp-native":
+        solvers["sqpmethod"] = dataclasses.replace(configured, name="sqp-hpipm")
     build_s, ocps = {}, {}
     for key, solver in solvers.items():
         t0 = time.perf_counter()
@@ -89,9 +94,11 @@ def bench_solver(sc: Scenario, duration_s: float) -> dict[str, Any]:
         out[key]["build_s"] = build_s[key]
         out[key]["compiled"] = ocps[key].compiled
     out["speedup"] = out["reference"]["median_ms"] / out["solver"]["median_ms"]
+    if "sqpmethod" in out:
+        out["speedup_sqpmethod"] = out["sqpmethod"]["median_ms"] / out["solver"]["median_ms"]
     out["instances"] = {"count": len(instances), "agents": len(owners),
                         "source": f"{sc.name} dmpc {duration_s:g} s"}
-    return out  # solver, reference, rti, speedup, instances
+    return out  # solver, reference, rti, speedup, instances (and sqpmethod, speedup_sqpmethod)
 
 
 def bench_accuracy(sc: Scenario) -> dict[str, Any]:
