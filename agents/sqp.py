@@ -19,6 +19,7 @@ from __future__ import annotations
 import ctypes
 import fcntl
 import hashlib
+import inspect
 import logging
 import os
 import subprocess
@@ -101,22 +102,44 @@ def _functions(pb) -> list[ca.Function]:  # noqa: ANN001 (agents.ocp.StagedProbl
     return [jac, hess, fg]
 
 
-def _library(functions: list[ca.Function]) -> Path:
-    """The compiled library of ``functions`` and sqp_native.c, from the cache or built now (under a lock)."""
+def _key(pb) -> str:  # noqa: ANN001
+    """The cache key of a problem's library and layout: everything they are made from.
+
+    The Jacobian and the Hessian are derived from (f, g) and the equality rows by this module and
+    ``gauss_newton_hessian``, so (f, g) is hashed, not them: serialising those graphs took 0.46 s an agent, and
+    a run builds an OCP per agent (the stress sweep 540)."""
+    from agents.ocp import gauss_newton_hessian
+
+    fg = ca.Function("sqp_fg", [pb.nlp["x"], pb.nlp["p"]], [pb.nlp["f"], pb.nlp["g"]])
+    structure = repr((pb.n, list(pb.nx), list(pb.nu), list(pb.ng), list(pb.equality)))
+    finite = b"".join(np.isfinite(np.asarray(v, dtype=float)).tobytes() for v in (pb.lbw, pb.ubw, pb.lbg, pb.ubg))
+    digest = hashlib.sha256("|".join([fg.serialize(), ca.__version__, SOURCE.read_text(),
+                                      Path(__file__).read_text(), inspect.getsource(gauss_newton_hessian),
+                                      structure, *_FLAGS]).encode() + finite)
+    return digest.hexdigest()[:20]
+
+
+def _library(pb, key: str) -> tuple[Path, dict[str, np.ndarray]]:  # noqa: ANN001
+    """The compiled library of ``pb`` and its stage layout, from the cache or built now (under a lock).
+
+    Raises:
+        ValueError: the problem is not stage-wise (checked before anything is compiled).
+    """
     from agents.ocp import cache_dir
 
-    source = SOURCE.read_text()
-    digest = hashlib.sha256("|".join([*(fn.serialize() for fn in functions), ca.__version__, source,
-                                      *_FLAGS]).encode())
     root = cache_dir()
-    lib = root / f"sqp-{digest.hexdigest()[:20]}.so"
-    if lib.exists():
-        return lib
+    lib = root / f"sqp-{key}.so"
+    layout_file = lib.with_suffix(".npz")
+    if lib.exists() and layout_file.exists():  # the layout is written before the library
+        with np.load(layout_file) as saved:
+            return lib, dict(saved)
+    functions = _functions(pb)
+    layout = _layout(pb, functions)  # refuses a problem hpipm cannot take before compiling it
     root.mkdir(parents=True, exist_ok=True)
     with open(lib.with_suffix(".lock"), "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)  # the agents of a run start together: one compiles, the others wait
-        if lib.exists():
-            return lib
+        if lib.exists() and layout_file.exists():
+            return lib, layout
         t0 = time.perf_counter()
         with tempfile.TemporaryDirectory(dir=root) as tmp:
             gen = ca.CodeGenerator("sqp_functions.c", {"with_header": False})
@@ -132,9 +155,122 @@ def _library(functions: list[ca.Function]) -> Path:
             except (OSError, subprocess.CalledProcessError) as exc:
                 raise NativeSqpUnavailable(f"could not compile {SOURCE.name}: "
                                            f"{getattr(exc, 'stderr', None) or exc}") from None
+            staged = Path(tmp) / layout_file.name
+            with open(staged, "wb") as fh:
+                np.savez(fh, **layout)
+            os.replace(staged, layout_file)
             os.replace(out, lib)  # atomic: a reader sees no library or a whole one
     log.info("compiled %s in %.1f s", lib.name, time.perf_counter() - t0)
-    return lib
+    return lib, layout
+
+
+def _layout(pb, functions: list[ca.Function]) -> dict[str, np.ndarray]:  # noqa: ANN001
+    """The index maps of ``problem`` in sqp_native.c (all but the bounds, which are ``pb``'s)."""
+    n, nx, nu, ng = pb.n, pb.nx, pb.nu, pb.ng
+    xo, uo, go, co = [], [], [], []
+    var = row = 0
+    for k in range(n + 1):
+        xo.append(var)
+        var += nx[k]
+        uo.append(var)
+        var += nu[k]
+        if k < n:
+            go.append(row)
+            row += nx[k + 1]
+        co.append(row)
+        row += ng[k]
+    nw, nr = len(pb.lbw), len(pb.lbg)
+    if var != nw or row != nr:
+        raise ValueError(f"stage layout covers {var} of {nw} variables and {row} of {nr} rows")
+    stage_of = np.empty(nw, dtype=int)
+    local = np.empty(nw, dtype=int)
+    is_u = np.zeros(nw, dtype=bool)
+    for k in range(n + 1):
+        stage_of[xo[k]:xo[k] + nx[k]], local[xo[k]:xo[k] + nx[k]] = k, np.arange(nx[k])
+        stage_of[uo[k]:uo[k] + nu[k]], local[uo[k]:uo[k] + nu[k]] = k, np.arange(nu[k])
+        is_u[uo[k]:uo[k] + nu[k]] = True
+    # the block buffer: per stage A (nx+ × nx), B (nx+ × nu), Q, S (nu × nx), R, C (ng × nx), D (ng × nu)
+    offsets: dict[str, list[int]] = {name: [] for name in "ABQSRCD"}
+    size = 0
+    for k in range(n + 1):
+        nxn = nx[k + 1] if k < n else 0
+        for name, rows, cols in (("A", nxn, nx[k]), ("B", nxn, nu[k]), ("Q", nx[k], nx[k]),
+                                 ("S", nu[k], nx[k]), ("R", nu[k], nu[k]), ("C", ng[k], nx[k]),
+                                 ("D", ng[k], nu[k])):
+            offsets[name].append(size)
+            size += rows * cols
+    # where each Jacobian nonzero goes: gap rows of stage k: -A, -B, +I on x_k+1 (checked); stage rows: C, D
+    jac_sp = functions[0].sparsity_out(3)
+    jrow, jcol = np.array(jac_sp.get_triplet()[0]), np.array(jac_sp.get_triplet()[1])
+    row_stage = np.empty(nr, dtype=int)
+    row_local = np.empty(nr, dtype=int)
+    row_gap = np.zeros(nr, dtype=bool)
+    for k in range(n + 1):
+        if k < n:
+            row_stage[go[k]:go[k] + nx[k + 1]], row_local[go[k]:go[k] + nx[k + 1]] = k, np.arange(nx[k + 1])
+            row_gap[go[k]:go[k] + nx[k + 1]] = True
+        row_stage[co[k]:co[k] + ng[k]], row_local[co[k]:co[k] + ng[k]] = k, np.arange(ng[k])
+    jac_dest = np.full(len(jrow), -1)
+    jac_sign = np.ones(len(jrow))
+    identity: list[int] = []
+    for i, (r, c) in enumerate(zip(jrow, jcol, strict=True)):
+        k, kc, rl, cl = row_stage[r], stage_of[c], row_local[r], local[c]
+        if row_gap[r] and kc == k + 1 and not is_u[c]:
+            identity.append(i)  # the +I of x_(k+1): hpipm's dynamics carry it implicitly
+        elif kc != k:
+            raise ValueError(f"constraint row {r} (stage {k}) touches variable {c} of stage {kc}")
+        elif row_gap[r]:
+            height = nx[k + 1]
+            jac_dest[i] = (offsets["B" if is_u[c] else "A"][k]) + rl + cl * height
+            jac_sign[i] = -1.0
+        else:
+            jac_dest[i] = offsets["D" if is_u[c] else "C"][k] + rl + cl * ng[k]
+    # hpipm's dynamics are x_(k+1) = A x_k + B u_k + b: the gap rows must be x_(k+1) - step(x_k, u_k), +I
+    values = np.array(functions[0](np.zeros(nw), np.zeros(int(pb.nlp["p"].numel())))[3].nonzeros())
+    diagonal = [i for i in identity if row_local[jrow[i]] == local[jcol[i]]]
+    if (len(diagonal) != len(identity) or len(identity) != sum(nx[1:])
+            or not np.all(values[identity] == 1.0)):
+        raise ValueError("the gap rows are not x_(k+1) - step(x_k, u_k)")
+    hess_sp = functions[1].sparsity_out(0)
+    hrow, hcol = np.array(hess_sp.get_triplet()[0]), np.array(hess_sp.get_triplet()[1])
+    if not hess_sp.is_symmetric():
+        raise ValueError("the Gauss-Newton Hessian's sparsity is not symmetric")
+    hess_dest = np.full(len(hrow), -1)
+    for i, (r, c) in enumerate(zip(hrow, hcol, strict=True)):
+        k = stage_of[r]
+        if stage_of[c] != k:
+            raise ValueError(f"the Hessian couples variable {r} (stage {k}) and {c} (stage {stage_of[c]})")
+        rl, cl = local[r], local[c]
+        if is_u[r] and is_u[c]:
+            hess_dest[i] = offsets["R"][k] + rl + cl * nu[k]
+        elif is_u[r]:
+            hess_dest[i] = offsets["S"][k] + rl + cl * nu[k]
+        elif not is_u[c]:
+            hess_dest[i] = offsets["Q"][k] + rl + cl * nx[k]
+        # x-row, u-column: the transpose of S, which hpipm takes once
+    # boxes: the finite bounds of each stage's controls then states (hpipm's order)
+    lbw, ubw = np.asarray(pb.lbw, dtype=float), np.asarray(pb.ubw, dtype=float)
+    bounded = np.isfinite(lbw) | np.isfinite(ubw)
+    idxbx, idxbu, nbx, nbu, box_w = [], [], [], [], []
+    for k in range(n + 1):
+        bu = [i for i in range(uo[k], uo[k] + nu[k]) if bounded[i]]
+        bx = [i for i in range(xo[k], xo[k] + nx[k]) if bounded[i]]
+        idxbu += [i - uo[k] for i in bu]
+        idxbx += [i - xo[k] for i in bx]
+        nbu.append(len(bu))
+        nbx.append(len(bx))
+        box_w += bu + bx
+    con_rows = np.concatenate([np.arange(co[k], co[k] + ng[k]) for k in range(n + 1)])
+    lbg, ubg = np.asarray(pb.lbg, dtype=float), np.asarray(pb.ubg, dtype=float)
+    ints = {"nx": nx, "nu": nu, "nbx": nbx, "nbu": nbu, "ng": ng, "xo": xo, "uo": uo, "go": go + [0], "co": co,
+            "box_w": box_w, "idxbx": idxbx or [0], "idxbu": idxbu or [0], "con_rows": con_rows,
+            "jac_col": jcol, "jac_row": jrow, "jac_dest": jac_dest, "hess_dest": hess_dest,
+            **{f"{name}_off": offsets[name] for name in "ABQSRCD"}, "nblk": [size]}
+    doubles = {"box_lb_mask": np.isfinite(lbw[box_w]), "box_ub_mask": np.isfinite(ubw[box_w]),
+               "con_lb_mask": np.isfinite(lbg[con_rows]), "con_ub_mask": np.isfinite(ubg[con_rows]),
+               "jac_sign": jac_sign}
+    return {**{k: np.asarray(v, dtype=np.int32) for k, v in ints.items()},
+            **{k: np.asarray(v, dtype=np.float64) for k, v in doubles.items()}}
 
 
 class NativeSqp:
@@ -147,11 +283,11 @@ class NativeSqp:
 
     def __init__(self, pb, tol_pr: float, tol_du: float) -> None:  # noqa: ANN001 (StagedProblem)
         self.tol_pr, self.tol_du = tol_pr, tol_du
-        functions = _functions(pb)
+        lib, layout = _library(pb, _key(pb))
         self._keep: list[np.ndarray] = []
-        self._problem = self._layout(pb, functions)  # refuses a problem hpipm cannot take before compiling it
+        self._problem = self._struct(pb, layout)
         try:
-            self._lib = ctypes.CDLL(str(_library(functions)))
+            self._lib = ctypes.CDLL(str(lib))
         except OSError as exc:
             raise NativeSqpUnavailable(str(exc)) from None
         self._lib.sqp_new.restype = ctypes.c_void_p
@@ -174,133 +310,23 @@ class NativeSqp:
             self._lib.sqp_free(handle)
             self._handle = None
 
-    def _ints(self, values) -> _PI:  # noqa: ANN001
-        arr = np.ascontiguousarray(values, dtype=np.int32)
-        self._keep.append(arr)
-        return arr.ctypes.data_as(_PI)
+    def _pointer(self, values: np.ndarray, dtype: type, ctype: type):  # noqa: ANN202
+        arr = np.ascontiguousarray(values, dtype=dtype)
+        self._keep.append(arr)  # the C side keeps the pointer: the array lives as long as the solver
+        return arr.ctypes.data_as(ctype)
 
-    def _doubles(self, values) -> _PD:  # noqa: ANN001
-        arr = np.ascontiguousarray(values, dtype=np.float64)
-        self._keep.append(arr)
-        return arr.ctypes.data_as(_PD)
-
-    def _layout(self, pb, functions: list[ca.Function]) -> _Problem:  # noqa: ANN001
-        n, nx, nu, ng = pb.n, pb.nx, pb.nu, pb.ng
-        xo, uo, go, co = [], [], [], []
-        var = row = 0
-        for k in range(n + 1):
-            xo.append(var)
-            var += nx[k]
-            uo.append(var)
-            var += nu[k]
-            if k < n:
-                go.append(row)
-                row += nx[k + 1]
-            co.append(row)
-            row += ng[k]
-        nw, nr = len(pb.lbw), len(pb.lbg)
-        if var != nw or row != nr:
-            raise ValueError(f"stage layout covers {var} of {nw} variables and {row} of {nr} rows")
-        stage_of = np.empty(nw, dtype=int)
-        local = np.empty(nw, dtype=int)
-        is_u = np.zeros(nw, dtype=bool)
-        for k in range(n + 1):
-            stage_of[xo[k]:xo[k] + nx[k]], local[xo[k]:xo[k] + nx[k]] = k, np.arange(nx[k])
-            stage_of[uo[k]:uo[k] + nu[k]], local[uo[k]:uo[k] + nu[k]] = k, np.arange(nu[k])
-            is_u[uo[k]:uo[k] + nu[k]] = True
-        # the block buffer: per stage A (nx+ × nx), B (nx+ × nu), Q, S (nu × nx), R, C (ng × nx), D (ng × nu)
-        offsets: dict[str, list[int]] = {name: [] for name in "ABQSRCD"}
-        size = 0
-        for k in range(n + 1):
-            nxn = nx[k + 1] if k < n else 0
-            for name, rows, cols in (("A", nxn, nx[k]), ("B", nxn, nu[k]), ("Q", nx[k], nx[k]),
-                                     ("S", nu[k], nx[k]), ("R", nu[k], nu[k]), ("C", ng[k], nx[k]),
-                                     ("D", ng[k], nu[k])):
-                offsets[name].append(size)
-                size += rows * cols
-        # where each Jacobian nonzero goes: gap rows of stage k: -A, -B, +I on x_k+1 (checked); stage rows: C, D
-        jac_sp = functions[0].sparsity_out(3)
-        jrow, jcol = np.array(jac_sp.get_triplet()[0]), np.array(jac_sp.get_triplet()[1])
-        row_stage = np.empty(nr, dtype=int)
-        row_local = np.empty(nr, dtype=int)
-        row_gap = np.zeros(nr, dtype=bool)
-        for k in range(n + 1):
-            if k < n:
-                row_stage[go[k]:go[k] + nx[k + 1]], row_local[go[k]:go[k] + nx[k + 1]] = k, np.arange(nx[k + 1])
-                row_gap[go[k]:go[k] + nx[k + 1]] = True
-            row_stage[co[k]:co[k] + ng[k]], row_local[co[k]:co[k] + ng[k]] = k, np.arange(ng[k])
-        jac_dest = np.full(len(jrow), -1)
-        jac_sign = np.ones(len(jrow))
-        identity: list[int] = []
-        for i, (r, c) in enumerate(zip(jrow, jcol, strict=True)):
-            k, kc, rl, cl = row_stage[r], stage_of[c], row_local[r], local[c]
-            if row_gap[r] and kc == k + 1 and not is_u[c]:
-                identity.append(i)  # the +I of x_(k+1): hpipm's dynamics carry it implicitly
-            elif kc != k:
-                raise ValueError(f"constraint row {r} (stage {k}) touches variable {c} of stage {kc}")
-            elif row_gap[r]:
-                height = nx[k + 1]
-                jac_dest[i] = (offsets["B" if is_u[c] else "A"][k]) + rl + cl * height
-                jac_sign[i] = -1.0
-            else:
-                jac_dest[i] = offsets["D" if is_u[c] else "C"][k] + rl + cl * ng[k]
-        # hpipm's dynamics are x_(k+1) = A x_k + B u_k + b: the gap rows must be x_(k+1) - step(x_k, u_k), +I
-        values = np.array(functions[0](np.zeros(nw), np.zeros(int(pb.nlp["p"].numel())))[3].nonzeros())
-        diagonal = [i for i in identity if row_local[jrow[i]] == local[jcol[i]]]
-        if (len(diagonal) != len(identity) or len(identity) != sum(nx[1:])
-                or not np.all(values[identity] == 1.0)):
-            raise ValueError("the gap rows are not x_(k+1) - step(x_k, u_k)")
-        hess_sp = functions[1].sparsity_out(0)
-        hrow, hcol = np.array(hess_sp.get_triplet()[0]), np.array(hess_sp.get_triplet()[1])
-        if not hess_sp.is_symmetric():
-            raise ValueError("the Gauss-Newton Hessian's sparsity is not symmetric")
-        hess_dest = np.full(len(hrow), -1)
-        for i, (r, c) in enumerate(zip(hrow, hcol, strict=True)):
-            k = stage_of[r]
-            if stage_of[c] != k:
-                raise ValueError(f"the Hessian couples variable {r} (stage {k}) and {c} (stage {stage_of[c]})")
-            rl, cl = local[r], local[c]
-            if is_u[r] and is_u[c]:
-                hess_dest[i] = offsets["R"][k] + rl + cl * nu[k]
-            elif is_u[r]:
-                hess_dest[i] = offsets["S"][k] + rl + cl * nu[k]
-            elif not is_u[c]:
-                hess_dest[i] = offsets["Q"][k] + rl + cl * nx[k]
-            # x-row, u-column: the transpose of S, which hpipm takes once
-        # boxes: the finite bounds of each stage's controls then states (hpipm's order)
-        lbw, ubw = pb.lbw, pb.ubw
-        bounded = np.isfinite(lbw) | np.isfinite(ubw)
-        idxbx, idxbu, nbx, nbu, box_w = [], [], [], [], []
-        for k in range(n + 1):
-            bu = [i for i in range(uo[k], uo[k] + nu[k]) if bounded[i]]
-            bx = [i for i in range(xo[k], xo[k] + nx[k]) if bounded[i]]
-            idxbu += [i - uo[k] for i in bu]
-            idxbx += [i - xo[k] for i in bx]
-            nbu.append(len(bu))
-            nbx.append(len(bx))
-            box_w += bu + bx
-        con_rows = np.concatenate([np.arange(co[k], co[k] + ng[k]) for k in range(n + 1)])
+    def _struct(self, pb, layout: dict[str, np.ndarray]) -> _Problem:  # noqa: ANN001
         pr = _Problem()
-        pr.N, pr.nw, pr.ng_rows, pr.np = n, nw, nr, int(pb.nlp["p"].numel())
-        pr.nx, pr.nu, pr.nbx, pr.nbu, pr.ng = (self._ints(v) for v in (nx, nu, nbx, nbu, ng))
-        pr.xo, pr.uo, pr.go, pr.co = (self._ints(v) for v in (xo, uo, go + [0], co))
-        pr.lbw, pr.ubw, pr.lbg, pr.ubg = (self._doubles(v) for v in (lbw, ubw, pb.lbg, pb.ubg))
-        pr.nbox = len(box_w)
-        pr.box_w = self._ints(box_w)
-        pr.box_lb_mask = self._doubles(np.isfinite(lbw[box_w]))
-        pr.box_ub_mask = self._doubles(np.isfinite(ubw[box_w]))
-        pr.idxbx, pr.idxbu = self._ints(idxbx or [0]), self._ints(idxbu or [0])
-        pr.ncon = len(con_rows)
-        pr.con_rows = self._ints(con_rows)
-        pr.con_lb_mask = self._doubles(np.isfinite(pb.lbg[con_rows]))
-        pr.con_ub_mask = self._doubles(np.isfinite(pb.ubg[con_rows]))
-        pr.jac_nnz, pr.hess_nnz = len(jrow), len(hrow)
-        pr.jac_col, pr.jac_row = self._ints(jcol), self._ints(jrow)
-        pr.jac_dest, pr.hess_dest = self._ints(jac_dest), self._ints(hess_dest)
-        pr.jac_sign = self._doubles(jac_sign)
-        pr.nblk = size
-        pr.A_off, pr.B_off, pr.Q_off, pr.S_off, pr.R_off, pr.C_off, pr.D_off = (
-            self._ints(offsets[name]) for name in "ABQSRCD")
+        pr.N, pr.nw, pr.ng_rows, pr.np = pb.n, len(pb.lbw), len(pb.lbg), int(pb.nlp["p"].numel())
+        for name, arr in layout.items():
+            if name != "nblk":
+                setattr(pr, name, self._pointer(arr, np.int32 if arr.dtype == np.int32 else np.float64,
+                                                _PI if arr.dtype == np.int32 else _PD))
+        for name in ("lbw", "ubw", "lbg", "ubg"):
+            setattr(pr, name, self._pointer(getattr(pb, name), np.float64, _PD))
+        pr.nbox, pr.ncon = len(layout["box_w"]), len(layout["con_rows"])
+        pr.jac_nnz, pr.hess_nnz = len(layout["jac_col"]), len(layout["hess_dest"])
+        pr.nblk = int(layout["nblk"][0])
         return pr
 
     def solve(self, w0: np.ndarray, p: np.ndarray, lam: tuple[np.ndarray, np.ndarray] | None, max_iter: int,

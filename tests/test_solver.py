@@ -326,6 +326,11 @@ def test_sqp_native_is_cached_per_problem(tmp_path, monkeypatch) -> None:
     stamp = libs[0].stat().st_mtime_ns
     again = _ocp(SolverConfig(name="sqp-native", max_iter=10), horizon=short)  # solver options: the same library
     assert again.compiled and libs[0].stat().st_mtime_ns == stamp
+    assert len(list(tmp_path.glob("sqp-*.npz"))) == 1  # with its stage layout, read back, not rebuilt
+    reread = _ocp(SolverConfig(name="sqp-native"), horizon=short)
+    a, b = first.solve(*_instance(horizon=short), None), reread.solve(*_instance(horizon=short), None)
+    assert a.success and b.success and a.iterations == b.iterations
+    np.testing.assert_array_equal(a.thrusts, b.thrusts)
     other = dataclasses.replace(OcpConfig(), horizon_steps=short, consistency_bound_m=2.0,
                                 solver=SolverConfig(name="sqp-native"))
     assert LocalOcp(other, AF, 0.2, 2).compiled
