@@ -9,7 +9,8 @@ blocks of hpipm's QP in place. ``sqpmethod`` converts its sparse QP into hpipm's
 call.
 
 The library is built with gcc and cached like the compiled Jacobian (``agents.ocp.cache_dir``), keyed by the
-NLP, the casadi version, the C source and the flags. It links the ``libhpipm`` and ``libblasfeo`` of casadi's own
+NLP, the casadi version, the sources and the flags, with the problem's stage layout beside it (``sqp-<key>.npz``),
+so that a cached build costs no graph of the Jacobian or the Hessian. It links the ``libhpipm`` and ``libblasfeo`` of casadi's own
 wheel (its BLASFEO is the generic, portable build: hpipm there takes about 0.14 ms an interior-point
 iteration on this QP, docs/speed.md).
 """
