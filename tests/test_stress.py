@@ -193,10 +193,17 @@ def test_a_worker_keeps_nothing_of_a_run_it_made(tmp_path: Path) -> None:
     from agents.node import AgentNode
     from orchestrator.scenarios import load_scenario
 
+    def nodes() -> set[int]:
+        return {id(o) for o in gc.get_objects() if isinstance(o, AgentNode)}
+
+    # the nodes of earlier tests' runs out of the way first: in a long pytest process the cycles they left (those
+    # tests' own business) can wait in the oldest generation for many tests (seen in a CI run of all 725)
+    gc.collect()
+    before = nodes()
     task = pool.RunTask(0, load_scenario("paper", ("duration_s=4.0",), controller="edmpc"), tmp_path / "r", "r",
                         plots=False, in_memory=True)
     assert pool.execute_task(task).status == "completed"
-    assert not [o for o in gc.get_objects() if isinstance(o, AgentNode)]
+    assert not nodes() - before  # freed by reference counting as the run ended, no collection needed
 
 
 @pytest.mark.unit
