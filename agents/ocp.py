@@ -54,7 +54,7 @@ import numpy as np
 
 from agents.config import OcpConfig, SolverConfig
 from agents.separation import SeparationRows
-from agents.sqp import NativeSqp, NativeSqpUnavailable
+from agents.sqp import COMPILER_FLAGS, NativeSqp, NativeSqpUnavailable
 from plant.model import NU, NX, POS, Airframe, casadi_step, hover_linearisation
 
 log = logging.getLogger(__name__)
@@ -676,9 +676,6 @@ def cache_dir() -> Path:
     return Path(os.environ.get("EDMPC_CACHE") or Path.home() / ".cache" / "edmpc-sil")
 
 
-_COMPILER_FLAGS = ("-O1", "-fPIC", "-shared")
-
-
 def compiled_jacobian(pb: StagedProblem) -> ca.Function | None:
     """``(x, p) -> (f, ∇f, g, ∂g/∂x)`` compiled to C with gcc, from the cache when it is there.
 
@@ -688,7 +685,7 @@ def compiled_jacobian(pb: StagedProblem) -> ca.Function | None:
     works.
     """
     nlp = ca.Function("nlp", [pb.nlp["x"], pb.nlp["p"]], [pb.nlp["f"], pb.nlp["g"]])
-    digest = hashlib.sha256("|".join([nlp.serialize(), ca.__version__, *_COMPILER_FLAGS]).encode())
+    digest = hashlib.sha256("|".join([nlp.serialize(), ca.__version__, *COMPILER_FLAGS]).encode())
     key = digest.hexdigest()[:20]
     root = cache_dir()
     lib = root / f"jac_fg-{key}.so"
@@ -719,7 +716,7 @@ def _compile(pb: StagedProblem, name: str, lib: Path) -> bool:
         gen.generate(tmp + os.sep)
         out = Path(tmp) / lib.name
         try:
-            subprocess.run([compiler, *_COMPILER_FLAGS, str(source), "-o", str(out)], check=True,
+            subprocess.run([compiler, *COMPILER_FLAGS, str(source), "-o", str(out)], check=True,
                            capture_output=True, text=True)
         except (OSError, subprocess.CalledProcessError) as exc:
             log.warning("could not compile the OCP's Jacobian (%s); using the uncompiled one",

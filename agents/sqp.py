@@ -10,9 +10,9 @@ call.
 
 The library is built with gcc and cached like the compiled Jacobian (``agents.ocp.cache_dir``), keyed by the
 NLP, the casadi version, the sources and the flags, with the problem's stage layout beside it (``sqp-<key>.npz``),
-so that a cached build costs no graph of the Jacobian or the Hessian. It links the ``libhpipm`` and ``libblasfeo`` of casadi's own
-wheel (its BLASFEO is the generic, portable build: hpipm there takes about 0.14 ms an interior-point
-iteration on this QP, docs/speed.md).
+so that a cached build costs no graph of the Jacobian or the Hessian. It links the ``libhpipm`` and
+``libblasfeo`` of casadi's own wheel (its BLASFEO is the generic, portable build: hpipm there takes about
+0.14 ms an interior-point iteration on this QP, docs/speed.md).
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("sqp_native.c")
 CASADI_DIR = Path(ca.__file__).parent
-_FLAGS = ("-O1", "-fPIC", "-shared")
+COMPILER_FLAGS = ("-O1", "-fPIC", "-shared")  # of every library the OCP compiles (agents.ocp too)
 
 # sqp_native.c's return codes, as the statuses of casadi's sqpmethod (NlpSolver reads them the same way)
 STATUS = {
@@ -116,7 +116,7 @@ def _key(pb) -> str:  # noqa: ANN001
     finite = b"".join(np.isfinite(np.asarray(v, dtype=float)).tobytes() for v in (pb.lbw, pb.ubw, pb.lbg, pb.ubg))
     digest = hashlib.sha256("|".join([fg.serialize(), ca.__version__, SOURCE.read_text(),
                                       Path(__file__).read_text(), inspect.getsource(gauss_newton_hessian),
-                                      structure, *_FLAGS]).encode() + finite)
+                                      structure, *COMPILER_FLAGS]).encode() + finite)
     return digest.hexdigest()[:20]
 
 
@@ -148,7 +148,8 @@ def _library(pb, key: str) -> tuple[Path, dict[str, np.ndarray]]:  # noqa: ANN00
                 gen.add(fn)
             gen.generate(tmp + os.sep)
             out = Path(tmp) / lib.name
-            cmd = [os.environ.get("CC", "gcc"), *_FLAGS, str(SOURCE), str(Path(tmp) / "sqp_functions.c"),
+            cmd = [os.environ.get("CC", "gcc"), *COMPILER_FLAGS, str(SOURCE),
+                   str(Path(tmp) / "sqp_functions.c"),
                    f"-I{CASADI_DIR / 'include'}", f"-L{CASADI_DIR}", "-lhpipm", "-lblasfeo", "-lm",
                    f"-Wl,-rpath,{CASADI_DIR}", "-o", str(out)]
             try:
