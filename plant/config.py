@@ -84,6 +84,11 @@ class Px4Config:
             start-up script sets 4560 + n; an offset needs a PX4 started with its port moved).
         autopilot_timeout_s: ``hil``: wall-clock time a PX4 may take to answer its sensors or send its estimate
             before the run fails naming it (s).
+        land_timeout_s: ``hil``: at the end of a run, the simulated time the vehicles may take to land and disarm
+            (s; a land command from 5 m and PX4's land detector take about 8 s).
+        land_wall_timeout_s: ... and the wall time the landing may take (s). Lockstep runs at PX4's speed, which
+            was 0.5× real time with five autopilots on 2 cores. The orchestrator lets the plant this much longer
+            than the other processes to end after a stop.
         system_address_base: MAVSDK address of vehicle 1; vehicle i uses port base + i − 1, which PX4 SITL
             instance ``port − 14540`` sends to (``up --px4-sitl`` starts those instances).
         takeoff_altitude_m: altitude reached by PX4's own takeoff before offboard control starts (m).
@@ -120,10 +125,12 @@ class Px4Config:
     simulator_host: str = "127.0.0.1"
     simulator_port_offset: int = 0
     autopilot_timeout_s: float = 10.0
+    land_timeout_s: float = 30.0
+    land_wall_timeout_s: float = 30.0
 
     def __post_init__(self) -> None:
         for name in ("takeoff_altitude_m", "connect_timeout_s", "setpoint_rate_hz", "telemetry_timeout_s",
-                     "autopilot_timeout_s"):
+                     "autopilot_timeout_s", "land_timeout_s", "land_wall_timeout_s"):
             value = getattr(self, name)
             check(value > 0, name, f"must be positive, got {value}")
         check(self.setpoint_lead_s >= 0, "setpoint_lead_s", f"must be >= 0, got {self.setpoint_lead_s}")
@@ -188,3 +195,9 @@ class PlantConfig:
             periods = self.dt_s * self.px4.sensors.imu_rate_hz
             check(abs(periods - round(periods)) < 1e-9 and round(periods) >= 1, "px4.sensors.imu_rate_hz",
                   f"dt_s = {self.dt_s} s must be a whole number of sensor periods, got {periods:g}")
+
+    @property
+    def stop_allowance_s(self) -> float:
+        """How much longer than the other processes the plant may take to end after a stop (s, wall clock): the
+        hil plant lands the vehicles in lockstep first (``px4.land_wall_timeout_s``); the others end at once."""
+        return self.px4.land_wall_timeout_s if self.backend == "px4" and self.px4.simulator == "hil" else 0.0

@@ -256,6 +256,22 @@ def test_the_autopilots_are_ended_once_the_plant_is_gone_and_the_router_last(tmp
     assert [c.exit_code for c in group.children] == [0, 0, 0, 0]
 
 
+def test_a_plant_landing_its_vehicles_is_given_its_stop_allowance_and_the_others_are_not(tmp_path: Path) -> None:
+    """After a stop, the hil plant lands the vehicles in lockstep first (``px4.land_wall_timeout_s``): it is waited
+    for that much longer than the stop timeout, while an agent that outlives the timeout is killed."""
+    group = _Group(tmp_path)
+    at = {name: tmp_path / name for name in ("plant", "agent")}
+    try:
+        group.spawn("plant", 0, [sys.executable, "-c", _EXITS_AFTER, str(at["plant"]), "2.5"], stop_allowance_s=5.0)
+        group.spawn("agent", 1, [sys.executable, "-c", _EXITS_AFTER, str(at["agent"]), "4"])
+        group.stop(1.0)
+    finally:
+        if group.pgid is not None and pid_alive(group.pgid):
+            os.killpg(group.pgid, signal.SIGKILL)
+    assert at["plant"].exists() and not at["agent"].exists()
+    assert [c.exit_code for c in group.children] == [0, -signal.SIGKILL]
+
+
 class _StepClock:
     """The wall time at which each step's states reached a session of the run (as the recorder's)."""
 

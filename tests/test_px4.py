@@ -7,6 +7,7 @@ only as far as it can go without a vehicle (validation, lazy import, a bounded, 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import socket
@@ -267,6 +268,18 @@ def test_vehicle_addresses() -> None:
         vehicle_addresses("udp://:65535", 2)
 
 
+def test_the_hil_plant_is_allowed_its_landing_after_a_stop() -> None:
+    """The orchestrator waits ``px4.land_wall_timeout_s`` longer for the hil plant (it lands the vehicles in
+    lockstep first); PX4's SIH vehicles land on their own clock, and the sim plant has nothing to land."""
+    hil = PlantConfig(backend="px4", clock="lockstep", dt_s=0.2, steps=1, rk4_substeps=1, airframe=AF,
+                      vehicles=(VehicleSpec(1, (0.0,) * 12),), px4=Px4Config(land_wall_timeout_s=42.0))
+    assert hil.stop_allowance_s == 42.0
+    assert plant_config(1).stop_allowance_s == 0.0
+    assert dataclasses.replace(hil, backend="sim").stop_allowance_s == 0.0
+    with pytest.raises(ConfigError, match="land_wall_timeout_s"):
+        Px4Config(land_wall_timeout_s=0.0)
+
+
 def test_validate() -> None:
     assert validate(plant_config(3)) == ("udpin://0.0.0.0:14540", "udpin://0.0.0.0:14541", "udpin://0.0.0.0:14542")
     with pytest.raises(ConfigError, match="clock"):  # PlantConfig itself refuses PX4's SIH with lockstep
@@ -284,8 +297,6 @@ def test_validate() -> None:
         ({"vehicles": (VehicleSpec(1, (0.0,) * 12), VehicleSpec(3, (0.0,) * 12))}, "vehicles"),
         ({"backend": "sim"}, "backend"),
     ):
-        import dataclasses
-
         with pytest.raises(ConfigError, match=field):
             validate(dataclasses.replace(cfg, **bad))  # type: ignore[arg-type]
         with pytest.raises(ConfigError, match=field):  # before any connection is tried

@@ -283,9 +283,6 @@ def test_hil_edmpc_safe_keeps_every_vehicle_in_formation_on_five_px4_autopilots(
     assert m["min_separation_m"] >= 0.15, (m["min_separation_m"], m["safety"]["per_pair"])
 
 
-@pytest.mark.xfail(strict=False, reason="2026-12-23: in 2 of 2 fresh-clone CI runs of all 725 tests on a slow 2-core "
-                   "machine, vehicles 1-3 were still armed after the landing's 30 s of simulated time (32.7 s); the "
-                   "same test passed alone on that machine; not understood yet (stop 26's closing note)")
 def test_hil_an_agent_killed_mid_flight_is_landed_by_px4s_failsafe_and_the_run_stops(cli, tmp_path: Path) -> None:
     first = free_instances(5)
     run_dir = tmp_path / "kill"

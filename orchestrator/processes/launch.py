@@ -121,6 +121,7 @@ class ProcessInfo:
     router: int | None = None  # the router it sits behind (a router: its own number); None: not known
     signalled: bool = False  # ended by SIGTERM once the others are done (router, autopilots), not by the stop message
     end_after: str = ""  # signalled: ended as soon as the children of this role have exited ("": all the others)
+    stop_allowance_s: float = 0.0  # how much longer than the stop timeout it may take to end (the hil plant lands)
     popen: subprocess.Popen[bytes] | None = field(default=None, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
@@ -256,10 +257,10 @@ class _Group:
 
     def spawn(self, role: str, pid_: int, command: list[str], stdout: int | None = None, cwd: Path | None = None,
               env: dict[str, str] | None = None, signalled: bool = False, router: int | None = None,
-              end_after: str = "") -> ProcessInfo:
+              end_after: str = "", stop_allowance_s: float = 0.0) -> ProcessInfo:
         popen = self._popen(role, pid_, command, stdout, cwd, env)
         info = ProcessInfo(role, pid_, popen.pid, command, popen=popen, signalled=signalled, router=router,
-                           end_after=end_after)
+                           end_after=end_after, stop_allowance_s=stop_allowance_s)
         self.children.append(info)
         return info
 
@@ -286,13 +287,13 @@ class _Group:
         first = {c.end_after for c in signalled if c.end_after}
         deadline = time.monotonic() + timeout_s
         for child in (c for c in told if c.role in first):
-            _wait_until_exiting(child, deadline)
+            _wait_until_exiting(child, deadline + child.stop_allowance_s)
         # the autopilots go as soon as their simulator (the plant) is gone: PX4's simulator link then spins on its
         # closed socket, a core per autopilot, and the plant's own exit with it: its last (Zenoh) thread finished
         # only once PX4 was killed (seen: stops of 15-46 s, the plant left behind after SIGKILL)
         self._end([c for c in signalled if c.end_after], min(timeout_s, OUTLIVED_GRACE_S))
         for child in told:  # the plant again too: its exit code, once its last thread has finished
-            self._wait(child, deadline)
+            self._wait(child, deadline + child.stop_allowance_s)
         self._end([c for c in signalled if not c.end_after], timeout_s)
         if self.pgid is not None:
             try:
@@ -464,7 +465,7 @@ def run_processes(resolved: Resolved, opts: LaunchOptions,
                     r = behind[(role, pid_)]
                     group.spawn(role, pid_, _command(role, pid_, opts.run_id, _loopback(endpoints[r]), opts.tls_dir,
                                                      trace_dir=logs if opts.trace else None),
-                                router=r)
+                                router=r, stop_allowance_s=resolved.plant.stop_allowance_s if role == "plant" else 0.0)
             for role, pid_ in sorted(external):  # where it connects is its own: the router is not known
                 group.children.append(ProcessInfo(role, pid_, None, ["(started by hand)"], external=True))
             if started is not None:

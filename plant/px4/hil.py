@@ -53,8 +53,6 @@ ODOMETRY_RATE_HZ = 100.0  # PX4's estimate is streamed every 10 ms of simulated 
 # ESTIMATE_WINDOWS periods old, waiting ESTIMATE_SETTLE_S of wall time for a sample of the last period
 ESTIMATE_WINDOWS = 3
 ESTIMATE_SETTLE_S = 0.002
-LAND_SIM_S = 30.0  # at the end: simulated time the vehicles may take to land and disarm
-LAND_WALL_S = 8.0  # ... and wall time (within the orchestrator's 10 s stop timeout)
 START_AT_S = 15.0  # step 0 starts at this simulated time of every PX4 (s; the start-up takes 5-8 s)
 START_STEP_S = 5.0  # ... or at a later whole multiple of this, if the start-up took longer
 PROGRESS_EVERY_S = 10.0  # the plant logs its simulated and wall time this often (simulated s)
@@ -500,14 +498,18 @@ class HilPlant:
 
     def _land(self) -> None:
         """Every vehicle down: a vehicle whose agent went silent during the run by PX4's failsafe, the others by a
-        land command; flown until all are disarmed, within LAND_SIM_S simulated and LAND_WALL_S wall seconds."""
+        land command; flown until all are disarmed, within ``px4.land_timeout_s`` simulated and
+        ``px4.land_wall_timeout_s`` wall seconds (the orchestrator waits that much longer for the plant)."""
         commanded = {v.id: v.action.land for v in self._vehicles.values() if not v.link_cut and v.action is not None}
         threads = [threading.Thread(target=fn, daemon=True) for fn in commanded.values()]
         for th in threads:
             th.start()
-        t_end, wall_end = self._tick + int(LAND_SIM_S / self.h), time.monotonic() + LAND_WALL_S
+        px4, tick0, wall0 = self.cfg.px4, self._tick, time.monotonic()
+        t_end, wall_end = tick0 + int(px4.land_timeout_s / self.h), wall0 + px4.land_wall_timeout_s
         while any(self.motors_armed.values()) and self._tick < t_end and time.monotonic() < wall_end:
             self._advance()
+        log.info("px4 hil: landing flown for %.1f s of simulated time in %.1f s of wall time",
+                 (self._tick - tick0) * self.h, time.monotonic() - wall0)
         for v in self._vehicles.values():
             how = "PX4's offboard-loss failsafe" if v.link_cut else "a land command"
             log.info("px4 hil: vehicle %d %s by %s at z = %.2f m, %.1f s of simulated time", v.id,
