@@ -16,6 +16,7 @@ endpoint with DIR's ``router-0`` certificate, accepts only clients whose certifi
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
 import signal
 import sys
@@ -31,6 +32,12 @@ from network.runtime import EXIT_CONFIG, EXIT_FAILED, POLL_S
 from orchestrator.processes.secure import read_policy
 
 log = logging.getLogger(__name__)
+
+# Once told to stop, the router has this long to close its session and exit; past it, faulthandler writes every
+# thread's stack to the log and exits 1. Seen on 2026-12-23: in 2 of 13 `up` runs the router did not end within
+# the orchestrator's 10 s stop timeout and was killed (exit -9), with every client already gone: a close that
+# hangs (zenoh has open reports of such), never reproduced alone. The traceback says where when it comes again.
+CLOSE_TIMEOUT_S = 5.0
 
 
 def main(listen: str, run_id: str, grace_s: float, tls_dir: Path | None = None,
@@ -87,14 +94,17 @@ def _serve(session: zenoh.Session, keys: KeySpace, router_id: int, grace_s: floa
         # (The router stays up after it: the processes still send their final statuses through it.)
         bus.subscribe(keys.stop(), lambda _key, _payload: run_over.set())
         print("ready", flush=True)
+        code = 0
         while not stop.wait(0.1):
             if gone_at[0] is not None and time.monotonic() - gone_at[0] > grace_s:
                 if run_over.is_set():
                     log.info("the run is over and the orchestrator gone; stopping")
-                    return 0
-                log.error("the orchestrator is gone; stopping")
-                return 3
-    return 0
+                else:
+                    log.error("the orchestrator is gone; stopping")
+                    code = 3
+                break
+        faulthandler.dump_traceback_later(CLOSE_TIMEOUT_S, exit=True)  # bounds the close below (and the exit)
+    return code
 
 
 def parser() -> argparse.ArgumentParser:

@@ -11,6 +11,9 @@ import json
 import os
 import re
 import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -124,3 +127,38 @@ def test_bad_router_options_exit_2_naming_the_option(cli, tmp_path: Path, args: 
     run = cli(*args[2:], module=args[1]) if args[0] == "-m" else cli(*args, out=tmp_path / "run")
     assert run.wait(60) == 2
     assert field in run.output()
+
+
+_HANGING_CLOSE = """
+import sys, threading
+from network.bus import ZenohBus
+ZenohBus.__exit__ = lambda self, *exc: threading.Event().wait()  # a close that never ends
+from orchestrator import router
+ns = router.parser().parse_args()
+sys.exit(router.main(ns.listen, ns.run, ns.orphan_grace))
+"""
+
+
+def test_a_router_whose_close_hangs_exits_1_with_its_stacks_in_the_log(tmp_path: Path) -> None:
+    """Told to stop, the router has CLOSE_TIMEOUT_S to close its session: past it, it writes where every thread
+    was and exits 1, instead of waiting for the orchestrator's SIGKILL 10 s later (seen: 2 of 13 runs)."""
+    from orchestrator.processes.launch import wait_line
+    from orchestrator.router import CLOSE_TIMEOUT_S
+
+    log_path = tmp_path / "router.log"
+    with open(log_path, "wb") as log_file:
+        proc = subprocess.Popen([sys.executable, "-c", _HANGING_CLOSE, "--listen",
+                                 f"tcp/127.0.0.1:{free_tcp_port()}", "--run", f"hang-{os.getpid()}"],
+                                stdout=subprocess.PIPE, stderr=log_file, start_new_session=True)
+    try:
+        assert wait_line(proc, b"ready", 30), log_path.read_text()
+        proc.send_signal(signal.SIGTERM)
+        stopped = time.monotonic()
+        assert proc.wait(timeout=CLOSE_TIMEOUT_S + 20) == 1
+        assert time.monotonic() - stopped >= CLOSE_TIMEOUT_S
+        text = log_path.read_text()
+        assert "most recent call first" in text and "<lambda>" in text, text[-2000:]
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
