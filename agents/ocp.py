@@ -38,23 +38,19 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import fcntl
 import hashlib
 import logging
-import os
-import subprocess
-import tempfile
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
+from agents.build import COMPILER_FLAGS, CompileError, build_lock, cache_dir, compile_library
 from agents.config import OcpConfig, SolverConfig
 from agents.separation import SeparationRows
-from agents.sqp import COMPILER_FLAGS, NativeSqp, NativeSqpUnavailable
+from agents.sqp import NativeSqp, NativeSqpUnavailable
 from plant.model import NU, NX, POS, Airframe, casadi_step, hover_linearisation
 
 log = logging.getLogger(__name__)
@@ -671,60 +667,33 @@ def _first_line(exc: Exception) -> str:
     return "error: " + (lines[-1] if lines else type(exc).__name__)
 
 
-def cache_dir() -> Path:
-    """Where compiled solver parts live: ``$EDMPC_CACHE``, else ``~/.cache/edmpc-sil``."""
-    return Path(os.environ.get("EDMPC_CACHE") or Path.home() / ".cache" / "edmpc-sil")
-
-
 def compiled_jacobian(pb: StagedProblem) -> ca.Function | None:
     """``(x, p) -> (f, ∇f, g, ∂g/∂x)`` compiled to C with gcc, from the cache when it is there.
 
     The key hashes the NLP itself (its serialised expression graph), the casadi version and the compiler
     flags, so a change of the OCP, of a parameter or of casadi compiles anew. Concurrent processes (the agents
-    of one run) wait on a lock while the first one compiles. Returns None (and logs why) when no compiler
-    works.
+    of one run) wait on a lock while the first one compiles (:mod:`agents.build`). Returns None (and logs why)
+    when no compiler works.
     """
-    nlp = ca.Function("nlp", [pb.nlp["x"], pb.nlp["p"]], [pb.nlp["f"], pb.nlp["g"]])
+    w, p, f, g = pb.nlp["x"], pb.nlp["p"], pb.nlp["f"], pb.nlp["g"]
+    nlp = ca.Function("nlp", [w, p], [f, g])
     digest = hashlib.sha256("|".join([nlp.serialize(), ca.__version__, *COMPILER_FLAGS]).encode())
-    key = digest.hexdigest()[:20]
-    root = cache_dir()
-    lib = root / f"jac_fg-{key}.so"
+    lib = cache_dir() / f"jac_fg-{digest.hexdigest()[:20]}.so"
     name = "jac_fg"
     try:
         if not lib.exists():
-            root.mkdir(parents=True, exist_ok=True)
-            with open(root / f"jac_fg-{key}.lock", "w") as lock:
-                fcntl.flock(lock, fcntl.LOCK_EX)  # another process may be compiling this very key
-                if not lib.exists() and not _compile(pb, name, lib):
-                    return None
+            with build_lock(lib):
+                if not lib.exists():
+                    jac = ca.Function(name, [w, p], [f, ca.gradient(f, w), g, ca.jacobian(g, w)], ["x", "p"],
+                                      ["f", "grad_f_x", "g", "jac_g_x"])
+                    compile_library(lib, [jac])
         return ca.external(name, str(lib))
+    except CompileError as exc:
+        log.warning("could not compile the OCP's Jacobian (%s); using the uncompiled one", exc)
+        return None
     except (OSError, RuntimeError) as exc:  # an unwritable cache, a library that does not load
         log.warning("compiled Jacobian unavailable (%s); using the uncompiled one", exc)
         return None
-
-
-def _compile(pb: StagedProblem, name: str, lib: Path) -> bool:
-    w, p, f, g = pb.nlp["x"], pb.nlp["p"], pb.nlp["f"], pb.nlp["g"]
-    jac = ca.Function(name, [w, p], [f, ca.gradient(f, w), g, ca.jacobian(g, w)], ["x", "p"],
-                      ["f", "grad_f_x", "g", "jac_g_x"])
-    compiler = os.environ.get("CC", "gcc")
-    t0 = time.perf_counter()
-    with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
-        source = Path(tmp) / f"{name}.c"
-        gen = ca.CodeGenerator(source.name, {"with_header": False})
-        gen.add(jac)
-        gen.generate(tmp + os.sep)
-        out = Path(tmp) / lib.name
-        try:
-            subprocess.run([compiler, *COMPILER_FLAGS, str(source), "-o", str(out)], check=True,
-                           capture_output=True, text=True)
-        except (OSError, subprocess.CalledProcessError) as exc:
-            log.warning("could not compile the OCP's Jacobian (%s); using the uncompiled one",
-                        getattr(exc, "stderr", None) or exc)
-            return False
-        os.replace(out, lib)  # atomic: a reader sees no library or a whole one
-    log.info("compiled %s in %.1f s", lib.name, time.perf_counter() - t0)
-    return True
 
 
 def gauss_newton_hessian(pb: StagedProblem) -> ca.Function:

@@ -8,7 +8,7 @@ blocks of hpipm's QP in place. ``sqpmethod`` converts its sparse QP into hpipm's
 0.2 ms of a 0.6–0.7 ms QP, docs/speed.md) and calls back into Python on every evaluation; here a solve is one
 call.
 
-The library is built with gcc and cached like the compiled Jacobian (``agents.ocp.cache_dir``), keyed by the
+The library is built with gcc and cached like the compiled Jacobian (:mod:`agents.build`), keyed by the
 NLP, the casadi version, the sources and the flags, with the problem's stage layout beside it (``sqp-<key>.npz``),
 so that a cached build costs no graph of the Jacobian or the Hessian. It links the ``libhpipm`` and
 ``libblasfeo`` of casadi's own wheel (its BLASFEO is the generic, portable build: hpipm there takes about
@@ -18,25 +18,22 @@ so that a cached build costs no graph of the Jacobian or the Hessian. It links t
 from __future__ import annotations
 
 import ctypes
-import fcntl
 import hashlib
 import inspect
 import logging
-import os
-import subprocess
-import tempfile
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
+from agents import build
+from agents.build import COMPILER_FLAGS, CompileError, build_lock, cache_dir, compile_library, save_arrays
+
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("sqp_native.c")
 CASADI_DIR = Path(ca.__file__).parent
-COMPILER_FLAGS = ("-O1", "-fPIC", "-shared")  # of every library the OCP compiles (agents.ocp too)
 
 # sqp_native.c's return codes, as the statuses of casadi's sqpmethod (NlpSolver reads them the same way)
 STATUS = {
@@ -115,8 +112,9 @@ def _key(pb) -> str:  # noqa: ANN001
     structure = repr((pb.n, list(pb.nx), list(pb.nu), list(pb.ng), list(pb.equality)))
     finite = b"".join(np.isfinite(np.asarray(v, dtype=float)).tobytes() for v in (pb.lbw, pb.ubw, pb.lbg, pb.ubg))
     digest = hashlib.sha256("|".join([fg.serialize(), ca.__version__, SOURCE.read_text(),
-                                      Path(__file__).read_text(), inspect.getsource(gauss_newton_hessian),
-                                      structure, *COMPILER_FLAGS]).encode() + finite)
+                                      Path(__file__).read_text(), Path(build.__file__).read_text(),
+                                      inspect.getsource(gauss_newton_hessian), structure,
+                                      *COMPILER_FLAGS]).encode() + finite)
     return digest.hexdigest()[:20]
 
 
@@ -125,44 +123,24 @@ def _library(pb, key: str) -> tuple[Path, dict[str, np.ndarray]]:  # noqa: ANN00
 
     Raises:
         ValueError: the problem is not stage-wise (checked before anything is compiled).
+        NativeSqpUnavailable: no compiler, or it failed.
     """
-    from agents.ocp import cache_dir
-
-    root = cache_dir()
-    lib = root / f"sqp-{key}.so"
+    lib = cache_dir() / f"sqp-{key}.so"
     layout_file = lib.with_suffix(".npz")
-    if lib.exists() and layout_file.exists():  # the layout is written before the library
+    if lib.exists() and layout_file.exists():  # the layout is written after the library
         with np.load(layout_file) as saved:
             return lib, dict(saved)
     functions = _functions(pb)
     layout = _layout(pb, functions)  # refuses a problem hpipm cannot take before compiling it
-    root.mkdir(parents=True, exist_ok=True)
-    with open(lib.with_suffix(".lock"), "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)  # the agents of a run start together: one compiles, the others wait
-        if lib.exists() and layout_file.exists():
-            return lib, layout
-        t0 = time.perf_counter()
-        with tempfile.TemporaryDirectory(dir=root) as tmp:
-            gen = ca.CodeGenerator("sqp_functions.c", {"with_header": False})
-            for fn in functions:
-                gen.add(fn)
-            gen.generate(tmp + os.sep)
-            out = Path(tmp) / lib.name
-            cmd = [os.environ.get("CC", "gcc"), *COMPILER_FLAGS, str(SOURCE),
-                   str(Path(tmp) / "sqp_functions.c"),
-                   f"-I{CASADI_DIR / 'include'}", f"-L{CASADI_DIR}", "-lhpipm", "-lblasfeo", "-lm",
-                   f"-Wl,-rpath,{CASADI_DIR}", "-o", str(out)]
+    with build_lock(lib):
+        if not (lib.exists() and layout_file.exists()):
             try:
-                subprocess.run(cmd, check=True, capture_output=True, text=True)
-            except (OSError, subprocess.CalledProcessError) as exc:
-                raise NativeSqpUnavailable(f"could not compile {SOURCE.name}: "
-                                           f"{getattr(exc, 'stderr', None) or exc}") from None
-            staged = Path(tmp) / layout_file.name
-            with open(staged, "wb") as fh:
-                np.savez(fh, **layout)
-            os.replace(staged, layout_file)
-            os.replace(out, lib)  # atomic: a reader sees no library or a whole one
-    log.info("compiled %s in %.1f s", lib.name, time.perf_counter() - t0)
+                compile_library(lib, functions, sources=(SOURCE,),
+                                args=(f"-I{CASADI_DIR / 'include'}", f"-L{CASADI_DIR}", "-lhpipm", "-lblasfeo", "-lm",
+                                      f"-Wl,-rpath,{CASADI_DIR}"))
+            except CompileError as exc:
+                raise NativeSqpUnavailable(f"could not compile {SOURCE.name}: {exc}") from None
+            save_arrays(layout_file, layout)  # a reader without the lock takes the library once both are there
     return lib, layout
 
 
