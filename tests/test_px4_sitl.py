@@ -261,6 +261,10 @@ def test_hil_paper_scenario_flies_on_five_px4_autopilots_in_lockstep(cli, tmp_pa
     assert manifest["clock"] == "lockstep"
     assert sorted(p["id"] for p in manifest["processes"] if p["role"] == "px4") == [1, 2, 3, 4, 5]
     assert_hil_paper_flight(_metrics(run_dir))
+    # every vehicle down and disarmed before the autopilots were stopped: the landing takes about 7 s of simulated
+    # time, 8.4-11.8 s of wall time here (px4.land_wall_timeout_s; 8 s, the bound before, cut such landings short)
+    plant_log = (run_dir / "logs" / "plant-0.log").read_text(errors="replace")
+    assert plant_log.count("landed and disarmed by a land command") == 5, plant_log[-3000:]
 
 
 def test_hil_edmpc_safe_keeps_every_vehicle_in_formation_on_five_px4_autopilots(cli, tmp_path: Path) -> None:
