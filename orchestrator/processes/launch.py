@@ -71,7 +71,8 @@ class LaunchOptions:
         external: processes started by hand that the orchestrator waits for instead of spawning
             (``("agent", 3)``, ...).
         ready_timeout_s: how long every process may take to become ready (s).
-        stop_timeout_s: how long processes may take to exit after the stop message before they are killed (s).
+        stop_timeout_s: how long processes may take to exit after the stop message before they are killed (s);
+            the plant gets its ``PlantConfig.stop_allowance_s`` more (the hil plant lands the vehicles first).
         stall_timeout_s: lockstep: how long the run may make no progress before it is declared failed (s).
         quiet: no live progress.
         px4_sitl: a PX4 SITL build folder: start one autopilot per vehicle from it (None: they run already).
