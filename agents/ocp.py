@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import hashlib
 import logging
 import time
@@ -141,16 +142,8 @@ class LocalOcp:
         self.n = cfg.horizon_steps
         self.airframe = airframe
         self.hover = np.full(NU, airframe.hover_thrust_n)
-        q = np.diag(cfg.q_diag)
-        p = np.diag(cfg.p_diag)
-        if cfg.terminal_weight == "riccati":
-            a, b = hover_linearisation(airframe, dt_s, rk4_substeps)
-            pf = riccati_terminal_weight(a, b, q, p)
-        else:
-            pf = q
-        self.terminal_weight = pf
-        self.problem = problem = _build(cfg, airframe, dt_s, rk4_substeps, pf)
-        self._solver = make_solver(cfg.solver, problem)
+        self.terminal_weight, self.problem = shared_problem(cfg, airframe, dt_s, rk4_substeps)
+        self._solver = make_solver(cfg.solver, self.problem)
         self._lam_x: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
 
@@ -254,7 +247,7 @@ class LocalOcp:
         )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # one object per build: hashed by identity (its SX graph has no equality)
 class StagedProblem:
     """The NLP of K_i(t_k) in stage-wise layout, with what the solvers need to know about its structure.
 
@@ -295,6 +288,25 @@ class StagedProblem:
         ix = self.index
         return (w[ix["states"]], w[ix["thrusts"]], float(w[ix["sigma"]].max()), w[ix["decay"]],
                 float(w[ix["terminal"]][0]))
+
+
+@functools.lru_cache(maxsize=16)
+def shared_problem(cfg: OcpConfig, airframe: Airframe, dt_s: float,
+                   rk4_substeps: int) -> tuple[np.ndarray, StagedProblem]:
+    """The terminal weight P_f and the stage-wise NLP of one OCP, built once per process and shared by every
+    :class:`LocalOcp` of the same configuration: the five agents of the paper's in-memory run have one OCP, and
+    a stress worker's runs use a few. Nothing writes to them after the build (their arrays are read-only; each
+    LocalOcp has its own solver). A build took 0.27 s (2026-12-23), the problem 0.09 s and P_f 0.03 s of it."""
+    q = np.diag(cfg.q_diag)
+    if cfg.terminal_weight == "riccati":
+        a, b = hover_linearisation(airframe, dt_s, rk4_substeps)
+        pf = riccati_terminal_weight(a, b, q, np.diag(cfg.p_diag))
+    else:
+        pf = q
+    pb = _build(cfg, airframe, dt_s, rk4_substeps, pf)
+    for arr in (pf, pb.lbw, pb.ubw, pb.lbg, pb.ubg, *pb.index.values()):
+        arr.flags.writeable = False
+    return pf, pb
 
 
 def _build(cfg: OcpConfig, airframe: Airframe, dt_s: float, rk4_substeps: int,

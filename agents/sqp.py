@@ -18,6 +18,7 @@ so that a cached build costs no graph of the Jacobian or the Hessian. It links t
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import inspect
 import logging
@@ -100,6 +101,7 @@ def _functions(pb) -> list[ca.Function]:  # noqa: ANN001 (agents.ocp.StagedProbl
     return [jac, hess, fg]
 
 
+@functools.lru_cache(maxsize=16)  # per problem object: the LocalOcps of one configuration share theirs
 def _key(pb) -> str:  # noqa: ANN001
     """The cache key of a problem's library and layout: everything they are made from.
 
