@@ -144,7 +144,8 @@ class Agent(Controller):
         if sc is None:
             return None, []
         own = (guess[0] if guess is not None else np.repeat(state[None, :], sc.steps + 1, axis=0))
-        own_pos = own[1:sc.steps + 1][:, list(POS)]
+        own_pos = (separation.deviated(sc, own, state, self.cfg.dt_s) if sc.own_deviation
+                   else own[1:sc.steps + 1][:, list(POS)])
         others = self._others(k)
         tracking = None
         if self.tracking is not None:  # e_i + e_j: the plans are kept apart, the vehicles fly off them

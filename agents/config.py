@@ -69,6 +69,11 @@ class SeparationConfig:
             is tilted by this × ẑ (up for the higher id of the pair, down for the lower; 0: never), so that an
             escape uses collective thrust, which acts at once, and not only a tilt of the attitude, which takes
             time (:func:`agents.separation.parameters`).
+        own_deviation: linearise about the own warm start moved by where the own vehicle is off it now (its
+            measured state minus the warm start's at k, :func:`agents.separation.deviated`), not about the warm
+            start alone: a vehicle pushed off its plan sees its own conflict at the first sample.
+        own_deviation_steps: the measured velocity deviation is carried on for this many steps, as
+            ``SensingConfig.extrapolate_steps`` carries a sensed one.
     """
 
     distance_m: float = 0.4
@@ -82,11 +87,13 @@ class SeparationConfig:
     radius_m: float = 3.0
     penalty: float = 1000.0
     vertical_tilt: float = 0.0
+    own_deviation: bool = False
+    own_deviation_steps: int = 2
 
     def __post_init__(self) -> None:
         check(self.distance_m > 0, "distance_m", f"must be positive, got {self.distance_m}")
         for name in ("margin_m", "age_growth_mps", "max_margin_m", "max_tracking_m", "penalty",
-                     "tracking_window_steps", "vertical_tilt"):
+                     "tracking_window_steps", "vertical_tilt", "own_deviation_steps"):
             check(getattr(self, name) >= 0, name, f"must be >= 0, got {getattr(self, name)}")
         check(self.max_margin_m >= self.margin_m, "max_margin_m",
               f"must be >= margin_m = {self.margin_m}, got {self.max_margin_m}")

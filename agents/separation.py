@@ -113,6 +113,25 @@ class TrackingErrors:
             seen.popleft()
 
 
+def deviation_shift(dp: np.ndarray, dv: np.ndarray, s: np.ndarray, carried_steps: int, dt_s: float) -> np.ndarray:
+    """(len(s), 3): where a vehicle found Δp, Δv off a plan at step k will be off it at k + s: Δp + Δv min(s,
+    ``carried_steps``) Δt. The velocity deviation is carried on for a few steps only: the vehicle's controller
+    corrects it once it re-plans."""
+    return dp + np.outer(np.minimum(s, carried_steps) * dt_s, dv)
+
+
+def deviated(cfg: SeparationConfig, own: np.ndarray, state: np.ndarray, dt_s: float) -> np.ndarray:
+    """The linearisation points of a solve with ``own_deviation``: the own warm start's positions at stages
+    1 … S moved by where the vehicle is off the warm start now (:func:`deviation_shift`; ``own`` (S + 1, 12)
+    from stage 0, ``state`` the measured ξ̄(k)). The warm start is the stored plan shifted (11): it starts where
+    the plan said the vehicle would be, not where a gust has pushed it, so without this a pushed vehicle sees
+    its conflict one solve late. The rows stay conservative about any point (module docstring)."""
+    dp = state[list(POS)] - own[0, list(POS)]
+    dv = state[list(VEL)] - own[0, list(VEL)]
+    s = np.arange(1, cfg.steps + 1)
+    return own[1:cfg.steps + 1][:, list(POS)] + deviation_shift(dp, dv, s, cfg.own_deviation_steps, dt_s)
+
+
 def sensed_plan(cfg: SensingConfig, plan: Plan, k: int, sensed: np.ndarray, dt_s: float, ahead_steps: int) -> Plan:
     """``plan`` (another agent's, held) corrected by its vehicle's sensed state ξ̄_j(k) (:class:`SensingConfig`):
     from step k on, its positions move by Δp + Δv min(s, ``extrapolate_steps``) Δt at step k + s and its
@@ -127,7 +146,7 @@ def sensed_plan(cfg: SensingConfig, plan: Plan, k: int, sensed: np.ndarray, dt_s
     dp = sensed[list(POS)] - states[i0, list(POS)]
     dv = sensed[list(VEL)] - states[i0, list(VEL)]
     s = np.arange(len(states) - i0)
-    states[i0:, list(POS)] += dp + np.outer(np.minimum(s, cfg.extrapolate_steps) * dt_s, dv)
+    states[i0:, list(POS)] += deviation_shift(dp, dv, s, cfg.extrapolate_steps, dt_s)
     states[i0:, list(VEL)] += np.outer(s < cfg.extrapolate_steps, dv)
     return dataclasses.replace(plan, states=states, frames=plan.frames[idx])
 

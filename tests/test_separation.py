@@ -128,6 +128,25 @@ def test_a_sensed_vehicle_moves_its_held_plan_by_where_it_is_now() -> None:
     assert sep.sensed_plan(cfg, plan, 9, sensed, 0.2, 10) is plan  # a plan from after k: as it is
 
 
+def test_own_deviation_moves_the_linearisation_points_by_where_the_vehicle_is_off_its_warm_start() -> None:
+    cfg = dataclasses.replace(CFG, own_deviation=True, own_deviation_steps=2)
+    own = np.zeros((cfg.steps + 1, 12))
+    own[:, [0, 2, 4]] = _line(np.zeros(3), np.array([-1.0, 0.0, 0.0]), cfg.steps + 1)  # the warm start: -x at 1 m/s
+    own[:, 1] = -1.0
+    state = own[0].copy()
+    state[[0, 2, 4]] = [0.06, 0.0, -0.02]  # a gust pushed the vehicle 6 cm back and 2 cm down
+    state[1] = -0.4  # and braked it to 0.4 m/s
+    moved = sep.deviated(cfg, own, state, 0.2)
+    carried = np.minimum(np.arange(1, cfg.steps + 1), 2) * 0.2 * 0.6  # +0.6 m/s carried on for 2 steps
+    expected = own[1:, [0, 2, 4]] + np.column_stack([0.06 + carried, np.zeros(cfg.steps), np.full(cfg.steps, -0.02)])
+    np.testing.assert_allclose(moved, expected, atol=1e-12)
+    np.testing.assert_allclose(sep.deviated(cfg, own, own[0], 0.2), own[1:, [0, 2, 4]])  # on its plan: as is
+    # the conflict becomes visible: a plan 0.45 m behind the warm start is 0.45 - 0.06 - 0.24 = 0.15 m away at s = 2
+    q = own[1:, [0, 2, 4]] + np.array([0.45, 0.0, -0.02])
+    assert np.min(np.linalg.norm(own[1:, [0, 2, 4]] - q, axis=1)) > cfg.distance_m
+    assert np.linalg.norm(moved[1] - q[1]) == pytest.approx(0.15)
+
+
 @pytest.fixture(scope="module")
 def ocp() -> LocalOcp:
     solver = SolverConfig(name="sqp-hpipm", max_iter=50, jit=False)
@@ -234,6 +253,7 @@ def test_edmpc_safe_switches_on_every_part_and_the_other_presets_none() -> None:
     sensed = resolve(load_scenario("paper", controller="edmpc-sensed")).agents[0]
     assert sensed.sensing is not None and sensed.ocp.separation is not None
     assert sensed.ocp.separation.vertical_tilt == 1.0 and sensed.safety_in == leader.safety_in
+    assert sensed.ocp.separation.own_deviation and not leader.ocp.separation.own_deviation
     assert dataclasses.replace(sensed, sensing=None, ocp=leader.ocp, controller="edmpc-safe") == leader  # the rest
     links = {(link.src, link.dst) for link in r.network.links}
     assert len(links) == 20 and set(r.info.links) == links  # listed and recorded like the formation links
@@ -266,6 +286,8 @@ def test_each_part_is_its_own_switch_and_a_scenario_can_name_the_safety_links() 
     ("safety.sensing.radius_m=0", "safety.sensing.radius_m"),
     ("controllers.edmpc-safe.vertical_tilt=-1.0", "controllers.edmpc-safe.vertical_tilt"),
     ("safety.sensing.extrapolate_steps=-1", "safety.sensing.extrapolate_steps"),
+    ("safety.separation.own_deviation_steps=-1", "safety.separation.own_deviation_steps"),
+    ("controllers.edmpc-safe.own_deviation=2", "controllers.edmpc-safe.own_deviation"),
 ])
 def test_bad_safety_values_name_the_field(assignment: str, field: str) -> None:
     with pytest.raises(ConfigError) as exc:
@@ -293,7 +315,9 @@ def test_the_fly_in_keeps_clear_with_edmpc_safe_and_not_without() -> None:
 def test_sensing_and_the_vertical_escape_keep_the_gust_further_apart_than_either_alone() -> None:
     """edmpc-sensed on paper-gust to 33 s (the gust on the leader at 30-31 s; docs/safety.md has the whole runs):
     without sensing follower 3 learns of the gust one delay late; sensing alone escapes sideways, behind the
-    attitude's turn; with both, the closest approach is past 0.3 m and the formation within 0.8 m."""
+    attitude's turn; with both, the closest approach is past 0.3 m and the formation within 0.8 m. With the
+    leader's rows also linearised where the gust has pushed it (``own_deviation``, the preset's default), the
+    leader dives clear at once: no near miss, and the followers, one delay behind its dive, pay in distance."""
     from orchestrator.processes.harness import run_in_memory
     from orchestrator.results.metrics import compute_metrics
 
@@ -301,11 +325,17 @@ def test_sensing_and_the_vertical_escape_keep_the_gust_further_apart_than_either
         sc = load_scenario("paper-gust", sets, controller="edmpc-sensed", duration_s=33.0)
         return compute_metrics(run_in_memory(resolve(sc)))
 
-    both = run()
-    unsensed = run("controllers.edmpc-sensed.sensing=false")
-    untilted = run("controllers.edmpc-sensed.vertical_tilt=0")
-    figures = [(m["min_separation_m"], m["formation"]["distance_error_max_m"]) for m in (both, unsensed, untilted)]
-    assert both["min_separation_m"] > 0.3 and both["formation"]["distance_error_max_m"] <= 0.8, figures
+    at_plan = "controllers.edmpc-sensed.own_deviation=false"
+    deviated = run()
+    both = run(at_plan)
+    unsensed = run(at_plan, "controllers.edmpc-sensed.sensing=false")
+    untilted = run(at_plan, "controllers.edmpc-sensed.vertical_tilt=0")
+    figures = [(m["min_separation_m"], m["near_misses"], m["formation"]["distance_error_max_m"])
+               for m in (deviated, both, unsensed, untilted)]
+    assert deviated["near_misses"] == 0 and deviated["min_separation_m"] >= 0.4, figures
+    assert deviated["formation"]["distance_error_max_m"] > 0.8, figures  # the price, in docs/safety.md
+    assert both["min_separation_m"] > 0.3 and both["near_misses"] > 0, figures
+    assert both["formation"]["distance_error_max_m"] <= 0.8, figures
     assert unsensed["min_separation_m"] < 0.25 and untilted["formation"]["distance_error_max_m"] > 1.0, figures
 
 

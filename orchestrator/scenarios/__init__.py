@@ -234,6 +234,8 @@ class ControllerPreset:
         braking: fly the braking manoeuvre while the solve leaves a conflict (mode ``braking``).
         sensing: sense the vehicles nearby and correct their held plans by where they are (``safety.sensing``).
         vertical_tilt: the separation rows' ``vertical_tilt`` for this preset (None: ``safety.separation``'s).
+        own_deviation: the separation rows' ``own_deviation`` for this preset (None: ``safety.separation``'s):
+            linearise them about the warm start moved by where the own vehicle is off it now.
     """
 
     kind: str = "edmpc"
@@ -253,6 +255,7 @@ class ControllerPreset:
     braking: bool = False
     sensing: bool = False
     vertical_tilt: float | None = None
+    own_deviation: bool | None = None
 
     def __post_init__(self) -> None:
         check(self.vertical_tilt is None or self.vertical_tilt >= 0, "vertical_tilt",
@@ -530,6 +533,8 @@ def resolve(sc: Scenario) -> Resolved:
         separation = dataclasses.replace(sc.safety.separation, distance_m=sc.collision_distance_m)
         if preset.vertical_tilt is not None:
             separation = dataclasses.replace(separation, vertical_tilt=preset.vertical_tilt)
+        if preset.own_deviation is not None:
+            separation = dataclasses.replace(separation, own_deviation=preset.own_deviation)
         ocp = _within("safety", lambda: dataclasses.replace(ocp, separation=separation))
     defence = dataclasses.replace(sc.safety.defence, distance_m=sc.collision_distance_m,
                                   conflict_trigger=preset.conflict_trigger, braking=preset.braking) \
