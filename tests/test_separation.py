@@ -333,7 +333,7 @@ def test_sensing_and_the_vertical_escape_keep_the_gust_further_apart_than_either
     figures = [(m["min_separation_m"], m["near_misses"], m["formation"]["distance_error_max_m"])
                for m in (deviated, both, unsensed, untilted)]
     assert deviated["near_misses"] == 0 and deviated["min_separation_m"] >= 0.4, figures
-    assert deviated["formation"]["distance_error_max_m"] > 0.8, figures  # the price, in docs/safety.md
+    assert deviated["formation"]["distance_error_max_m"] < 1.5, figures  # its price (1.20 m at 60 s, docs/safety.md)
     assert both["min_separation_m"] > 0.3 and both["near_misses"] > 0, figures
     assert both["formation"]["distance_error_max_m"] <= 0.8, figures
     assert unsensed["min_separation_m"] < 0.25 and untilted["formation"]["distance_error_max_m"] > 1.0, figures
