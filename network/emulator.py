@@ -20,6 +20,7 @@ from typing import Literal
 
 import numpy as np
 
+from common.state import POS
 from network import wire
 from network.bus import Bus, KeySpace
 from network.profiles import parse_profile
@@ -35,11 +36,15 @@ class LinkSpec:
 
     Attributes:
         src: sender id. dst: receiver id. profile: ``LAW[+PART...]`` (``network.profiles``).
+        range_m: the link carries a plan only while src and dst are within this distance when it is sent, as
+            their broadcasts place them (m; 0: every plan, the link is fixed). A plan out of range is not put on
+            the link (counted as ``out_of_range``), and the link's random streams draw only for those it carries.
     """
 
     src: int
     dst: int
     profile: str
+    range_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -63,6 +68,11 @@ class NetworkConfig:
     realtime_factor: float = 1.0
 
 
+def _at(k: int, positions: np.ndarray, step: int) -> np.ndarray:
+    """Where a plan made at step k with these positions places its sender at ``step`` (held past its ends)."""
+    return positions[min(max(step - k, 0), len(positions) - 1)]
+
+
 class NetworkNode:
     """The emulator's event handlers over a :class:`Bus`; the process shell only pumps the bus."""
 
@@ -78,6 +88,14 @@ class NetworkNode:
         self.senders = sorted({link.src for link in cfg.links})
         self.rejected = 0
         self._plans: dict[tuple[int, int], bytes] = {}  # (src, seq) -> encoded plan, until delivered or dropped
+        # links with a range: where each agent's broadcasts place it (its newest plan), and each plan's positions
+        self._ranges: dict[int, list[tuple[int, float]]] = {}  # src -> [(dst, range_m)] of its ranged links
+        for link in cfg.links:
+            if link.range_m > 0:
+                self._ranges.setdefault(link.src, []).append((link.dst, link.range_m))
+        self._newest: dict[int, tuple[int, int, np.ndarray]] = {}  # agent -> (seq, k, (n, 3) positions)
+        self._placed: dict[tuple[int, int], tuple[int, np.ndarray]] = {}  # (src, seq) -> (k, (n, 3) positions)
+        self.out_of_range = 0
         self._outstanding: dict[tuple[int, int], int] = {}  # (src, seq) -> deliveries still scheduled
         self._ticks: dict[int, dict[int, int]] = {}  # lockstep: step k -> sender -> seq broadcast at k − 1 (−1)
         self._record_seq = itertools.count()
@@ -98,6 +116,8 @@ class NetworkNode:
             log.debug("rejected on %s: %s", key, exc)
             return
         self._plans[(msg.id, msg.seq)] = payload
+        if self._ranges:
+            self._place(msg)
         if self.cfg.clock == "lockstep":
             self._advance()
         else:
@@ -137,10 +157,29 @@ class NetworkNode:
         msg = wire.DeliveriesMessage(id=0, seq=k, k=k, delivered=np.array(delivered, dtype=np.int64).reshape(-1, 3))
         self.bus.publish(self.keys.deliveries(), wire.encode(msg))
 
+    def _place(self, msg: wire.PlanMessage) -> None:
+        positions = msg.states[:, list(POS)]
+        self._placed[(msg.id, msg.seq)] = (msg.k, positions)
+        if msg.id not in self._newest or self._newest[msg.id][0] < msg.seq:
+            self._newest[msg.id] = (msg.seq, msg.k, positions)
+
+    def _out_of_range(self, src: int, seq: int, sent_step: int) -> set[int]:
+        """The receivers of src's plan (src, seq) on ranged links that are too far from src at ``sent_step``:
+        src where this plan places it, dst where its newest plan does (a receiver not yet heard of is in range)."""
+        placed = self._placed.pop((src, seq), None)
+        if placed is None or src not in self._ranges:
+            return set()
+        here = _at(*placed, sent_step)
+        far = {dst for dst, range_m in self._ranges[src] if dst in self._newest
+               and float(np.linalg.norm(here - _at(*self._newest[dst][1:], sent_step))) > range_m}
+        self.out_of_range += len(far)
+        return far
+
     def _schedule(self, src: int, seq: int, sent_step: int) -> list[LinkRecord]:
         """Hand a plan to the scheduler; drops are recorded at once, deliveries are kept for later."""
         scheduled = []
-        for rec in self.scheduler.submit(src, seq, sent_step):
+        skip = self._out_of_range(src, seq, sent_step) if self._ranges else set()
+        for rec in self.scheduler.submit(src, seq, sent_step, skip):
             if rec.delivered_step is None:
                 self._publish_record(rec.src, rec.dst, rec.seq, rec.sent_step, -1, 0.0)
             else:
@@ -192,7 +231,7 @@ class NetworkNode:
         return wire.StatusMessage(
             id=0, seq=0, k=self._step, role="network", state="done",
             # link messages scheduled but not delivered when the run ended: counted as sent, not in messages.csv
-            counters={"rejected": self.rejected,
+            counters={"rejected": self.rejected, "out_of_range": self.out_of_range,
                       "in_flight": self.scheduler.pending() if self.cfg.clock == "lockstep" else len(self._timers)},
         )
 

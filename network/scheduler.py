@@ -14,7 +14,7 @@ wall-clock order holds too (across steps it holds while the jitter stays below o
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Collection, Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -150,11 +150,15 @@ class DelayScheduler:
         """Number of messages in flight (scheduled, not yet returned by :meth:`due`)."""
         return self._pending
 
-    def submit(self, src: int, seq: int, sent_step: int) -> list[LinkRecord]:
+    def submit(self, src: int, seq: int, sent_step: int, skip: Collection[int] = ()) -> list[LinkRecord]:
         """Schedule a plan broadcast by ``src`` at ``sent_step`` on each of its out-links (loss, then delay).
 
+        Args:
+            skip: receivers whose link does not carry this plan (out of range): nothing is drawn for them.
+
         Returns:
-            One record per out-neighbour of ``src`` in increasing receiver id (empty for a node without any).
+            One record per out-neighbour of ``src`` but ``skip``, in increasing receiver id (empty for a node
+            without any).
 
         Raises:
             ValueError: if ``sent_step`` is not an integer ≥ 0.
@@ -163,6 +167,8 @@ class DelayScheduler:
             raise ValueError(f"sent_step: expected a step ≥ 0, got {sent_step!r}")
         out = []
         for dst in self._out.get(src, ()):
+            if dst in skip:
+                continue
             sampler = self._samplers[(src, dst)]
             lost = sampler.draw_lost()
             # a partitioned message draws its delay all the same: the link's later draws do not see the outage

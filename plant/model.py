@@ -20,12 +20,9 @@ import casadi as ca
 import numpy as np
 
 from common.config import ConfigError, build, check, parse_toml
+from common.state import ANG, NX, POS, VEL  # noqa: F401  (the state layout, re-exported for the physics' users)
 
-NX = 12
 NU = 4
-POS = (0, 2, 4)  # indices of x, y, z in ξ
-VEL = (1, 3, 5)  # indices of ẋ, ẏ, ż in ξ
-ANG = (6, 8, 10)  # φ, θ, ψ
 
 
 @dataclass(frozen=True)

@@ -101,3 +101,37 @@ def test_a_late_receiver_holds_a_plan_due_at_k_until_it_steps_k() -> None:
     assert [c.k for c in early] == [c.k for c in in_order] == [0, 1]
     for a, b in zip(early, in_order, strict=True):
         assert np.array_equal(a.thrust, b.thrust) and a.reason == b.reason
+
+
+def _placed_plan(sender: int, seq: int, k: int, position: tuple[float, float, float]) -> bytes:
+    states = np.zeros((30, 12))
+    states[:, [0, 2, 4]] = position
+    return wire.encode(wire.PlanMessage(id=sender, seq=seq, k=k, states=states,
+                                        frames=np.repeat(np.eye(3)[None], 30, axis=0), genuine=26))
+
+
+def test_a_ranged_safety_link_carries_a_plan_only_while_its_agents_are_within_range() -> None:
+    """Agents 1 (leader) and 5: 1 -> 5 is a safety link (not a formation edge), ranged at 3 m; 1 -> 2 a formation
+    edge, never ranged. Where their broadcasts place them decides, at the step each plan is sent."""
+    resolved = resolve(load_scenario("paper", ("safety.range_m=3.0",), controller="edmpc-safe",
+                                     delay_profile="none", duration_s=2.0))
+    assert {(link.src, link.dst): link.range_m for link in resolved.network.links}[(1, 5)] == 3.0
+    bus, keys = InMemoryBus(), KeySpace("ranged")
+    node = NetworkNode(resolved.network, bus, keys)
+
+    def step(k: int, plans: dict[int, tuple[float, float, float]]) -> None:
+        for src, position in plans.items():
+            bus.publish(keys.tx(src), _placed_plan(src, k + 1, k, position))
+        for src in node.senders:
+            bus.publish(keys.ctrl(src), _control(src, k, plan_seq=k + 1 if src in plans else -1))
+        bus.pump()
+
+    step(0, {1: (0.0, 0.0, 0.0)})  # 5 not heard of yet: in range
+    step(1, {5: (0.0, 5.0, 0.0)})  # 5 says it is 5 m away
+    step(2, {1: (0.0, 0.0, 0.0)})  # out of range for 5, not for 2 (a formation edge)
+    step(3, {5: (0.0, 2.0, 0.0), 1: (0.0, 0.0, 0.0)})  # both broadcast at step 3: 2 m apart
+    step(4, {})
+    assert bus.counts[keys.rx(5, 1)] == 2  # the plans of steps 0 and 3, not that of step 2
+    assert bus.counts[keys.rx(2, 1)] == 3  # every plan on the formation edge
+    assert bus.counts[keys.rx(1, 5)] == 1  # 5's plan of step 1 (5 m from where 1's plan placed 1) was not carried
+    assert node.status().counters["out_of_range"] == 2

@@ -287,6 +287,7 @@ def test_each_part_is_its_own_switch_and_a_scenario_can_name_the_safety_links() 
     ("controllers.edmpc-safe.vertical_tilt=-1.0", "controllers.edmpc-safe.vertical_tilt"),
     ("safety.sensing.extrapolate_steps=-1", "safety.sensing.extrapolate_steps"),
     ("safety.separation.own_deviation_steps=-1", "safety.separation.own_deviation_steps"),
+    ("safety.range_m=-1.0", "safety.range_m"),
     ("controllers.edmpc-safe.own_deviation=2", "controllers.edmpc-safe.own_deviation"),
 ])
 def test_bad_safety_values_name_the_field(assignment: str, field: str) -> None:

@@ -222,6 +222,7 @@ def network_metrics(rec: Recording, agents_total: dict[str, Any]) -> dict[str, A
         "in_flight": in_flight,
         "delivered": int(delays.size),
         "dropped": len(records) - int(delays.size),
+        "out_of_range": rec.counter("network", 0, "out_of_range"),  # plans a ranged safety link did not carry
         "rejected": agents_total["rejected"] + sum(rec.counter(r, 0, "rejected") for r in others),
         "discarded": agents_total["discarded"] + sum(rec.counter(r, 0, "discarded") for r in others),
         "delay_steps": _int_stats(delays, "mean", np.mean),

@@ -196,6 +196,8 @@ class SafetySection:
             pairs listed in ``edges``. A pair that is a formation edge already is not doubled.
         edges: safety links [src, dst] (``graph = "edges"``): dst hears src's plans, through the same emulated
             network and delay profile as the formation links (``network.links`` may name them).
+        range_m: a safety link carries a plan only while its two agents are within this distance when it is
+            sent, as their broadcasts place them (m; 0: always). The formation links are not ranged.
         separation: the separation constraints' parameters (``distance_m`` is the scenario's
             ``collision_distance_m``).
         defence: the last line of defence's parameters (``distance_m`` is ``collision_distance_m``).
@@ -204,9 +206,13 @@ class SafetySection:
 
     graph: Literal["all", "edges"] = "all"
     edges: tuple[tuple[int, int], ...] = ()
+    range_m: float = 0.0
     separation: SeparationConfig = field(default_factory=SeparationConfig)
     defence: DefenceConfig = field(default_factory=DefenceConfig)
     sensing: SensingConfig = field(default_factory=SensingConfig)
+
+    def __post_init__(self) -> None:
+        check(self.range_m >= 0, "range_m", f"must be >= 0, got {self.range_m}")
 
 
 @dataclass(frozen=True)
@@ -516,8 +522,9 @@ def resolve(sc: Scenario) -> Resolved:
     airframe = load_airframe(sc.airframe)
     overrides = {(o.src, o.dst): o.profile for o in sc.network.links}
     safety = safety_edges(sc) if preset.safety_graph else ()  # issue 20: beside the formation graph
-    links = tuple(LinkSpec(src, dst, overrides.get((src, dst), sc.network.profile))
-                  for src, dst in (*sc.topology.edges, *safety))
+    links = (*(LinkSpec(src, dst, overrides.get((src, dst), sc.network.profile)) for src, dst in sc.topology.edges),
+             *(LinkSpec(src, dst, overrides.get((src, dst), sc.network.profile), sc.safety.range_m)
+               for src, dst in safety))
     tau_max = max((parse_profile(link.profile).bounds()[1] for link in links), default=1)
     trigger = _within("trigger", lambda: TriggerConfig(kind=preset.trigger, measured=preset.measured_level,
                                                        **to_mapping(sc.trigger)))
