@@ -159,7 +159,8 @@ class NetworkNode:
 
     def _place(self, msg: wire.PlanMessage) -> None:
         positions = msg.states[:, list(POS)]
-        self._placed[(msg.id, msg.seq)] = (msg.k, positions)
+        if msg.id in self._ranges:  # only a sender on a ranged link needs each of its plans placed
+            self._placed[(msg.id, msg.seq)] = (msg.k, positions)
         if msg.id not in self._newest or self._newest[msg.id][0] < msg.seq:
             self._newest[msg.id] = (msg.seq, msg.k, positions)
 
@@ -167,7 +168,7 @@ class NetworkNode:
         """The receivers of src's plan (src, seq) on ranged links that are too far from src at ``sent_step``:
         src where this plan places it, dst where its newest plan does (a receiver not yet heard of is in range)."""
         placed = self._placed.pop((src, seq), None)
-        if placed is None or src not in self._ranges:
+        if placed is None:
             return set()
         here = _at(*placed, sent_step)
         far = {dst for dst, range_m in self._ranges[src] if dst in self._newest
@@ -178,8 +179,7 @@ class NetworkNode:
     def _schedule(self, src: int, seq: int, sent_step: int) -> list[LinkRecord]:
         """Hand a plan to the scheduler; drops are recorded at once, deliveries are kept for later."""
         scheduled = []
-        skip = self._out_of_range(src, seq, sent_step) if self._ranges else set()
-        for rec in self.scheduler.submit(src, seq, sent_step, skip):
+        for rec in self.scheduler.submit(src, seq, sent_step, self._out_of_range(src, seq, sent_step)):
             if rec.delivered_step is None:
                 self._publish_record(rec.src, rec.dst, rec.seq, rec.sent_step, -1, 0.0)
             else:

@@ -522,9 +522,9 @@ def resolve(sc: Scenario) -> Resolved:
     airframe = load_airframe(sc.airframe)
     overrides = {(o.src, o.dst): o.profile for o in sc.network.links}
     safety = safety_edges(sc) if preset.safety_graph else ()  # issue 20: beside the formation graph
-    links = (*(LinkSpec(src, dst, overrides.get((src, dst), sc.network.profile)) for src, dst in sc.topology.edges),
-             *(LinkSpec(src, dst, overrides.get((src, dst), sc.network.profile), sc.safety.range_m)
-               for src, dst in safety))
+    links = tuple(LinkSpec(src, dst, overrides.get((src, dst), sc.network.profile),
+                           sc.safety.range_m if (src, dst) in safety else 0.0)  # formation links: never ranged
+                  for src, dst in (*sc.topology.edges, *safety))
     tau_max = max((parse_profile(link.profile).bounds()[1] for link in links), default=1)
     trigger = _within("trigger", lambda: TriggerConfig(kind=preset.trigger, measured=preset.measured_level,
                                                        **to_mapping(sc.trigger)))
