@@ -164,6 +164,7 @@ class DefenceConfig:
 
 
 SolverName = Literal["ipopt", "fatrop", "sqp-native", "sqp-hpipm", "sqp-osqp", "sqp-qrqp"]
+HpipmChoice = Literal["auto", "wheel"]  # agents.hpipm.select
 
 
 @dataclass(frozen=True)
@@ -208,6 +209,11 @@ class SolverConfig:
             (the agent's first plan: there is no plan to shift) runs to its end, the plant counting the late
             steps as deadline misses. Lockstep runs solve without one: their time is simulated, and their results
             must not depend on the machine.
+        hpipm: ``sqp-native`` only: which hpipm and BLASFEO its library links (:mod:`agents.hpipm`): ``auto``
+            their Haswell build where ``python -m orchestrator hpipm --install`` has installed it and the CPU has
+            AVX2 and FMA (its QPs about twice as fast), else casadi's wheel's; ``wheel`` always casadi's. Both
+            give the same iterations; the figures agree to about 1e-6 m (float rounding), so the golden files
+            are made with ``wheel``.
     """
 
     name: SolverName = "ipopt"
@@ -221,6 +227,7 @@ class SolverConfig:
     line_search: bool = True
     line_search_trials: int = 3
     budget_s: float | None = None
+    hpipm: HpipmChoice = "auto"
 
     def __post_init__(self) -> None:
         check(self.max_iter >= 1, "max_iter", f"must be >= 1, got {self.max_iter}")

@@ -12,7 +12,8 @@ The library is built with gcc and cached like the compiled Jacobian (:mod:`agent
 NLP, the casadi version, the sources and the flags, with the problem's stage layout beside it (``sqp-<key>.npz``),
 so that a cached build costs no graph of the Jacobian or the Hessian. It links the ``libhpipm`` and
 ``libblasfeo`` of casadi's own wheel (its BLASFEO is the generic, portable build: hpipm there takes about
-0.14 ms an interior-point iteration on this QP, docs/speed.md).
+0.14 ms an interior-point iteration on this QP, docs/speed.md), or, where a user has installed it and the CPU
+runs it, their Haswell build (:mod:`agents.hpipm`, ``ocp.solver.hpipm``).
 """
 
 from __future__ import annotations
@@ -28,13 +29,14 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from agents import build
+from agents import build, hpipm
 from agents.build import COMPILER_FLAGS, CompileError, build_lock, cache_dir, compile_library, save_arrays
+from agents.config import HpipmChoice
+from agents.hpipm import HpipmBuild, Library
 
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("sqp_native.c")
-CASADI_DIR = Path(ca.__file__).parent
 
 # sqp_native.c's return codes, as the statuses of casadi's sqpmethod (NlpSolver reads them the same way)
 STATUS = {
@@ -102,8 +104,9 @@ def _functions(pb) -> list[ca.Function]:  # noqa: ANN001 (agents.ocp.StagedProbl
 
 
 @functools.lru_cache(maxsize=16)  # per problem object: the LocalOcps of one configuration share theirs
-def _key(pb) -> str:  # noqa: ANN001
-    """The cache key of a problem's library and layout: everything they are made from.
+def _key(pb, hp: HpipmBuild) -> str:  # noqa: ANN001
+    """The cache key of a problem's library and layout: everything they are made from (``hp``: the hpipm it
+    links).
 
     The Jacobian and the Hessian are derived from (f, g) and the equality rows by this module and
     ``gauss_newton_hessian``, so (f, g) is hashed, not them: serialising those graphs took 0.46 s an agent, and
@@ -115,12 +118,12 @@ def _key(pb) -> str:  # noqa: ANN001
     finite = b"".join(np.isfinite(np.asarray(v, dtype=float)).tobytes() for v in (pb.lbw, pb.ubw, pb.lbg, pb.ubg))
     digest = hashlib.sha256("|".join([fg.serialize(), ca.__version__, SOURCE.read_text(),
                                       Path(__file__).read_text(), Path(build.__file__).read_text(),
-                                      inspect.getsource(gauss_newton_hessian), structure,
-                                      *COMPILER_FLAGS]).encode() + finite)
+                                      inspect.getsource(gauss_newton_hessian), structure, repr(hp),
+                                      Path(hpipm.__file__).read_text(), *COMPILER_FLAGS]).encode() + finite)
     return digest.hexdigest()[:20]
 
 
-def _library(pb, key: str) -> tuple[Path, dict[str, np.ndarray]]:  # noqa: ANN001
+def _library(pb, key: str, hp: HpipmBuild) -> tuple[Path, dict[str, np.ndarray]]:  # noqa: ANN001
     """The compiled library of ``pb`` and its stage layout, from the cache or built now (under a lock).
 
     Raises:
@@ -137,9 +140,7 @@ def _library(pb, key: str) -> tuple[Path, dict[str, np.ndarray]]:  # noqa: ANN00
     with build_lock(lib):
         if not (lib.exists() and layout_file.exists()):
             try:
-                compile_library(lib, functions, sources=(SOURCE,),
-                                args=(f"-I{CASADI_DIR / 'include'}", f"-L{CASADI_DIR}", "-lhpipm", "-lblasfeo", "-lm",
-                                      f"-Wl,-rpath,{CASADI_DIR}"))
+                compile_library(lib, functions, sources=(SOURCE,), args=hp.compile_args())
             except CompileError as exc:
                 raise NativeSqpUnavailable(f"could not compile {SOURCE.name}: {exc}") from None
             save_arrays(layout_file, layout)  # a reader without the lock takes the library once both are there
@@ -263,22 +264,26 @@ class NativeSqp:
         ValueError: the problem is not stage-wise as hpipm needs it (a Jacobian or Hessian entry across stages).
     """
 
-    def __init__(self, pb, tol_pr: float, tol_du: float) -> None:  # noqa: ANN001 (StagedProblem)
+    def __init__(self, pb, tol_pr: float, tol_du: float, hpipm_choice: HpipmChoice = "auto"  # noqa: ANN001
+                 ) -> None:
+        """``hpipm_choice``: ``ocp.solver.hpipm`` (:func:`agents.hpipm.select`)."""
         self.tol_pr, self.tol_du = tol_pr, tol_du
-        lib, layout = _library(pb, _key(pb))
+        self.build, why = hpipm.select(hpipm_choice)
+        log.debug("sqp-native on the %s hpipm (%s)", self.build.name, why)
+        lib, layout = _library(pb, _key(pb, self.build), self.build)
         self._keep: list[np.ndarray] = []
         self._problem = self._struct(pb, layout)
         try:
-            self._lib = ctypes.CDLL(str(lib))
+            self._lib = Library(lib, self.build.isolated)
+            self._new = self._lib.function("sqp_new", ctypes.c_void_p,
+                                           [ctypes.POINTER(_Problem), _I, _I, _D, _D, _D, _D])
+            self._solve = self._lib.function("sqp_solve", _I,
+                                             [ctypes.c_void_p, _PD, _PD, _PD, _PD, _I, _I, _D, _D, _D, _PD, _PI])
+            self._free = self._lib.function("sqp_free", None, [ctypes.c_void_p])
         except OSError as exc:
             raise NativeSqpUnavailable(str(exc)) from None
-        self._lib.sqp_new.restype = ctypes.c_void_p
-        self._lib.sqp_new.argtypes = [ctypes.POINTER(_Problem), _I, _I, _D, _D, _D, _D]
-        self._lib.sqp_solve.restype = _I
-        self._lib.sqp_solve.argtypes = [ctypes.c_void_p, _PD, _PD, _PD, _PD, _I, _I, _D, _D, _D, _PD, _PI]
-        self._lib.sqp_free.argtypes = [ctypes.c_void_p]
         # hpipm in speed mode with casadi's residual tolerances of sqp-hpipm (agents.ocp.solver_options)
-        self._handle = self._lib.sqp_new(ctypes.byref(self._problem), 1, 50, 1e-5, 1e-6, 1e-5, 1e-5)
+        self._handle = self._new(ctypes.byref(self._problem), 1, 50, 1e-5, 1e-6, 1e-5, 1e-5)
         if not self._handle:
             raise NativeSqpUnavailable("sqp_new failed")
         nw, nr = len(pb.lbw), len(pb.lbg)
@@ -289,7 +294,7 @@ class NativeSqp:
     def __del__(self) -> None:
         handle = getattr(self, "_handle", None)
         if handle:
-            self._lib.sqp_free(handle)
+            self._free(handle)
             self._handle = None
 
     def _pointer(self, values: np.ndarray, dtype: type, ctype: type):  # noqa: ANN202
@@ -323,10 +328,10 @@ class NativeSqp:
         else:
             self._lam_x[:], self._lam_g[:] = lam
         pd = _PD
-        code = self._lib.sqp_solve(self._handle, self._w.ctypes.data_as(pd), self._p.ctypes.data_as(pd),
-                                   self._lam_x.ctypes.data_as(pd), self._lam_g.ctypes.data_as(pd), max_iter,
-                                   line_search_trials, self.tol_pr, self.tol_du, deadline,
-                                   self._g.ctypes.data_as(pd), self._info.ctypes.data_as(_PI))
+        code = self._solve(self._handle, self._w.ctypes.data_as(pd), self._p.ctypes.data_as(pd),
+                           self._lam_x.ctypes.data_as(pd), self._lam_g.ctypes.data_as(pd), max_iter,
+                           line_search_trials, self.tol_pr, self.tol_du, deadline, self._g.ctypes.data_as(pd),
+                           self._info.ctypes.data_as(_PI))
         status = STATUS.get(code, f"status {code}")
         if code == 4:
             status = f"QP_Failed (hpipm status {int(self._info[2])})"

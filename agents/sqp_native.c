@@ -117,7 +117,12 @@ void *sqp_new(const problem *pb, int mode, int qp_iter_max, double res_g, double
     int *ns = calloc(N + 1, sizeof(int));
     s->mem[0] = malloc(d_ocp_qp_dim_memsize(N));
     d_ocp_qp_dim_create(N, &s->dim, s->mem[0]);
+#ifdef HPIPM_SPLIT_SOFT_DIMS /* the older interface (acados' hpipm): soft bounds split by kind, none used */
+    d_ocp_qp_dim_set_all((int *)pb->nx, (int *)pb->nu, (int *)pb->nbx, (int *)pb->nbu, (int *)pb->ng, ns, ns, ns,
+                         &s->dim);
+#else
     d_ocp_qp_dim_set_all((int *)pb->nx, (int *)pb->nu, (int *)pb->nbx, (int *)pb->nbu, (int *)pb->ng, ns, &s->dim);
+#endif
     free(ns);
     s->mem[1] = malloc(d_ocp_qp_memsize(&s->dim));
     d_ocp_qp_create(&s->dim, &s->qp, s->mem[1]);
@@ -270,9 +275,14 @@ static int solve_qp(sqp *s, const double *w) {
         s->lgv[i] = finite_or_zero(pb->lbg[r]) - s->g[r];
         s->ugv[i] = finite_or_zero(pb->ubg[r]) - s->g[r];
     }
+#ifdef HPIPM_SPLIT_SOFT_DIMS /* no idxs_rev */
+    d_ocp_qp_set_all(s->A, s->B, s->b, s->Q, s->S, s->R, s->q, s->r, s->idxbxs, s->lbx, s->ubx, s->idxbus, s->lbu,
+                     s->ubu, s->C, s->D, s->lg, s->ug, s->dz, s->dz, s->dz, s->dz, s->di, s->dz, s->dz, &s->qp);
+#else
     d_ocp_qp_set_all(s->A, s->B, s->b, s->Q, s->S, s->R, s->q, s->r, s->idxbxs, s->lbx, s->ubx, s->idxbus, s->lbu,
                      s->ubu, s->C, s->D, s->lg, s->ug, s->dz, s->dz, s->dz, s->dz, s->di, s->di, s->dz, s->dz,
                      &s->qp);
+#endif
     for (int k = 0; k <= N; k++) { /* the infinite sides of the boxes and rows do not count */
         if (pb->nbx[k]) { d_ocp_qp_set_lbx_mask(k, s->lbx_mask[k], &s->qp); d_ocp_qp_set_ubx_mask(k, s->ubx_mask[k], &s->qp); }
         if (pb->nbu[k]) { d_ocp_qp_set_lbu_mask(k, s->lbu_mask[k], &s->qp); d_ocp_qp_set_ubu_mask(k, s->ubu_mask[k], &s->qp); }

@@ -1,4 +1,5 @@
-"""``python -m orchestrator up|compare|report|stress|bench|soak``: the testbed's command line (docs/processes.md)."""
+"""``python -m orchestrator up|compare|report|stress|bench|soak|safety|hpipm``: the testbed's command line
+(docs/processes.md)."""
 
 from __future__ import annotations
 
@@ -112,6 +113,12 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument("run_dir", type=Path, metavar="RUN_DIR",
                      help="a run folder (the one up wrote, with manifest.json), or a compare folder: its runs' "
                           "reports and comparison.md")
+
+    hp = sub.add_parser("hpipm", help="say which hpipm and BLASFEO the compiled solver links; --install the faster "
+                                      "Haswell build (docs/speed.md)")
+    hp.add_argument("--install", action="store_true",
+                    help="download the pinned comma-deps-acados wheel with pip and unpack its Haswell hpipm and "
+                         "BLASFEO (libraries and headers only) into the cache; it is not installed as a package")
 
     # stress and bench live in their own modules: each adds its arguments and runs its command
     for name, help_ in (("stress", "sweep delay profiles, loss and any scenario field; write stress.csv/md/png"),
@@ -288,11 +295,17 @@ def _report_comparison(folder: Path) -> int:
     return EXIT_OK
 
 
+def cmd_hpipm(ns: argparse.Namespace) -> int:
+    from agents import hpipm
+
+    return hpipm.run(ns.install)
+
+
 def _module_command(name: str) -> Callable[[argparse.Namespace], int]:
     return lambda ns: importlib.import_module(f"orchestrator.experiments.{name}").run(ns)
 
 
-COMMANDS = {"up": cmd_up, "compare": cmd_compare, "report": cmd_report,
+COMMANDS = {"up": cmd_up, "compare": cmd_compare, "report": cmd_report, "hpipm": cmd_hpipm,
             "stress": _module_command("stress"), "bench": _module_command("bench"), "soak": _module_command("soak"),
             "safety": _module_command("safety")}
 

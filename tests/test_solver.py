@@ -5,12 +5,15 @@ from __future__ import annotations
 import dataclasses
 import os
 import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 import pytest
 
+from agents import hpipm
 from agents.config import OcpConfig, SolverConfig
 from agents.ocp import BufferedCall, LocalOcp, OcpSolution, StagedProblem, compiled_jacobian, recording_instances
 from agents.sqp import NativeSqp
@@ -304,6 +307,77 @@ def test_sqp_native_is_sqp_hpipm_compiled() -> None:
         guess = _shifted(b)
         x0, ref, prev, mask = _instance(shift=shift + 1)
         x0 = b.states[1]
+
+
+def _haswell_or_skip() -> None:
+    reason = hpipm.cpu_unsupported()
+    if reason is not None:
+        pytest.skip(f"the Haswell hpipm cannot run here: {reason}")
+    if not hpipm.installed():
+        pytest.skip(f"no Haswell hpipm in {hpipm.haswell_dir()}: python -m orchestrator hpipm --install (.ci/run does)")
+
+
+def _mapped(name: str) -> set[str]:
+    return {line.split()[-1] for line in Path("/proc/self/maps").read_text().splitlines() if name in line}
+
+
+def test_the_haswell_hpipm_gives_the_wheel_s_iterations_beside_casadi_s_own() -> None:
+    # the installed build, a private namespace: its libhpipm.so has the soname of casadi's, and both are loaded
+    _haswell_or_skip()
+    short = 4
+    haswell = _ocp(SolverConfig(name="sqp-native"), horizon=short)
+    wheel = _ocp(SolverConfig(name="sqp-native", hpipm="wheel"), horizon=short)
+    sqpmethod = _ocp(SolverConfig(name="sqp-hpipm"), horizon=short)  # casadi's hpipm plugin, loaded after
+    assert haswell._solver._native.build.name == "haswell" and wheel._solver._native.build.name == "wheel"
+    guess = None
+    x0, ref, prev, mask = _instance(horizon=short)
+    for shift in range(4):
+        a, b, c = (o.solve(x0, ref, prev, mask, guess) for o in (wheel, haswell, sqpmethod))
+        assert a.success and b.success and c.success, (a.status, b.status, c.status)
+        assert a.iterations == b.iterations == c.iterations
+        np.testing.assert_allclose(b.states, a.states, atol=1e-6)  # float rounding of another BLASFEO
+        np.testing.assert_allclose(c.states, a.states, atol=1e-6)
+        guess = _shifted(b)
+        x0, ref, prev, mask = _instance(shift=shift + 1, horizon=short)
+        x0 = b.states[1]
+    libraries = _mapped("libhpipm")
+    assert str(hpipm.haswell_build().lib_dir / "libhpipm.so") in libraries
+    assert str(hpipm.wheel_build().lib_dir / "libhpipm.so") in libraries
+
+
+def test_auto_takes_the_wheel_s_hpipm_and_says_why_where_no_haswell_build_can_run(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("EDMPC_CACHE", str(tmp_path))
+    build, why = hpipm.select("auto")
+    assert build.name == "wheel" and "python -m orchestrator hpipm --install" in why
+    assert hpipm.select("wheel")[0] == hpipm.wheel_build()
+    folder = hpipm.haswell_build()  # an unpacked build, as install leaves it
+    for d in folder.include:
+        d.mkdir(parents=True)
+    folder.lib_dir.mkdir(parents=True)
+    for lib in hpipm.LIBRARIES:
+        (folder.lib_dir / lib).touch()
+    assert hpipm.installed()
+    monkeypatch.setattr(hpipm, "cpu_unsupported", lambda: "the CPU lacks avx2")
+    build, why = hpipm.select("auto")
+    assert build.name == "wheel" and "the CPU lacks avx2" in why
+    monkeypatch.setattr(hpipm, "cpu_unsupported", lambda: None)
+    assert hpipm.select("auto")[0] == folder and folder.isolated
+    assert hpipm.select("wheel")[0].name == "wheel"
+
+
+def test_the_hpipm_command_says_which_build_a_run_gets(tmp_path) -> None:
+    env = {**os.environ, "EDMPC_CACHE": str(tmp_path)}
+    done = subprocess.run([sys.executable, "-m", "orchestrator", "hpipm"], capture_output=True, text=True, env=env,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "sqp-native links the wheel hpipm and BLASFEO (no Haswell build installed (python -m orchestrator " \
+           "hpipm --install))" in done.stdout
+
+
+def test_a_bad_hpipm_choice_names_its_field() -> None:
+    with pytest.raises(ConfigError) as exc:
+        load_scenario("paper", ('ocp.solver.hpipm="fast"',))
+    assert exc.value.field == "ocp.solver.hpipm", str(exc.value)
 
 
 def test_sqp_native_without_a_compiler_runs_as_sqp_hpipm(tmp_path, monkeypatch, caplog) -> None:
