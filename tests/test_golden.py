@@ -10,6 +10,7 @@ import json
 
 import pytest
 
+from agents import hpipm
 from tests.golden.make import CASES, CONTROLLERS, golden_metrics, golden_path
 
 pytestmark = pytest.mark.closed_loop
@@ -21,3 +22,35 @@ def test_metrics_identical_to_the_golden_files(case: str, scenario: str, profile
                                                controller: str) -> None:
     expected = json.loads(golden_path(case, controller).read_text())
     assert golden_metrics(scenario, profile, controller) == expected
+
+
+def _figures(tree: object, path: str = "") -> dict[str, object]:
+    if isinstance(tree, dict):
+        return {k: v for key, sub in tree.items() for k, v in _figures(sub, f"{path}.{key}").items()}
+    if isinstance(tree, list):
+        return {k: v for i, sub in enumerate(tree) for k, v in _figures(sub, f"{path}[{i}]").items()}
+    return {path: tree}
+
+
+def test_the_haswell_hpipm_flies_the_golden_dmpc_run_to_float_rounding() -> None:
+    # the golden files are made on casadi's wheel's hpipm; the installed Haswell build (the default where it is)
+    # must give every count, trigger and event of the run with the most solves, and its figures to 1e-5 m
+    reason = hpipm.cpu_unsupported() or (None if hpipm.installed() else
+                                         f"no Haswell hpipm in {hpipm.haswell_dir()}: python -m orchestrator hpipm "
+                                         f"--install (.ci/run does)")
+    if reason is not None:
+        pytest.skip(reason)
+    from orchestrator.processes.harness import run_in_memory
+    from orchestrator.results.metrics import compute_metrics
+    from orchestrator.scenarios import load_scenario, resolve
+
+    sc = load_scenario("paper", ('ocp.solver.hpipm="auto"',), controller="dmpc")
+    assert hpipm.select(sc.ocp.solver.hpipm)[0].name == "haswell"
+    got = _figures(json.loads(json.dumps({k: v for k, v in compute_metrics(run_in_memory(resolve(sc))).items()
+                                          if k != "timing"})))
+    expected = _figures(json.loads(golden_path("paper", "dmpc").read_text()))
+    assert got.keys() == expected.keys()
+    floats = [k for k, v in expected.items() if isinstance(v, float)]
+    assert floats and all(abs(got[k] - expected[k]) <= 1e-5 for k in floats), \
+        max((abs(got[k] - expected[k]), k) for k in floats)
+    assert {k: got[k] for k in expected if k not in floats} == {k: v for k, v in expected.items() if k not in floats}

@@ -5,7 +5,8 @@ Made once from the code before the controller interface (``controllers/``: EDMPC
 the algorithm's results). One key was added to the files since, by hand, without a change of any value:
 ``formation.keeping_from_s`` (20.0, the keeping phase's start that the formation keys are over). Rewritten once
 on purpose, when the scenarios' solver became ``sqp-native`` (2026-12-23): no count, trigger or event moved, and
-486 figures by at most 6.3e-7 (m), float rounding of the same SQP iterates.
+486 figures by at most 6.3e-7 (m), float rounding of the same SQP iterates. They are made on casadi's wheel's hpipm
+(``ocp.solver.hpipm = "wheel"``), so that an installed Haswell build (agents/hpipm.py) does not move them.
 """
 
 from __future__ import annotations
@@ -35,7 +36,9 @@ def golden_metrics(scenario: str, profile: str | None, controller: str) -> dict:
     from orchestrator.results.metrics import compute_metrics
     from orchestrator.scenarios import load_scenario, resolve
 
-    m = compute_metrics(run_in_memory(resolve(load_scenario(scenario, (), profile, controller=controller))))
+    # casadi's wheel's hpipm whatever is installed: the Haswell build's figures differ in float rounding (agents.hpipm)
+    sc = load_scenario(scenario, ('ocp.solver.hpipm="wheel"',), profile, controller=controller)
+    m = compute_metrics(run_in_memory(resolve(sc)))
     return json.loads(json.dumps({k: v for k, v in m.items() if k != "timing"}))
 
 
