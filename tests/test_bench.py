@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agents.hpipm import select
 from agents.reference import leader_path_state, path_frames
 from common.config import ConfigError
 from orchestrator.experiments import bench
@@ -38,9 +39,16 @@ def test_quick_bench_json_has_every_key(cli: Callable[..., object]) -> None:
     assert result["reference"]["name"] == "ipopt"
     assert result["speedup"] > 0
     # the scenarios' sqp-native, and casadi's sqpmethod with the same SQP beside it
-    assert result["solver"]["name"] == "sqp-native" and result["sqpmethod"]["name"] == "sqp-hpipm+jit"
+    haswell = select("auto")[0].name == "haswell"
+    assert result["solver"]["name"] == "sqp-native" + ("+haswell" if haswell else "")
+    assert result["sqpmethod"]["name"] == "sqp-hpipm+jit"
     assert result["speedup_sqpmethod"] > 0
     assert result["solver"]["iterations_median"] == result["sqpmethod"]["iterations_median"]
+    # with the Haswell build installed, the same SQP on the wheel's hpipm beside it
+    assert ("wheel" in result) == haswell
+    if haswell:
+        assert result["wheel"]["name"] == "sqp-native" and result["speedup_wheel"] > 0
+        assert result["solver"]["iterations_median"] == result["wheel"]["iterations_median"]
     assert {"wall_s", "rtf_edmpc", "rtf_dmpc", "transport_ms_per_step"} <= set(result["run"])
     assert [row["n"] for row in result["scaling"]] == [5, 10]
     for row in result["scaling"]:

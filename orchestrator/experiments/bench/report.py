@@ -99,7 +99,7 @@ def format_table(result: dict[str, Any]) -> str:
                   f"{s['instances']['source']}), wall ms per solve",
                   f"  {'':10s} {'name':22s} {'first':>8s} {'median':>8s} {'p95':>8s} {'max':>8s} "
                   f"{'iter':>5s} {'fail':>5s} {'fallb':>5s} {'build s':>8s}"]
-        for key in [k for k in ("solver", "reference", "rti", "sqpmethod") if k in s]:
+        for key in [k for k in ("solver", "reference", "rti", "sqpmethod", "wheel") if k in s]:
             r = s[key]
             lines.append(f"  {key:10s} {r['name']:22s} {_f(r['first_ms'], '8.2f')} "
                          f"{_f(r['median_ms'], '8.2f')} {_f(r['p95_ms'], '8.2f')} {_f(r['max_ms'], '8.2f')} "
@@ -108,6 +108,9 @@ def format_table(result: dict[str, Any]) -> str:
         lines += [f"  speedup (reference median / solver median): {s['speedup']:.1f}x"]
         if "speedup_sqpmethod" in s:
             lines.append(f"  speedup over sqpmethod (the same SQP through casadi): {s['speedup_sqpmethod']:.2f}x")
+        if "speedup_wheel" in s:
+            lines.append(f"  speedup over the wheel's hpipm (the same SQP on casadi's generic BLASFEO): "
+                         f"{s['speedup_wheel']:.2f}x")
         lines.append("")
     a = result.get("accuracy")
     if a:

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from agents.config import SolverConfig
+from agents.hpipm import select
 from agents.ocp import LocalOcp, OcpInstance, recording_instances
 from orchestrator.scenarios import Scenario, resolve
 
@@ -27,9 +28,11 @@ def _stats(name: str, ms: Sequence[float], iterations: Sequence[int], failures: 
 
 
 def solver_label(sc: SolverConfig) -> str:
-    """``sqp-hpipm+rti+jit``-style name of a solver configuration (``sqp-native`` is always compiled)."""
+    """``sqp-hpipm+rti+jit``-style name of a solver configuration (``sqp-native`` is always compiled, and says
+    ``+haswell`` when it links the installed Haswell hpipm, :mod:`agents.hpipm`)."""
     jit = sc.jit and sc.name.startswith("sqp-") and sc.name != "sqp-native"
-    return sc.name + ("+rti" if sc.rti else "") + ("+jit" if jit else "")
+    haswell = sc.name == "sqp-native" and select(sc.hpipm)[0].name == "haswell"
+    return sc.name + ("+rti" if sc.rti else "") + ("+jit" if jit else "") + ("+haswell" if haswell else "")
 
 
 def reference_solver(sc: SolverConfig) -> SolverConfig:
@@ -58,12 +61,15 @@ def record_instances(sc: Scenario, duration_s: float) -> list[OcpInstance]:
 def bench_solver(sc: Scenario, duration_s: float) -> dict[str, Any]:
     """Replay recorded instances through the configured solver, the IPOPT reference and the RTI option; for
     ``sqp-native`` also through ``sqp-hpipm`` (casadi's sqpmethod: the same SQP), so that what the compiled loop
-    buys is measured in the same run."""
+    buys is measured in the same run; and when it links the Haswell hpipm, through casadi's wheel's hpipm too
+    (``wheel``: what that build buys)."""
     agent = resolve(sc).agents[0]
     configured = sc.ocp.solver
     solvers = {"solver": configured, "reference": reference_solver(configured), "rti": rti_solver(configured)}
     if configured.name == "sqp-native":
         solvers["sqpmethod"] = dataclasses.replace(configured, name="sqp-hpipm")
+        if select(configured.hpipm)[0].name != "wheel":
+            solvers["wheel"] = dataclasses.replace(configured, hpipm="wheel")
     build_s, ocps = {}, {}
     for key, solver in solvers.items():
         t0 = time.perf_counter()
@@ -96,9 +102,11 @@ def bench_solver(sc: Scenario, duration_s: float) -> dict[str, Any]:
     out["speedup"] = out["reference"]["median_ms"] / out["solver"]["median_ms"]
     if "sqpmethod" in out:
         out["speedup_sqpmethod"] = out["sqpmethod"]["median_ms"] / out["solver"]["median_ms"]
+    if "wheel" in out:
+        out["speedup_wheel"] = out["wheel"]["median_ms"] / out["solver"]["median_ms"]
     out["instances"] = {"count": len(instances), "agents": len(owners),
                         "source": f"{sc.name} dmpc {duration_s:g} s"}
-    return out  # solver, reference, rti, speedup, instances (and sqpmethod, speedup_sqpmethod)
+    return out  # solver, reference, rti, speedup, instances (and sqpmethod, speedup_sqpmethod, wheel, speedup_wheel)
 
 
 def bench_accuracy(sc: Scenario) -> dict[str, Any]:
