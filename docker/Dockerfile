@@ -18,6 +18,8 @@ ENV PYTHONUNBUFFERED=1 \
     PATH=/opt/edmpc/bin:$PATH
 # gcc compiles the MPC's solver once per OCP (agents/sqp.py, `sqp-native`; the Jacobian of the others, `jit`):
 # without it the agents solve with sqp-hpipm, slower and not bit for bit like a host run that has a compiler.
+# The solver links casadi's own hpipm: the Haswell build (`python -m orchestrator hpipm --install`, agents/hpipm.py)
+# is not installed in the image, so a container's run equals a host run with ocp.solver.hpipm = "wheel".
 RUN if ! command -v gcc >/dev/null; then \
         apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev && rm -rf /var/lib/apt/lists/*; \
     fi

@@ -141,7 +141,8 @@ def _json(path: Path) -> dict[str, Any]:
 def test_sim_compose_run_equals_the_plain_run(project, cli, tmp_path: Path) -> None:
     """``docker compose -f docker/compose.sim.yaml up --build --exit-code-from orchestrator`` (from another
     directory than the repository's, to show that the file's paths are its own) runs the paper scenario to the
-    end; its metrics equal ``python -m orchestrator up``'s, timing aside: lockstep makes the run exact."""
+    end; its metrics equal ``python -m orchestrator up``'s on the same hpipm, timing aside: lockstep makes the run
+    exact."""
     sim = project("compose.sim.yaml")
     t0 = time.monotonic()
     up = sim.compose("up", "--build", "--exit-code-from", "orchestrator", timeout_s=1800)
@@ -154,7 +155,9 @@ def test_sim_compose_run_equals_the_plain_run(project, cli, tmp_path: Path) -> N
         code, log = sim.container_exit(service)
         assert code == 0, f"{service} exit {code}\n{log[-2000:]}"
 
-    plain = cli("up", "--quiet", out=tmp_path / "plain")
+    # the image's solver links casadi's hpipm (no Haswell build is installed in it, agents/hpipm.py): so does the
+    # plain run, whatever this machine has installed
+    plain = cli("up", "--quiet", "--set", 'ocp.solver.hpipm="wheel"', out=tmp_path / "plain")
     assert plain.wait(600) == 0, plain.output()[-3000:]
     docker_m, plain_m = _json(run / "metrics.json"), _json(tmp_path / "plain" / "metrics.json")
     timing = docker_m.pop("timing")
