@@ -19,6 +19,7 @@ else the wheel's; ``wheel`` always takes casadi's. ``python -m orchestrator hpip
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import logging
 import os
@@ -175,6 +176,7 @@ _RTLD_DI_LMID = 1
 _namespace: ctypes.c_long | None = None  # the one namespace of this process's isolated libraries
 
 
+@functools.cache
 def _libc() -> ctypes.CDLL:
     libc = ctypes.CDLL(None)
     libc.dlmopen.restype = ctypes.c_void_p

@@ -29,6 +29,7 @@ Adding a law is one class decorated with :func:`register`: a frozen dataclass wh
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -49,6 +50,12 @@ def register(cls: _L) -> _L:
         raise ValueError(f"law name {cls.name!r} is empty or taken")
     LAWS[cls.name] = cls
     return cls
+
+
+@functools.cache  # a law's fields never change; get_type_hints took 0.5 ms a call, and a profile parse made ~30
+def _hints(cls: type) -> dict[str, object]:
+    """A law's parameter types."""
+    return get_type_hints(cls)
 
 
 def _fmt(value: float) -> str:
@@ -72,7 +79,7 @@ class Law:
 
     def __post_init__(self) -> None:
         """Check each parameter's type (ints stay ints, numbers become finite floats), then validate."""
-        hints = get_type_hints(type(self))
+        hints = _hints(type(self))
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
             is_number = isinstance(value, (int, float)) and not isinstance(value, bool)
@@ -100,9 +107,10 @@ class Law:
         return f"{self.name}:{params}" if params else self.name
 
     @classmethod
+    @functools.cache  # static, like the fields; each parse's checks spell out every law's usage
     def usage(cls) -> str:
         """The syntax of this law, e.g. ``uniform:min=INT,max=INT`` or ``burst:...[,loss_bad=1.0]``."""
-        hints = get_type_hints(cls)
+        hints = _hints(cls)
         out = ""
         for f in dataclasses.fields(cls):
             sep, key = ("," if out else ":"), cls.spelling(f.name)
@@ -435,7 +443,7 @@ def _parse_part(part: str, field: str) -> Law:
     check(cls is not None, field, f"unknown law {name!r} in {part!r}; {allowed()}")
     usage = f"usage: {cls.usage()}"
     params = {f.name: f for f in dataclasses.fields(cls)}
-    hints = get_type_hints(cls)
+    hints = _hints(cls)
     values: dict[str, int | float | str] = {}
     for item in args.split(",") if has_args else ():
         spelled, eq, raw = (s.strip() for s in item.partition("="))

@@ -35,11 +35,9 @@ def _figures(tree: object, path: str = "") -> dict[str, object]:
 def test_the_haswell_hpipm_flies_the_golden_dmpc_run_to_float_rounding() -> None:
     # the golden files are made on casadi's wheel's hpipm; the installed Haswell build (the default where it is)
     # must give every count, trigger and event of the run with the most solves, and its figures to 1e-5 m
-    reason = hpipm.cpu_unsupported() or (None if hpipm.installed() else
-                                         f"no Haswell hpipm in {hpipm.haswell_dir()}: python -m orchestrator hpipm "
-                                         f"--install (.ci/run does)")
-    if reason is not None:
-        pytest.skip(reason)
+    build, why = hpipm.select("auto")
+    if build.name != "haswell":
+        pytest.skip(f"no Haswell hpipm: {why}")
     from orchestrator.processes.harness import run_in_memory
     from orchestrator.results.metrics import compute_metrics
     from orchestrator.scenarios import load_scenario, resolve

@@ -310,11 +310,9 @@ def test_sqp_native_is_sqp_hpipm_compiled() -> None:
 
 
 def _haswell_or_skip() -> None:
-    reason = hpipm.cpu_unsupported()
-    if reason is not None:
-        pytest.skip(f"the Haswell hpipm cannot run here: {reason}")
-    if not hpipm.installed():
-        pytest.skip(f"no Haswell hpipm in {hpipm.haswell_dir()}: python -m orchestrator hpipm --install (.ci/run does)")
+    build, why = hpipm.select("auto")  # why: not installed (with the command that installs it), or the CPU's lack
+    if build.name != "haswell":
+        pytest.skip(f"no Haswell hpipm: {why}")
 
 
 def _mapped(name: str) -> set[str]:

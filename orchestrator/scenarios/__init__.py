@@ -522,10 +522,12 @@ def resolve(sc: Scenario) -> Resolved:
     airframe = load_airframe(sc.airframe)
     overrides = {(o.src, o.dst): o.profile for o in sc.network.links}
     safety = safety_edges(sc) if preset.safety_graph else ()  # issue 20: beside the formation graph
+    ranged = set(safety)  # a set: the safety graph of N agents has N(N-1) links, less the formation's
     links = tuple(LinkSpec(src, dst, overrides.get((src, dst), sc.network.profile),
-                           sc.safety.range_m if (src, dst) in safety else 0.0)  # formation links: never ranged
+                           sc.safety.range_m if (src, dst) in ranged else 0.0)  # formation links: never ranged
                   for src, dst in (*sc.topology.edges, *safety))
-    tau_max = max((parse_profile(link.profile).bounds()[1] for link in links), default=1)
+    # each distinct profile parsed once: a safety graph of N agents has N(N-1) links, most on one profile
+    tau_max = max((parse_profile(profile).bounds()[1] for profile in {link.profile for link in links}), default=1)
     trigger = _within("trigger", lambda: TriggerConfig(kind=preset.trigger, measured=preset.measured_level,
                                                        **to_mapping(sc.trigger)))
     broadcast = BroadcastConfig(enabled=preset.broadcast, padding=preset.padding or sc.broadcast.padding,
