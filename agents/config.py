@@ -214,6 +214,10 @@ class SolverConfig:
             AVX2 and FMA (its QPs about twice as fast), else casadi's wheel's; ``wheel`` always casadi's. Both
             give the same iterations; the figures agree to about 1e-6 m (float rounding), so the golden files
             are made with ``wheel``.
+        qp_warm_start: ``sqp-native`` only: a QP of a solve about to converge (after a full step, the gaps below
+            :data:`agents.sqp.QP_WARM_START_BELOW`) starts hpipm's interior point from the previous QP's
+            multipliers and slacks; one that does not converge so is solved again cold. The same SQP iterations,
+            about 30 % fewer IPM iterations (docs/speed.md).
     """
 
     name: SolverName = "ipopt"
@@ -228,6 +232,7 @@ class SolverConfig:
     line_search_trials: int = 3
     budget_s: float | None = None
     hpipm: HpipmChoice = "auto"
+    qp_warm_start: bool = True
 
     def __post_init__(self) -> None:
         check(self.max_iter >= 1, "max_iter", f"must be >= 1, got {self.max_iter}")

@@ -565,7 +565,7 @@ class NlpSolver:
         self._native: NativeSqp | None = None
         if sc.name == "sqp-native":
             try:
-                self._native = NativeSqp(pb, sc.tol, sc.tol_du, sc.hpipm)
+                self._native = NativeSqp(pb, sc.tol, sc.tol_du, sc.hpipm, sc.qp_warm_start)
                 self.compiled = True
                 self.budget = None
                 return

@@ -78,9 +78,16 @@ class _Problem(ctypes.Structure):
     ]
 
 
+# hpipm's IPM starts warm (from the previous QP of the same solve) below this primal infeasibility, after a full
+# step: where the SQP is about to converge. Measured on 238 DMPC instances of the paper (docs/speed.md): 30 % fewer
+# IPM iterations, the same SQP iterations; a cold start's early QPs, started warm, misled its SQP to the limit.
+QP_WARM_START_BELOW = 1e-3
+
+
 @dataclass(frozen=True)
 class NativeResult:
-    """One solve: the last iterate, its multipliers and constraints, and how it ended."""
+    """One solve: the last iterate, its multipliers and constraints, and how it ended (``qp_warm``: its QPs the IPM
+    started warm, ``qp_warm_redone``: those of them that did not converge and were solved again cold)."""
 
     w: np.ndarray
     lam_x: np.ndarray
@@ -89,6 +96,8 @@ class NativeResult:
     status: str
     iterations: int
     qp_iterations: int
+    qp_warm: int = 0
+    qp_warm_redone: int = 0
 
 
 def _functions(pb) -> list[ca.Function]:  # noqa: ANN001 (agents.ocp.StagedProblem; ocp imports this module)
@@ -264,32 +273,45 @@ class NativeSqp:
         ValueError: the problem is not stage-wise as hpipm needs it (a Jacobian or Hessian entry across stages).
     """
 
-    def __init__(self, pb, tol_pr: float, tol_du: float, hpipm_choice: HpipmChoice = "auto"  # noqa: ANN001
-                 ) -> None:
-        """``hpipm_choice``: ``ocp.solver.hpipm`` (:func:`agents.hpipm.select`)."""
+    def __init__(self, pb, tol_pr: float, tol_du: float, hpipm_choice: HpipmChoice = "auto",  # noqa: ANN001
+                 qp_warm_start: bool = True) -> None:
+        """``hpipm_choice``: ``ocp.solver.hpipm`` (:func:`agents.hpipm.select`); ``qp_warm_start``:
+        ``ocp.solver.qp_warm_start`` (:data:`QP_WARM_START_BELOW`)."""
         self.tol_pr, self.tol_du = tol_pr, tol_du
         self.build, why = hpipm.select(hpipm_choice)
         log.debug("sqp-native on the %s hpipm (%s)", self.build.name, why)
-        lib, layout = _library(pb, _key(pb, self.build), self.build)
         self._keep: list[np.ndarray] = []
-        self._problem = self._struct(pb, layout)
         try:
-            self._lib = Library(lib, self.build.isolated)
-            self._new = self._lib.function("sqp_new", ctypes.c_void_p,
-                                           [ctypes.POINTER(_Problem), _I, _I, _D, _D, _D, _D])
-            self._solve = self._lib.function("sqp_solve", _I,
-                                             [ctypes.c_void_p, _PD, _PD, _PD, _PD, _I, _I, _D, _D, _D, _PD, _PI])
-            self._free = self._lib.function("sqp_free", None, [ctypes.c_void_p])
-        except OSError as exc:
-            raise NativeSqpUnavailable(str(exc)) from None
+            self._load(pb)
+        except NativeSqpUnavailable as exc:
+            if self.build.name == "wheel":
+                raise
+            # e.g. a libc without dlmopen, or a broken install: the same SQP on casadi's hpipm, not sqp-hpipm
+            log.warning("sqp-native cannot link the %s hpipm (%s); linking casadi's wheel's", self.build.name, exc)
+            self.build = hpipm.wheel_build()
+            self._load(pb)
         # hpipm in speed mode with casadi's residual tolerances of sqp-hpipm (agents.ocp.solver_options)
-        self._handle = self._new(ctypes.byref(self._problem), 1, 50, 1e-5, 1e-6, 1e-5, 1e-5)
+        self._handle = self._new(ctypes.byref(self._problem), 1, 50, 1e-5, 1e-6, 1e-5, 1e-5,
+                                 QP_WARM_START_BELOW if qp_warm_start else 0.0)
         if not self._handle:
             raise NativeSqpUnavailable("sqp_new failed")
         nw, nr = len(pb.lbw), len(pb.lbg)
         self._w, self._lam_x, self._lam_g = np.zeros(nw), np.zeros(nw), np.zeros(nr)
         self._g, self._p = np.zeros(nr), np.zeros(int(pb.nlp["p"].numel()))
-        self._info = np.zeros(3, dtype=np.int32)
+        self._info = np.zeros(5, dtype=np.int32)
+
+    def _load(self, pb) -> None:  # noqa: ANN001
+        lib, layout = _library(pb, _key(pb, self.build), self.build)
+        self._problem = self._struct(pb, layout)
+        try:
+            self._lib = Library(lib, self.build.isolated)
+            self._new = self._lib.function("sqp_new", ctypes.c_void_p,
+                                           [ctypes.POINTER(_Problem), _I, _I, _D, _D, _D, _D, _D])
+            self._solve = self._lib.function("sqp_solve", _I,
+                                             [ctypes.c_void_p, _PD, _PD, _PD, _PD, _I, _I, _D, _D, _D, _PD, _PI])
+            self._free = self._lib.function("sqp_free", None, [ctypes.c_void_p])
+        except OSError as exc:
+            raise NativeSqpUnavailable(str(exc)) from None
 
     def __del__(self) -> None:
         handle = getattr(self, "_handle", None)
@@ -335,5 +357,6 @@ class NativeSqp:
         status = STATUS.get(code, f"status {code}")
         if code == 4:
             status = f"QP_Failed (hpipm status {int(self._info[2])})"
+        info = self._info
         return NativeResult(self._w.copy(), self._lam_x.copy(), self._lam_g.copy(), self._g.copy(), status,
-                            int(self._info[0]), int(self._info[1]))
+                            int(info[0]), int(info[1]), int(info[3]), int(info[4]))

@@ -71,7 +71,7 @@ typedef struct {
     struct d_ocp_qp_ipm_ws ws;
     void *mem[5];
     double *blk, *gf, *g, *jac, *hess, *dw, *bgap, *lb, *ub, *lgv, *ugv, *pi, *lam_lb, *lam_ub, *lam_lg, *lam_ug;
-    double *mu_g, *mu_x, *gradlag, *wc, *gc, *lam_pos, *zero;
+    double *mu_g, *mu_x, *gradlag, *wc, *gc, *lam_pos, *zero, *zeros;
     double f;
     double *const_dummy;
     int *idummy;
@@ -81,6 +81,10 @@ typedef struct {
     double **u, **x, **pis, **lam_lbs, **lam_ubs, **lam_lgs, **lam_ugs, **dz;
     int **idxbxs, **idxbus, **di;
     int qp_iter_total;
+    double warm_pr;    /* the IPM's warm start below this primal infeasibility (0: never) */
+    int qp_in_solve;   /* the QPs of this solve so far */
+    int qp_warm, qp_warm_redone; /* of this solve: warm-started QPs, and those redone cold */
+    double pr, last_t; /* the primal infeasibility at this QP's point, the previous step's length */
 } sqp;
 
 static int work_new(work *wk, cfun f, int (*size)(cint *, cint *, cint *, cint *)) {
@@ -104,10 +108,11 @@ static double **palloc(int n) { return calloc(n, sizeof(double *)); }
 void sqp_free(void *handle);
 
 void *sqp_new(const problem *pb, int mode, int qp_iter_max, double res_g, double res_b, double res_d,
-              double res_m) {
+              double res_m, double warm_pr) {
     sqp *s = calloc(1, sizeof(sqp));
     if (!s) return NULL;
     s->pb = *pb;
+    s->warm_pr = warm_pr;
     int N = pb->N;
     if (work_new(&s->wjac, sqp_jac, sqp_jac_work) || work_new(&s->whess, sqp_hess, sqp_hess_work)
         || work_new(&s->wfg, sqp_fg, sqp_fg_work)) {
@@ -147,7 +152,7 @@ void *sqp_new(const problem *pb, int mode, int qp_iter_max, double res_g, double
     s->lb = dalloc(pb->nbox); s->ub = dalloc(pb->nbox); s->lam_lb = dalloc(pb->nbox); s->lam_ub = dalloc(pb->nbox);
     s->lgv = dalloc(pb->ncon); s->ugv = dalloc(pb->ncon); s->lam_lg = dalloc(pb->ncon); s->lam_ug = dalloc(pb->ncon);
     s->mu_g = dalloc(nr); s->mu_x = dalloc(nw); s->gradlag = dalloc(nw); s->wc = dalloc(nw); s->gc = dalloc(nr);
-    s->lam_pos = dalloc(nr); s->zero = dalloc(1);
+    s->lam_pos = dalloc(nr); s->zero = dalloc(1); s->zeros = dalloc(nw);
     s->const_dummy = dalloc(1); s->idummy = calloc(1, sizeof(int));
     double ***ptrs[] = {&s->A, &s->B, &s->b, &s->Q, &s->S, &s->R, &s->q, &s->r, &s->C, &s->D, &s->lg, &s->ug,
                         &s->lbx, &s->ubx, &s->lbu, &s->ubu, &s->lbx_mask, &s->ubx_mask, &s->lbu_mask,
@@ -189,7 +194,7 @@ void sqp_free(void *handle) {
     for (int i = 0; i < 5; i++) free(s->mem[i]);
     double *bufs[] = {s->blk, s->gf, s->g, s->jac, s->hess, s->dw, s->bgap, s->pi, s->lb, s->ub, s->lam_lb,
                       s->lam_ub, s->lgv, s->ugv, s->lam_lg, s->lam_ug, s->mu_g, s->mu_x, s->gradlag, s->wc, s->gc,
-                      s->lam_pos, s->zero, s->const_dummy};
+                      s->lam_pos, s->zero, s->zeros, s->const_dummy};
     for (size_t i = 0; i < sizeof(bufs) / sizeof(bufs[0]); i++) free(bufs[i]);
     double **pp[] = {s->A, s->B, s->b, s->Q, s->S, s->R, s->q, s->r, s->C, s->D, s->lg, s->ug, s->lbx, s->ubx,
                      s->lbu, s->ubu, s->lbx_mask, s->ubx_mask, s->lbu_mask, s->ubu_mask, s->lg_mask, s->ug_mask,
@@ -288,13 +293,36 @@ static int solve_qp(sqp *s, const double *w) {
         if (pb->nbu[k]) { d_ocp_qp_set_lbu_mask(k, s->lbu_mask[k], &s->qp); d_ocp_qp_set_ubu_mask(k, s->ubu_mask[k], &s->qp); }
         if (pb->ng[k]) { d_ocp_qp_set_lg_mask(k, s->lg_mask[k], &s->qp); d_ocp_qp_set_ug_mask(k, s->ug_mask[k], &s->qp); }
     }
-    d_ocp_qp_ipm_solve(&s->qp, &s->sol, &s->arg, &s->ws);
+    /* Near convergence (a full previous step, a small gap) a QP of the same solve differs little from the one
+     * before: the IPM starts from its multipliers and slacks (hpipm's warm start 2) and a zero step, and takes
+     * fewer iterations (docs/speed.md). Far from it (a cold start's first iterations) such a start misleads the
+     * IPM, so it starts cold there; and a warm-started QP that does not converge is solved again cold. */
+    int warm = s->qp_in_solve > 0 && s->last_t == 1.0 && s->pr < s->warm_pr, status = -1, iter;
+    s->qp_in_solve++;
+    if (warm) {
+        int two = 2;
+        for (int k = 0; k <= N; k++) {
+            if (pb->nu[k]) d_ocp_qp_sol_set_u(k, s->zeros, &s->sol);
+            d_ocp_qp_sol_set_x(k, s->zeros, &s->sol);
+        }
+        d_ocp_qp_ipm_arg_set_warm_start(&two, &s->arg);
+        d_ocp_qp_ipm_solve(&s->qp, &s->sol, &s->arg, &s->ws);
+        d_ocp_qp_ipm_get_status(&s->ws, &status);
+        d_ocp_qp_ipm_get_iter(&s->ws, &iter);
+        s->qp_iter_total += iter;
+        s->qp_warm++;
+        s->qp_warm_redone += status != 0;
+    }
+    if (status != 0) {
+        int cold = 0;
+        d_ocp_qp_ipm_arg_set_warm_start(&cold, &s->arg);
+        d_ocp_qp_ipm_solve(&s->qp, &s->sol, &s->arg, &s->ws);
+        d_ocp_qp_ipm_get_status(&s->ws, &status);
+        d_ocp_qp_ipm_get_iter(&s->ws, &iter);
+        s->qp_iter_total += iter;
+    }
     d_ocp_qp_sol_get_all(&s->sol, s->u, s->x, s->dz, s->dz, s->pis, s->lam_lbs, s->lam_ubs, s->lam_lgs, s->lam_ugs,
                          s->dz, s->dz);
-    int status, iter;
-    d_ocp_qp_ipm_get_status(&s->ws, &status);
-    d_ocp_qp_ipm_get_iter(&s->ws, &iter);
-    s->qp_iter_total += iter;
     /* casadi's sign convention: lambda > 0 where an upper bound is active; hpipm's pi is minus the gap's */
     gap = 0;
     for (int k = 0; k < N; k++) {
@@ -312,7 +340,8 @@ static int solve_qp(sqp *s, const double *w) {
 /* Solve from w (in: the start; out: the last iterate) with multipliers lam_x, lam_g (in and out).
  * max_iter SQP iterations, ls_trials backtracking trials (0: full steps), stopping past deadline (perf_counter
  * seconds; inf: none). g_out: the constraints at the last iterate. Returns an SQP_* status; info[0] iterations,
- * info[1] QP iterations, info[2] the last QP's hpipm status. */
+ * info[1] QP iterations, info[2] the last QP's hpipm status, info[3] the warm-started QPs, info[4] those of them
+ * solved again cold. */
 int sqp_solve(void *handle, double *w, const double *p, double *lam_x, double *lam_g, int max_iter, int ls_trials,
               double tol_pr, double tol_du, double deadline, double *g_out, int *info) {
     sqp *s = handle;
@@ -320,7 +349,8 @@ int sqp_solve(void *handle, double *w, const double *p, double *lam_x, double *l
     int nw = pb->nw, nr = pb->ng_rows;
     double sigma = 0, dx_norm = 0;
     int status = SQP_MAX_ITER, it;
-    s->qp_iter_total = 0;
+    s->qp_iter_total = s->qp_in_solve = s->qp_warm = s->qp_warm_redone = 0;
+    s->last_t = 0;
     info[2] = 0;
     for (it = 0;; it++) {
         if (eval_qp_data(s, w, p, lam_g)) { status = SQP_EVAL_FAILED; break; }
@@ -335,6 +365,7 @@ int sqp_solve(void *handle, double *w, const double *p, double *lam_x, double *l
         if (pr < tol_pr && du < tol_du) { status = SQP_SUCCEEDED; break; }
         if (it >= max_iter) { status = SQP_MAX_ITER; break; }
         if (it >= 1 && dx_norm <= 1e-10) { status = SQP_SMALL_STEP; break; } /* min_step_size */
+        s->pr = pr;
         int qp = solve_qp(s, w);
         info[2] = qp;
         /* 1: hpipm's iteration limit, 2: its minimum step length; either leaves a usable, inexact step, which the
@@ -358,6 +389,7 @@ int sqp_solve(void *handle, double *w, const double *p, double *lam_x, double *l
                 t *= 0.8;
             }
         }
+        s->last_t = t;
         dx_norm = 0;
         for (int i = 0; i < nw; i++) dx_norm = fmax(dx_norm, fabs(t * s->dw[i]));
         for (int i = 0; i < nw; i++) {
@@ -369,5 +401,7 @@ int sqp_solve(void *handle, double *w, const double *p, double *lam_x, double *l
     memcpy(g_out, s->g, nr * sizeof(double));
     info[0] = it;
     info[1] = s->qp_iter_total;
+    info[3] = s->qp_warm;
+    info[4] = s->qp_warm_redone;
     return status;
 }

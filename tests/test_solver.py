@@ -13,6 +13,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
+import agents.sqp as sqp_module
 from agents import hpipm
 from agents.config import OcpConfig, SolverConfig
 from agents.ocp import BufferedCall, LocalOcp, OcpSolution, StagedProblem, compiled_jacobian, recording_instances
@@ -293,8 +294,10 @@ def test_a_buffered_call_interrupted_by_a_signal_raises_keyboard_interrupt() -> 
 
 def test_sqp_native_is_sqp_hpipm_compiled() -> None:
     # the same iteration: from the same starts, the same iterates and iteration counts, a cold solve and the
-    # warm solves that follow it (the multipliers carried over)
-    hpipm, native = _ocp(SolverConfig(name="sqp-hpipm")), _ocp(SolverConfig(name="sqp-native"))
+    # warm solves that follow it (the multipliers carried over); with hpipm's IPM started cold in every QP, as
+    # sqpmethod starts it
+    hpipm = _ocp(SolverConfig(name="sqp-hpipm"))
+    native = _ocp(SolverConfig(name="sqp-native", qp_warm_start=False))
     assert native.compiled and native._solver.sc.name == "sqp-native"
     guess = None
     x0, ref, prev, mask = _instance()
@@ -307,6 +310,34 @@ def test_sqp_native_is_sqp_hpipm_compiled() -> None:
         guess = _shifted(b)
         x0, ref, prev, mask = _instance(shift=shift + 1)
         x0 = b.states[1]
+
+
+def test_the_ipm_warm_start_keeps_the_sqp_iterations_and_saves_ipm_iterations() -> None:
+    # qp_warm_start: a QP of a solve near convergence starts from the previous QP's multipliers and slacks. The
+    # SQP takes the same iterations to the same solution (within the QP tolerances); the IPM takes fewer. Far
+    # from convergence (the recorded far cold start of gen:v:100, 48 SQP iterations) it starts cold, so that
+    # the SQP is not misled: the same iterations there too
+    data = np.load(Path(__file__).parent / "data" / "gen-v100-cold-start.npz")
+    far = (data["x0"], data["reference"], data["previous_positions"], data["consistency_mask"])
+    paper = load_scenario("paper").ocp
+    assert paper.solver.qp_warm_start
+
+    def ocp(warm: bool) -> LocalOcp:
+        solver = dataclasses.replace(paper.solver, fallback="none", qp_warm_start=warm)
+        return LocalOcp(dataclasses.replace(paper, solver=solver), AF, 0.2, 2)
+
+    cold, warm = ocp(False), ocp(True)
+    ipm = {False: 0, True: 0}
+    for inst in [far] + [_instance(shift=k) for k in range(3)]:
+        a, b = cold.solve(*inst, None), warm.solve(*inst, None)
+        assert a.success and b.success and a.iterations == b.iterations and a.status == b.status
+        np.testing.assert_allclose(b.states, a.states, atol=1e-5)
+        info = {False: cold._solver._native._info, True: warm._solver._native._info}
+        assert info[False][3] == 0  # off: no QP started warm
+        for key in ipm:
+            ipm[key] += int(info[key][1])
+    assert info[True][3] > 0 and info[True][4] <= info[True][3]
+    assert ipm[True] < ipm[False], ipm
 
 
 def _haswell_or_skip() -> None:
@@ -387,6 +418,26 @@ def test_sqp_native_without_a_compiler_runs_as_sqp_hpipm(tmp_path, monkeypatch, 
     assert "sqp-native unavailable" in caplog.text and "could not compile" in caplog.text
     assert ocp.solve(*_instance(horizon=4), None).success
     assert not list(tmp_path.glob("sqp-*.so"))
+
+
+def test_sqp_native_that_cannot_load_the_haswell_build_links_the_wheel_s(tmp_path, monkeypatch, caplog) -> None:
+    # e.g. a libc without dlmopen: the same compiled SQP on casadi's hpipm (not sqp-hpipm), with a warning
+    monkeypatch.setenv("EDMPC_CACHE", str(tmp_path))
+    monkeypatch.setattr(hpipm, "select", lambda choice: (hpipm.haswell_build(), "chosen by the test"))
+    real = sqp_module.Library
+
+    def no_dlmopen(path: Path, isolated: bool) -> hpipm.Library:
+        if isolated:
+            raise OSError("dlmopen: not in this libc")
+        return real(path, isolated)
+
+    monkeypatch.setattr(sqp_module, "Library", no_dlmopen)
+    with caplog.at_level("WARNING", logger="agents.sqp"):
+        ocp = _ocp(SolverConfig(name="sqp-native"), horizon=4)
+    assert ocp._solver.sc.name == "sqp-native" and ocp.compiled
+    assert ocp._solver._native.build == hpipm.wheel_build()
+    assert "cannot link the haswell hpipm" in caplog.text and "linking casadi's wheel's" in caplog.text
+    assert ocp.solve(*_instance(horizon=4), None).success
 
 
 def test_sqp_native_is_cached_per_problem(tmp_path, monkeypatch) -> None:
