@@ -115,7 +115,7 @@ def _functions(pb) -> list[ca.Function]:  # noqa: ANN001 (agents.ocp.StagedProbl
 @functools.lru_cache(maxsize=16)  # per problem object: the LocalOcps of one configuration share theirs
 def _key(pb, hp: HpipmBuild) -> str:  # noqa: ANN001
     """The cache key of a problem's library and layout: everything they are made from (``hp``: the hpipm it
-    links).
+    links, with its compiler arguments; not :mod:`agents.hpipm`'s text, whose other edits change no library).
 
     The Jacobian and the Hessian are derived from (f, g) and the equality rows by this module and
     ``gauss_newton_hessian``, so (f, g) is hashed, not them: serialising those graphs took 0.46 s an agent, and
@@ -128,7 +128,7 @@ def _key(pb, hp: HpipmBuild) -> str:  # noqa: ANN001
     digest = hashlib.sha256("|".join([fg.serialize(), ca.__version__, SOURCE.read_text(),
                                       Path(__file__).read_text(), Path(build.__file__).read_text(),
                                       inspect.getsource(gauss_newton_hessian), structure, repr(hp),
-                                      Path(hpipm.__file__).read_text(), *COMPILER_FLAGS]).encode() + finite)
+                                      *hp.compile_args(), *COMPILER_FLAGS]).encode() + finite)
     return digest.hexdigest()[:20]
 
 
