@@ -315,10 +315,14 @@ def test_sqp_native_is_sqp_hpipm_compiled() -> None:
 def test_the_ipm_warm_start_keeps_the_sqp_iterations_and_saves_ipm_iterations() -> None:
     # qp_warm_start: a QP of a solve near convergence starts from the previous QP's multipliers and slacks. The
     # SQP takes the same iterations to the same solution (within the QP tolerances); the IPM takes fewer. Far
-    # from convergence (the recorded far cold start of gen:v:100, 48 SQP iterations) it starts cold, so that
-    # the SQP is not misled: the same iterations there too
-    data = np.load(Path(__file__).parent / "data" / "gen-v100-cold-start.npz")
-    far = (data["x0"], data["reference"], data["previous_positions"], data["consistency_mask"])
+    # from convergence it starts cold, and a warm-started QP that does not converge is solved again cold, so that
+    # the SQP is not misled: two recorded cold starts, the far one of gen:v:100 (48 SQP iterations) and a
+    # follower's first solve in the paper's DMPC run (17). With neither guard both fail (the paper one ran to the
+    # iteration limit)
+    def recorded(name: str) -> tuple[np.ndarray, ...]:
+        data = np.load(Path(__file__).parent / "data" / name)
+        return data["x0"], data["reference"], data["previous_positions"], data["consistency_mask"]
+
     paper = load_scenario("paper").ocp
     assert paper.solver.qp_warm_start
 
@@ -328,7 +332,8 @@ def test_the_ipm_warm_start_keeps_the_sqp_iterations_and_saves_ipm_iterations() 
 
     cold, warm = ocp(False), ocp(True)
     ipm = {False: 0, True: 0}
-    for inst in [far] + [_instance(shift=k) for k in range(3)]:
+    starts = [recorded("gen-v100-cold-start.npz"), recorded("paper-dmpc-cold-start.npz")]
+    for inst in starts + [_instance(shift=k) for k in range(3)]:
         a, b = cold.solve(*inst, None), warm.solve(*inst, None)
         assert a.success and b.success and a.iterations == b.iterations and a.status == b.status
         np.testing.assert_allclose(b.states, a.states, atol=1e-5)
