@@ -80,7 +80,8 @@ class _Problem(ctypes.Structure):
 
 # hpipm's IPM starts warm (from the previous QP of the same solve) below this primal infeasibility, after a full
 # step: where the SQP is about to converge. Measured on 238 DMPC instances of the paper (docs/speed.md): 30 % fewer
-# IPM iterations, the same SQP iterations; a cold start's early QPs, started warm, misled its SQP to the limit.
+# IPM iterations, the same SQP iterations; a cold start's early QPs, started warm with neither this gate nor the
+# cold redo of a QP that does not converge, misled its SQP to the limit.
 QP_WARM_START_BELOW = 1e-3
 
 

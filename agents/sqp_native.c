@@ -262,6 +262,17 @@ static double viol_l1(const problem *pb, const double *w, const double *g) {
 
 static double finite_or_zero(double v) { return isfinite(v) ? v : 0.0; }
 
+/* hpipm's IPM on the QP set up in s (warm_start: 0 cold, 2 from s->sol); its status, its iterations counted. */
+static int ipm_solve(sqp *s, int warm_start) {
+    int status, iter;
+    d_ocp_qp_ipm_arg_set_warm_start(&warm_start, &s->arg);
+    d_ocp_qp_ipm_solve(&s->qp, &s->sol, &s->arg, &s->ws);
+    d_ocp_qp_ipm_get_status(&s->ws, &status);
+    d_ocp_qp_ipm_get_iter(&s->ws, &iter);
+    s->qp_iter_total += iter;
+    return status;
+}
+
 /* One QP at the current point: returns hpipm's status; dw, mu_g, mu_x hold its step and multipliers. */
 static int solve_qp(sqp *s, const double *w) {
     const problem *pb = &s->pb;
@@ -297,30 +308,18 @@ static int solve_qp(sqp *s, const double *w) {
      * before: the IPM starts from its multipliers and slacks (hpipm's warm start 2) and a zero step, and takes
      * fewer iterations (docs/speed.md). Far from it (a cold start's first iterations) such a start misleads the
      * IPM, so it starts cold there; and a warm-started QP that does not converge is solved again cold. */
-    int warm = s->qp_in_solve > 0 && s->last_t == 1.0 && s->pr < s->warm_pr, status = -1, iter;
+    int warm = s->qp_in_solve > 0 && s->last_t == 1.0 && s->pr < s->warm_pr, status = -1;
     s->qp_in_solve++;
     if (warm) {
-        int two = 2;
         for (int k = 0; k <= N; k++) {
             if (pb->nu[k]) d_ocp_qp_sol_set_u(k, s->zeros, &s->sol);
             d_ocp_qp_sol_set_x(k, s->zeros, &s->sol);
         }
-        d_ocp_qp_ipm_arg_set_warm_start(&two, &s->arg);
-        d_ocp_qp_ipm_solve(&s->qp, &s->sol, &s->arg, &s->ws);
-        d_ocp_qp_ipm_get_status(&s->ws, &status);
-        d_ocp_qp_ipm_get_iter(&s->ws, &iter);
-        s->qp_iter_total += iter;
+        status = ipm_solve(s, 2);
         s->qp_warm++;
         s->qp_warm_redone += status != 0;
     }
-    if (status != 0) {
-        int cold = 0;
-        d_ocp_qp_ipm_arg_set_warm_start(&cold, &s->arg);
-        d_ocp_qp_ipm_solve(&s->qp, &s->sol, &s->arg, &s->ws);
-        d_ocp_qp_ipm_get_status(&s->ws, &status);
-        d_ocp_qp_ipm_get_iter(&s->ws, &iter);
-        s->qp_iter_total += iter;
-    }
+    if (status != 0) status = ipm_solve(s, 0);
     d_ocp_qp_sol_get_all(&s->sol, s->u, s->x, s->dz, s->dz, s->pis, s->lam_lbs, s->lam_ubs, s->lam_lgs, s->lam_ugs,
                          s->dz, s->dz);
     /* casadi's sign convention: lambda > 0 where an upper bound is active; hpipm's pi is minus the gap's */
