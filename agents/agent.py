@@ -35,7 +35,7 @@ from agents.trigger import EventTrigger, Reason, TriggerDecision
 from controllers.api import Account, Broadcast, Controller, Output
 from controllers.attitude import thrusts_for_acceleration
 from controllers.loader import context_of
-from plant.model import NU, POS, VEL, rk4_step
+from plant.model import NU, POS, RATES, VEL, rk4_step
 
 log = logging.getLogger(__name__)
 
@@ -185,6 +185,19 @@ class Agent(Controller):
             return None
         return (state - now) - (prev - before)
 
+    def _initial_state(self, k: int, state: np.ndarray, plan: _StoredPlan | None) -> np.ndarray:
+        """ξ_i(t_k) of K_i: the measured state; with ``initial_rates = "plan"`` its angular rates are those the
+        plan in force predicts at k (none: the measured ones). An autopilot that flies the plan (PX4) turns the
+        vehicle about eight times faster than the model's attitude dynamics: started from its measured rates, the
+        model carried them on over the first samples, which are what PX4 flies next, so the plans overshot and
+        the vehicles swung (docs/px4.md has the flights). The angles stay measured: they are the acceleration the
+        vehicle has now, in the model as in PX4."""
+        if self.cfg.initial_rates != "plan" or plan is None or (believed := plan.predicted(k)) is None:
+            return state
+        x0 = state.copy()
+        x0[list(RATES)] = believed[list(RATES)]
+        return x0
+
     def _neighbour_seqs(self) -> tuple[int, ...]:
         return tuple(self.store.get(n.id).seq for n in self.cfg.in_neighbours)  # type: ignore[union-attr]
 
@@ -270,7 +283,8 @@ class Agent(Controller):
         guess = plan.shifted(k) if plan is not None else None
         disturbance = self.trigger.disturbance(seen) if seen is not None and cfg.ocp.disturbance_steps else None
         block, obs = self._separation(k, state, guess)
-        sol = self.ocp.solve(state, ref.states, prev_pos, mask, guess, disturbance, block)
+        sol = self.ocp.solve(self._initial_state(k, state, plan), ref.states, prev_pos, mask, guess, disturbance,
+                             block)
         report = separation.SeparationReport()
         if block is not None and cfg.ocp.separation is not None:
             s = cfg.ocp.separation.steps

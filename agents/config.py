@@ -456,6 +456,8 @@ class AgentConfig:
         sensing: sensing the other vehicles nearby, which corrects their held plans (None: none).
         flown_by_autopilot: the plant's autopilot (PX4) flies the plan's states as setpoints and the thrusts F
             are not applied: the one-step error of the measured trigger level is taken against the plan.
+        initial_rates: the angular rates of the OCP's initial state: ``measured`` (ξ̄_i(t_k)'s, the paper's) or
+            ``plan`` (those the plan in force predicts at t_k; the scenario's ``px4.ocp_rates`` on the px4 plant).
     """
 
     id: int
@@ -483,6 +485,7 @@ class AgentConfig:
     defence: DefenceConfig | None = None
     sensing: SensingConfig | None = None
     flown_by_autopilot: bool = False
+    initial_rates: Literal["measured", "plan"] = "measured"
 
     def __post_init__(self) -> None:
         check(self.step_timeout_s > 0, "step_timeout_s", f"must be positive, got {self.step_timeout_s}")

@@ -5,3 +5,4 @@ NX = 12
 POS = (0, 2, 4)  # indices of x, y, z in ξ
 VEL = (1, 3, 5)  # indices of ẋ, ẏ, ż in ξ
 ANG = (6, 8, 10)  # φ, θ, ψ
+RATES = (7, 9, 11)  # φ̇, θ̇, ψ̇

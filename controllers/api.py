@@ -44,7 +44,9 @@ class Context:
         safety_out: the agents beyond the out-neighbours that hear this one's broadcasts.
         flown_by_autopilot: the plant's autopilot flies ``Output.prediction`` with its own attitude loop (the
             px4 plants, hil and sih): the thrusts are not applied, and without a prediction PX4 holds where it is.
-            The measured state's attitude is then PX4's, not the result of the thrusts.
+            The measured state's attitude is then PX4's, not the result of the thrusts, and its angular rates are
+            those of PX4's attitude loop, about eight times faster than the model's: the built-in MPC starts its
+            OCP from the plan's rates there (``px4.ocp_rates``, docs/px4.md).
         sensing_radius_m: the other vehicles within this distance of the own measured position are sensed:
             their measured states are handed to :meth:`Controller.sense` before each ``step`` (0: none sensed).
         leader_path: the leader's predefined reference path, known to every agent (Section 5).

@@ -100,6 +100,10 @@ class Px4Config:
             (attitude and collective thrust, PX4's attitude loop only; the MPC stays the position controller).
         yaw: the heading of position setpoints: ``initial`` (the vehicle's initial ψ throughout, the paper's
             ψ_r = 0) or ``plan`` (the plan's predicted ψ, which drifts with the yaw the MPC measures).
+        ocp_rates: the angular rates each agent's OCP starts from: ``plan`` (the rates the plan in force
+            predicts at the step) or ``measured`` (PX4's estimate, as the sim plant's truth). PX4's attitude loop
+            is about eight times faster than the model's, so its measured rates, carried on by the model over the
+            first samples PX4 flies, made the plans overshoot and the vehicles swing (docs/px4.md).
         setpoint_rate_hz: how often each vehicle's setpoint is sampled and sent (Hz, wall clock).
         setpoint_lead_s: the prediction is sampled this far ahead of the wall-clock time, against PX4's own
             tracking lag (s).
@@ -115,6 +119,7 @@ class Px4Config:
     connect_timeout_s: float = 60.0
     setpoint: Setpoint = "position"
     yaw: Literal["initial", "plan"] = "initial"
+    ocp_rates: Literal["plan", "measured"] = "plan"
     setpoint_rate_hz: float = 20.0
     setpoint_lead_s: float = 0.0
     telemetry_timeout_s: float = 2.0

@@ -20,7 +20,7 @@ import casadi as ca
 import numpy as np
 
 from common.config import ConfigError, build, check, parse_toml
-from common.state import ANG, NX, POS, VEL  # noqa: F401  (the state layout, re-exported for the physics' users)
+from common.state import ANG, NX, POS, RATES, VEL  # noqa: F401  (the state layout, re-exported for the physics' users)
 
 NU = 4
 

@@ -45,8 +45,8 @@ def assert_hil_paper_flight(m: dict, max_error_m: float = 3.0, rms_m: float = 0.
     run's extremes lay 0.70 m apart, its container run at +1.07 m, its native run at +0.37 m). So the bounds hold
     what the runs reached with margin for that, not one run's numbers; a wrong frame, sign or setpoint time sends
     the followers metres away, past them, and an estimate adrift by metres fails its own bound. ``max_error_m``
-    and ``rms_m``: the keeping-phase distance error's largest value and rms (wider for edmpc-safe, whose
-    excursions on PX4 are measured in its test)."""
+    and ``rms_m``: the keeping-phase distance error's largest value and rms (edmpc-safe's test sets its own, from
+    its flights)."""
     assert m["steps"] == 300 and not m["diverged"], m
     assert m["totals"]["solver_failures"] == 0 and m["totals"]["deadline_misses"] == 0, m["totals"]
     f = m["formation"]

@@ -164,6 +164,37 @@ def test_with_an_autopilot_flying_the_plan_the_one_step_error_is_taken_against_t
     assert errors[True][1] == pytest.approx(0.6) and errors[False][1] > 0.3, errors
 
 
+def test_on_px4_the_ocp_starts_from_the_plans_rates_and_the_measured_angles(configs) -> None:  # noqa: ANN001
+    """px4.ocp_rates = "plan" (the px4 plant's default): the OCP's initial state keeps the measured position,
+    velocity and angles but takes the angular rates the plan in force predicts; "measured", and the sim plant,
+    start from the measured state whole. A first solve (no plan yet) starts from the measured state."""
+    from agents.ocp import recording_instances
+
+    sc = dataclasses.replace(load_scenario("paper", controller="dmpc"), plant="px4")
+    assert resolve(sc).agents[0].initial_rates == "plan"
+    assert configs["dmpc"][0].initial_rates == "measured"
+    measured = resolve(dataclasses.replace(sc, px4=dataclasses.replace(sc.px4, ocp_rates="measured"))).agents[0]
+    assert measured.initial_rates == "measured"
+    starts = {}
+    for rates in ("plan", "measured"):
+        agent = Agent(dataclasses.replace(configs["dmpc"][0], initial_rates=rates))
+        x = np.array(agent.cfg.initial_state)
+        x[[7, 9, 11]] = 0.3  # PX4 turning fast: the first solve starts from it
+        with recording_instances() as log:
+            agent.step(0, x)
+            plan = agent._plan
+            assert plan is not None
+            swung = plan.states[1].copy()
+            swung[[0, 1, 6, 7, 8, 9, 11]] += [0.05, 0.2, 0.1, 0.8, -0.1, -0.8, 0.5]  # off the plan, rates too
+            agent.step(1, swung)
+        np.testing.assert_array_equal(log[0].x0, x)
+        starts[rates] = log[1].x0, plan.states[1]
+    x0, believed = starts["plan"]
+    np.testing.assert_array_equal(x0[[7, 9, 11]], believed[[7, 9, 11]])
+    np.testing.assert_array_equal(x0[[0, 1, 2, 3, 4, 5, 6, 8, 10]], swung[[0, 1, 2, 3, 4, 5, 6, 8, 10]])
+    np.testing.assert_array_equal(starts["measured"][0], swung)
+
+
 def test_follower_reacts_to_a_neighbour_plan_that_moves_its_reference(configs) -> None:  # noqa: ANN001
     leader, follower = Agent(configs["edmpc-measured"][0]), Agent(configs["edmpc-measured"][1])
     lead = leader.step(0, np.array(leader.cfg.initial_state))

@@ -270,19 +270,19 @@ def test_hil_paper_scenario_flies_on_five_px4_autopilots_in_lockstep(cli, tmp_pa
 def test_hil_edmpc_safe_keeps_every_vehicle_in_formation_on_five_px4_autopilots(cli, tmp_path: Path) -> None:
     """edmpc-safe (issue 20) on PX4: before the measured trigger level was taken against the plan PX4 flies and
     capped at the paper's O, no deviation trigger ever fired on PX4, follower 3 swung 1-4 m about its reference
-    and was lost at t = 40 s (42.6 m off, 0.091 m separation). Measured since (docs/safety.md, 2026-12-18): minimum
-    separation 0.245-0.333 m in five runs without the measured tracking term in the separation margin, 0.282-0.388 m
-    in six with it (edmpc's: 0.16-0.20 m); a CI run of 2026-12-22 kept 0.179 m (the leader and follower 2 at
-    2.4 s, in the take-off), so it is held to 0.15 m. In 4 runs of 21 the formation went 2.5-3.3 m off (rms
-    0.55-1.01 m; the leader 3.0-4.9 m off its path in the three worst), with and without the term: the distance
-    error is held short of divergence (5 m) and to an rms of 1.5 m, not to the other controllers' 3 m and 0.6 m."""
+    and was lost at t = 40 s (42.6 m off, 0.091 m separation). With the OCP started from PX4's measured angular
+    rates, 4 flights of 21 went 2.5-3.3 m off their slots (rms 0.55-1.01 m) and 2 of 3 on 2026-12-24 1.3 and 2.0 m;
+    started from the plan's rates (``px4.ocp_rates = "plan"``, docs/px4.md), six flights stayed within +0.374 m
+    (rms 0.063-0.084 m), so the distance error is held to 1.5 m and an rms of 0.3 m. Minimum separation: 0.169-0.373
+    m in those six (0.3 m in five; the closest in the fly-in), and a CI run of 2026-12-22 kept 0.179 m (the leader
+    and follower 2 at 2.4 s, in the take-off): it is held to 0.15 m."""
     first = free_instances(5)
     run_dir = tmp_path / "safe"
     up = cli("up", "--plant", "px4", "--px4-sitl", str(BUILD), "--controller", "edmpc-safe", "--quiet",
              "--set", f'px4.system_address_base="udpin://0.0.0.0:{14540 + first}"', out=run_dir)
     assert up.wait(900) == 0, up.output()
     m = _metrics(run_dir)
-    assert_hil_paper_flight(m, max_error_m=5.0, rms_m=1.5)
+    assert_hil_paper_flight(m, max_error_m=1.5, rms_m=0.3)
     assert m["totals"]["trigger_reasons"]["deviation"] > 0, m["totals"]  # the trigger is alive on PX4
     assert m["min_separation_m"] >= 0.15, (m["min_separation_m"], m["safety"]["per_pair"])
 

@@ -579,6 +579,7 @@ def resolve(sc: Scenario) -> Resolved:
                 defence=defence,
                 sensing=sc.safety.sensing if preset.sensing else None,
                 flown_by_autopilot=sc.plant == "px4",  # PX4 flies the plan; the MPC's thrusts are not applied
+                initial_rates=sc.px4.ocp_rates if sc.plant == "px4" else "measured",
             ))
     plant = PlantConfig(
         backend=sc.plant,
