@@ -12,6 +12,7 @@ from agents.agent import Agent
 from agents.ocp import LocalOcp, OcpSolution
 from agents.reference import Plan
 from orchestrator.scenarios import load_scenario, resolve
+from plant.model import RATES
 
 pytestmark = pytest.mark.unit
 
@@ -179,7 +180,7 @@ def test_on_px4_the_ocp_starts_from_the_plans_rates_and_the_measured_angles(conf
     for rates in ("plan", "measured"):
         agent = Agent(dataclasses.replace(configs["dmpc"][0], initial_rates=rates))
         x = np.array(agent.cfg.initial_state)
-        x[[7, 9, 11]] = 0.3  # PX4 turning fast: the first solve starts from it
+        x[list(RATES)] = 0.3  # PX4 turning fast: the first solve starts from it
         with recording_instances() as log:
             agent.step(0, x)
             plan = agent._plan
@@ -190,8 +191,9 @@ def test_on_px4_the_ocp_starts_from_the_plans_rates_and_the_measured_angles(conf
         np.testing.assert_array_equal(log[0].x0, x)
         starts[rates] = log[1].x0, plan.states[1]
     x0, believed = starts["plan"]
-    np.testing.assert_array_equal(x0[[7, 9, 11]], believed[[7, 9, 11]])
-    np.testing.assert_array_equal(x0[[0, 1, 2, 3, 4, 5, 6, 8, 10]], swung[[0, 1, 2, 3, 4, 5, 6, 8, 10]])
+    rest = [i for i in range(len(x0)) if i not in RATES]
+    np.testing.assert_array_equal(x0[list(RATES)], believed[list(RATES)])
+    np.testing.assert_array_equal(x0[rest], swung[rest])
     np.testing.assert_array_equal(starts["measured"][0], swung)
 
 

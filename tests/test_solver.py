@@ -134,12 +134,17 @@ def test_a_failed_solve_falls_back_to_ipopt(name: str, reference: OcpSolution) -
     assert not _ocp(SolverConfig(name=name)).solve(*_instance(), None).fallback
 
 
+def _recorded(name: str) -> tuple[np.ndarray, ...]:
+    """A recorded instance of tests/data: x0, reference, previous positions, consistency mask."""
+    data = np.load(Path(__file__).parent / "data" / name)
+    return data["x0"], data["reference"], data["previous_positions"], data["consistency_mask"]
+
+
 def test_a_far_cold_start_needs_more_line_search_trials_than_casadis_three() -> None:
     # a cold start of gen:v:100's fly-in (recorded): 2.2 m from a reference that sweeps round with the V's
     # frame. With sqpmethod's default of 3 backtracking trials the SQP wanders to its iteration limit; with
     # the scenarios' 30 it converges to IPOPT's solution (docs/speed.md)
-    data = np.load(Path(__file__).parent / "data" / "gen-v100-cold-start.npz")
-    inst = (data["x0"], data["reference"], data["previous_positions"], data["consistency_mask"])
+    inst = _recorded("gen-v100-cold-start.npz")
     paper = load_scenario("paper").ocp
 
     def solve(**solver: object) -> OcpSolution:
@@ -319,10 +324,6 @@ def test_the_ipm_warm_start_keeps_the_sqp_iterations_and_saves_ipm_iterations() 
     # the SQP is not misled: two recorded cold starts, the far one of gen:v:100 (48 SQP iterations) and a
     # follower's first solve in the paper's DMPC run (17). With neither guard both fail (the paper one ran to the
     # iteration limit)
-    def recorded(name: str) -> tuple[np.ndarray, ...]:
-        data = np.load(Path(__file__).parent / "data" / name)
-        return data["x0"], data["reference"], data["previous_positions"], data["consistency_mask"]
-
     paper = load_scenario("paper").ocp
     assert paper.solver.qp_warm_start
 
@@ -332,7 +333,7 @@ def test_the_ipm_warm_start_keeps_the_sqp_iterations_and_saves_ipm_iterations() 
 
     cold, warm = ocp(False), ocp(True)
     ipm = {False: 0, True: 0}
-    starts = [recorded("gen-v100-cold-start.npz"), recorded("paper-dmpc-cold-start.npz")]
+    starts = [_recorded("gen-v100-cold-start.npz"), _recorded("paper-dmpc-cold-start.npz")]
     for inst in starts + [_instance(shift=k) for k in range(3)]:
         a, b = cold.solve(*inst, None), warm.solve(*inst, None)
         assert a.success and b.success and a.iterations == b.iterations and a.status == b.status
