@@ -104,6 +104,11 @@ class Px4Config:
             predicts at the step) or ``measured`` (PX4's estimate, as the sim plant's truth). PX4's attitude loop
             is about eight times faster than the model's, so its measured rates, carried on by the model over the
             first samples PX4 flies, made the plans overshoot and the vehicles swing (docs/px4.md).
+        liftoff_height_m: ``hil``: a vehicle is sent only its plan's climb (its start's horizontal position,
+            no horizontal velocity or acceleration) until PX4's estimate has it this high above its start (m), as
+            a pilot climbs before moving sideways: on the plant's ground, which holds a vehicle level, the plan's
+            sideways motion wound up PX4's attitude loop and the vehicle swung at lift-off (docs/px4.md). 0: the
+            whole plan from the first step (before 2026-12-24).
         setpoint_rate_hz: how often each vehicle's setpoint is sampled and sent (Hz, wall clock).
         setpoint_lead_s: the prediction is sampled this far ahead of the wall-clock time, against PX4's own
             tracking lag (s).
@@ -120,6 +125,7 @@ class Px4Config:
     setpoint: Setpoint = "position"
     yaw: Literal["initial", "plan"] = "initial"
     ocp_rates: Literal["plan", "measured"] = "plan"
+    liftoff_height_m: float = 0.3
     setpoint_rate_hz: float = 20.0
     setpoint_lead_s: float = 0.0
     telemetry_timeout_s: float = 2.0
@@ -138,7 +144,8 @@ class Px4Config:
                      "autopilot_timeout_s", "land_timeout_s", "land_wall_timeout_s"):
             value = getattr(self, name)
             check(value > 0, name, f"must be positive, got {value}")
-        check(self.setpoint_lead_s >= 0, "setpoint_lead_s", f"must be >= 0, got {self.setpoint_lead_s}")
+        for name in ("setpoint_lead_s", "liftoff_height_m"):
+            check(getattr(self, name) >= 0, name, f"must be >= 0, got {getattr(self, name)}")
         for name in self.parameters:
             check(name.isascii() and name.replace("_", "").isalnum() and name.isupper() and len(name) <= 16,
                   f"parameters.{name}", "is not a PX4 parameter name (upper case, at most 16 characters)")

@@ -26,6 +26,7 @@ from plant.model import dynamics, load_airframe
 from plant.px4.frames import (
     attitude_setpoint,
     body_to_euler_rates,
+    climb_only,
     enu_state_to_ned,
     euler_to_body_rates,
     model_hover_fraction,
@@ -228,6 +229,19 @@ def test_position_setpoint_is_the_state_in_px4s_frame() -> None:
     assert sp.yaw_deg == pytest.approx(90.0)  # east, clockwise from north
 
 
+def test_climb_only_keeps_the_plans_climb_over_the_start() -> None:
+    """Before lift-off (px4.liftoff_height_m) PX4 is sent the plan's height, climb rate and vertical acceleration
+    over the start's horizontal position, standing still there: no tilt against the ground."""
+    xi = np.arange(12, dtype=float) + 1.0
+    state, acc = climb_only(xi, np.array([2.0, -3.0, 4.0]), (-5.0, 0.5, 0.0))
+    np.testing.assert_allclose(state[[0, 2]], [-5.0, 0.5])  # x, y: the start
+    np.testing.assert_allclose(state[[1, 3]], 0.0)  # no horizontal velocity
+    np.testing.assert_allclose(acc, [0.0, 0.0, 4.0])
+    keep = [4, 5, 6, 7, 8, 9, 10, 11]  # z, ż, the attitude and its rates: the plan's
+    np.testing.assert_allclose(state[keep], xi[keep])
+    assert xi[0] == 1.0  # the plan itself is not changed
+
+
 def test_attitude_setpoint_is_the_plans_attitude_and_collective_thrust() -> None:
     xi = np.zeros(12)
     xi[[6, 8, 10]] = [0.1, 0.2, math.pi / 2]  # ψ = 90°: facing north
@@ -307,7 +321,7 @@ def test_px4_config_checks_its_fields() -> None:
     for bad, field in (({"takeoff_altitude_m": 0.0}, "takeoff_altitude_m"), ({"connect_timeout_s": -1.0},
                        "connect_timeout_s"), ({"setpoint_rate_hz": 0.0}, "setpoint_rate_hz"),
                        ({"setpoint_lead_s": -0.1}, "setpoint_lead_s"), ({"telemetry_timeout_s": 0.0},
-                       "telemetry_timeout_s")):
+                       "telemetry_timeout_s"), ({"liftoff_height_m": -0.3}, "liftoff_height_m")):
         with pytest.raises(ConfigError, match=field):
             Px4Config(**bad)  # type: ignore[arg-type]
 

@@ -10,6 +10,7 @@ cross-talk.
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import signal
@@ -204,16 +205,23 @@ def test_hil_one_vehicle_takes_off_holds_and_lands_in_lockstep(sitl, tmp_path: P
         assert x0[4] == 0.0  # on the ground, where the scenario starts it
         assert np.linalg.norm(est0[[0, 2, 4]] - x0[[0, 2, 4]]) < 0.2  # PX4's EKF knows where it is
         target = np.zeros(12)
-        errors = []
+        target[[0, 4]] = [1.0, 2.0]  # 1 m east and 2 m up from the first step
+        errors, path = [], []
         t_us = plant.time_usec
         for k in range(75):  # 15 s of simulated time
-            # straight up to 2 m, then a point 1 m east (a sideways setpoint at take-off winds PX4's attitude
-            # integrators up against the ground, which holds the vehicle level: it swung by metres, docs/px4.md)
-            target[[0, 4]] = [1.0 if k >= 25 else 0.0, 2.0]
             plant.command(1, k, np.full(4, AF.hover_thrust_n), target[None, :], 0.0)
             plant.apply(k, {})
+            path.append(plant.states()[1][[0, 2, 4]])
             if k >= 50:  # after 10 s: holding
                 errors.append(np.linalg.norm(plant.states()[1][[0, 2, 4]] - target[[0, 2, 4]]))
+        # climbed first (px4.liftoff_height_m): sent the sideways setpoint on the ground, PX4's attitude integrators
+        # wound up against the ground, which holds the vehicle level, and it swung by 1.4-4.4 m at lift-off in 4 of
+        # 7 tries (docs/px4.md); nothing but the climb is sent until it is 0.3 m up
+        path_m = np.array(path)
+        low = path_m[:, 2] < 0.25
+        assert low.any() and np.all(np.abs(path_m[low, :2]) < 0.05), path_m[low]
+        assert np.all(path_m[:, 0] < 1.3) and np.all(np.abs(path_m[:, 1]) < 0.3), path_m  # no swing past it
+        assert plant.counters()["climb_only_setpoints/1"] > 0
         # PX4's clock is the testbed's: exactly 75 steps of 50 sensor periods of 4 ms
         assert plant.time_usec - t_us == 75 * 50 * 4000
         assert max(errors) < 0.15, max(errors)  # the true state, as the plant integrates it
@@ -246,6 +254,20 @@ def test_hil_an_autopilot_that_stops_answering_is_named_and_lockstep_does_not_ha
         plant.close()
 
 
+def _liftoff_delays(run_dir: Path) -> dict[int, float]:
+    """Per vehicle, the time from its first plan to when it leaves the ground (2 cm up), from timeseries.csv (s)."""
+    first_plan: dict[int, float] = {}
+    off: dict[int, float] = {}
+    with (run_dir / "timeseries.csv").open() as f:
+        for row in csv.DictReader(f):
+            i, t = int(row["vehicle"]), float(row["t_s"])
+            if row["triggered"] == "1":
+                first_plan.setdefault(i, t)
+            if float(row["z"]) > 0.02:
+                off.setdefault(i, t)
+    return {i: off[i] - first_plan[i] for i in sorted(off)}
+
+
 def test_hil_paper_scenario_flies_on_five_px4_autopilots_in_lockstep(cli, tmp_path: Path) -> None:
     """The five-vehicle flight, 60 s, seed 0, typical sensors, started by ``up``: its bounds are
     tests.conftest.assert_hil_paper_flight's (docs/px4.md has the runs' figures; the paper's band is reported
@@ -261,6 +283,11 @@ def test_hil_paper_scenario_flies_on_five_px4_autopilots_in_lockstep(cli, tmp_pa
     assert manifest["clock"] == "lockstep"
     assert sorted(p["id"] for p in manifest["processes"] if p["role"] == "px4") == [1, 2, 3, 4, 5]
     assert_hil_paper_flight(_metrics(run_dir))
+    # every vehicle through PX4's own take-off after its first plan, alike (hil.PRE_START_DEPTH_M): before, PX4
+    # began the take-off of 3 of 5 on the ground before step 0, and those left it 0.2 s after their first plan,
+    # the two others 1.6 s after theirs
+    delays = _liftoff_delays(run_dir)
+    assert sorted(delays) == [1, 2, 3, 4, 5] and max(delays.values()) - min(delays.values()) <= 0.4, delays
     # every vehicle down and disarmed before the autopilots were stopped: the landing takes about 7 s of simulated
     # time, 8.4-11.8 s of wall time here (px4.land_wall_timeout_s; 8 s, the bound before, cut such landings short)
     plant_log = (run_dir / "logs" / "plant-0.log").read_text(errors="replace")
@@ -275,7 +302,8 @@ def test_hil_edmpc_safe_keeps_every_vehicle_in_formation_on_five_px4_autopilots(
     started from the plan's rates (``px4.ocp_rates = "plan"``, docs/px4.md), six flights stayed within +0.374 m
     (rms 0.063-0.084 m), so the distance error is held to 1.5 m and an rms of 0.3 m. Minimum separation: 0.169-0.373
     m in those six (0.3 m in five; the closest in the fly-in), and a CI run of 2026-12-22 kept 0.179 m (the leader
-    and follower 2 at 2.4 s, in the take-off): it is held to 0.15 m."""
+    and follower 2 at 2.4 s, in the take-off). With every vehicle's take-off alike and climbing first (2026-12-24),
+    0.241-0.369 m in six flights (0.3 m in five): it is held to 0.15 m."""
     first = free_instances(5)
     run_dir = tmp_path / "safe"
     up = cli("up", "--plant", "px4", "--px4-sitl", str(BUILD), "--controller", "edmpc-safe", "--quiet",

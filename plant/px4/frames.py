@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plant.model import VEL, Airframe, allocation_matrix
+from plant.model import POS, VEL, Airframe, allocation_matrix
 
 _COS_MIN = 1e-3  # clamp of cos θ in the Euler-rate kinematics (θ = ±90° is singular)
 
@@ -172,6 +172,21 @@ def sample_prediction(prediction: np.ndarray, steps: float, dt_s: float) -> tupl
     state = (1.0 - w) * prediction[j] + w * prediction[j + 1]
     accel = (prediction[j + 1, list(VEL)] - prediction[j, list(VEL)]) / dt_s
     return np.asarray(state, dtype=float), np.asarray(accel, dtype=float)
+
+
+def climb_only(state: np.ndarray, accel_enu: np.ndarray, start_enu: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """The vertical part of a plan's sample: its height, climb rate and vertical acceleration over the start's
+    horizontal position, standing still there (ENU).
+
+    A vehicle on the ground that is sent the plan's sideways motion tilts against a ground that holds it level,
+    and PX4's attitude loop winds up until it lifts off (docs/px4.md): a pilot climbs first, then moves.
+    """
+    out = np.array(state, dtype=float)
+    out[[POS[0], POS[1]]] = np.asarray(start_enu, dtype=float)[:2]
+    out[[VEL[0], VEL[1]]] = 0.0
+    acc = np.array(accel_enu, dtype=float)
+    acc[:2] = 0.0
+    return out, acc
 
 
 @dataclass(frozen=True)

@@ -16,12 +16,14 @@ Per step, in simulated time:
    before t_{k+1}), which the agents measure.
 
 Start-up, all in simulated time: PX4 boots on the ground at the scenario's ξ(0), becomes healthy (armable, a
-valid local position), is given the testbed's parameters, armed and switched to offboard with a setpoint where it
-stands; step 0 then starts from the ground, as the sim plant's does. Every wait is bounded in wall time
-(``px4.connect_timeout_s``); a PX4 that never connects or never becomes healthy is named in a :class:`Px4Error`.
-A PX4 that closes its link or does not answer its sensors within ``px4.autopilot_timeout_s`` is named too, so
-lockstep never hangs. At the end every vehicle lands in simulated time; one whose agent went silent gets no
-setpoints any more (its MAVSDK link is cut), so PX4's offboard-loss failsafe lands it.
+valid local position), is given the testbed's parameters, armed and switched to offboard with a setpoint below where
+it stands (so its take-off waits for the first plan); step 0 then starts from the ground, as the sim plant's does.
+Until a vehicle is ``px4.liftoff_height_m`` up, it is sent only its plan's climb (climb first, then move). Every
+wait is bounded in wall time (``px4.connect_timeout_s``); a PX4 that never connects or never becomes healthy is
+named in a :class:`Px4Error`. A PX4 that closes its link or does not answer its sensors within
+``px4.autopilot_timeout_s`` is named too, so lockstep never hangs. At the end every vehicle lands in simulated
+time; one whose agent went silent gets no setpoints any more (its MAVSDK link is cut), so PX4's offboard-loss
+failsafe lands it.
 """
 
 from __future__ import annotations
@@ -37,8 +39,8 @@ from typing import Any
 import numpy as np
 
 from plant.config import PlantConfig
-from plant.model import NX, rk4_step
-from plant.px4.frames import ned_to_enu_state, position_setpoint, sample_prediction, unwrap_angle
+from plant.model import NX, POS, rk4_step
+from plant.px4.frames import climb_only, ned_to_enu_state, position_setpoint, sample_prediction, unwrap_angle
 from plant.px4.link import Px4Error, describe_health, route_mavsdk_log, unroute_mavsdk_log
 from plant.px4.params import autopilot_parameters, instance_of, validate
 from plant.px4.sensors import SensorModel, geodetic_to_enu, state_derivative
@@ -53,6 +55,11 @@ ODOMETRY_RATE_HZ = 100.0  # PX4's estimate is streamed every 10 ms of simulated 
 # ESTIMATE_WINDOWS periods old, waiting ESTIMATE_SETTLE_S of wall time for a sample of the last period
 ESTIMATE_WINDOWS = 3
 ESTIMATE_SETTLE_S = 0.002
+# Before step 0 PX4 is sent a setpoint this far below the ground (m, NED down), so that its take-off waits for the
+# first plan in every vehicle alike. At the ground itself, PX4 began its take-off once its estimate, drifting, sank
+# below the setpoint: 3 of 5 vehicles before step 0 in every flight of seed 0 (2026-12-24), which then left the
+# ground 1.6 s before the other two, whose plans their followers' references are made of (docs/px4.md).
+PRE_START_DEPTH_M = 1.0
 START_AT_S = 15.0  # step 0 starts at this simulated time of every PX4 (s; the start-up takes 5-8 s)
 START_STEP_S = 5.0  # ... or at a later whole multiple of this, if the start-up took longer
 PROGRESS_EVERY_S = 10.0  # the plant logs its simulated and wall time this often (simulated s)
@@ -82,6 +89,8 @@ class _Vehicle:
     prediction: np.ndarray = field(default_factory=lambda: np.zeros((0, NX)))
     setpoints_sent: int = 0
     setpoint_errors: int = 0
+    climb_only_setpoints: int = 0  # sent before lift-off: the plan's climb only (px4.liftoff_height_m)
+    lifted: bool = False  # PX4's estimate has been px4.liftoff_height_m above the start: the whole plan from now
 
 
 def ground_contact(x: np.ndarray) -> np.ndarray:
@@ -140,6 +149,8 @@ class HilPlant:
         self.ids = [v.id for v in cfg.vehicles]
         self._vehicles = {v.id: _Vehicle(v.id, n, a) for n, (v, a) in enumerate(zip(cfg.vehicles, addresses,
                                                                                       strict=True))}
+        for v in self._vehicles.values():  # only a vehicle that starts on the ground climbs first
+            v.lifted = px4.liftoff_height_m == 0 or cfg.vehicles[v.index].initial_state[POS[2]] > 0
         self._x = ground_contact(np.array([v.initial_state for v in cfg.vehicles], dtype=float).T)
         self._thrust = np.zeros((4, len(self.ids)))
         self._models = [SensorModel(self.sensors, cfg.airframe, cfg.seed, i) for i in self.ids]
@@ -282,8 +293,8 @@ class HilPlant:
         for v in vs:
             v.origin = self._ekf_origin(v)
         yaw = {v.id: math.degrees(math.pi / 2 - self.cfg.vehicles[v.index].initial_state[10]) for v in vs}
-        for v in vs:  # where it stands: offboard needs a setpoint before it starts
-            v.offboard.set_position_ned(PositionNedYaw(0.0, 0.0, 0.0, yaw[v.id]))
+        for v in vs:  # below where it stands: offboard needs a setpoint before it starts (PRE_START_DEPTH_M)
+            v.offboard.set_position_ned(PositionNedYaw(0.0, 0.0, PRE_START_DEPTH_M, yaw[v.id]))
         self._in_background({v.id: v.action.arm for v in vs}, "arming")
         self._in_background({v.id: v.offboard.start for v in vs}, "offboard start")
         self._run_until(lambda: [f"{self._where(v.id)} (mode {v.flight_mode or 'unknown'})" for v in vs
@@ -365,6 +376,16 @@ class HilPlant:
             if v.link_cut or len(v.prediction) == 0:
                 continue
             state, accel = sample_prediction(v.prediction, steps - v.command_k, self.cfg.dt_s)
+            if not v.lifted:  # climb first, then move (px4.liftoff_height_m); the estimate is the step's
+                start, estimate = self.cfg.vehicles[v.index].initial_state, self._estimates.get(v.id)
+                v.lifted = estimate is not None and estimate[POS[2]] - start[POS[2]] >= px4.liftoff_height_m
+                if not v.lifted:
+                    state, accel = climb_only(state, accel, (start[POS[0]], start[POS[1]]))
+                    v.climb_only_setpoints += 1
+                else:
+                    log.info("px4 hil: vehicle %d lifted off at step %d, %.2f m up: its whole plan from now (%d "
+                             "setpoints of its climb only before)", v.id, self._k, estimate[POS[2]] - start[POS[2]],
+                             v.climb_only_setpoints)
             yaw = float(self.cfg.vehicles[v.index].initial_state[10]) if px4.yaw == "initial" else None
             p = position_setpoint(state, accel, v.origin, yaw)
             try:
@@ -464,6 +485,7 @@ class HilPlant:
         for i, v in self._vehicles.items():
             out[f"setpoints_sent/{i}"] = v.setpoints_sent
             out[f"setpoint_errors/{i}"] = v.setpoint_errors
+            out[f"climb_only_setpoints/{i}"] = v.climb_only_setpoints
             out[f"estimate_age_us/{i}"] = self.estimate_age_us.get(i, -1)
         out["simulated_us"] = self.time_usec
         return out
