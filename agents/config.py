@@ -74,6 +74,10 @@ class SeparationConfig:
             start alone: a vehicle pushed off its plan sees its own conflict at the first sample.
         own_deviation_steps: the measured velocity deviation is carried on for this many steps, as
             ``SensingConfig.extrapolate_steps`` carries a sensed one.
+        consistency_yields: a solve that fails with these rows and the consistency constraint (10) together is
+            solved again without (10), counted as a fallback: where the rows ask the plan to leave the previous
+            broadcast by more than Δ, the NLP with (10)'s one shared slack σ did not converge, for the SQP or
+            IPOPT, and the agent flew its shifted plan into the conflict (docs/px4.md). False: the shifted plan.
     """
 
     distance_m: float = 0.4
@@ -89,6 +93,7 @@ class SeparationConfig:
     vertical_tilt: float = 0.0
     own_deviation: bool = False
     own_deviation_steps: int = 2
+    consistency_yields: bool = True
 
     def __post_init__(self) -> None:
         check(self.distance_m > 0, "distance_m", f"must be positive, got {self.distance_m}")

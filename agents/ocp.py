@@ -162,6 +162,12 @@ class LocalOcp:
         return self.solve(i.x0, i.reference, i.previous_positions, i.consistency_mask, i.guess, i.disturbance,
                           i.separation)
 
+    def _consistency_yields(self, res: SolveResult, consistency_mask: np.ndarray) -> bool:
+        """Whether a failed solve is tried again without (10) (``SeparationConfig.consistency_yields``)."""
+        sep = self.cfg.separation
+        return (not res.success and not res.over_budget and sep is not None and sep.consistency_yields
+                and bool(np.any(consistency_mask)))
+
     def initial_guess(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A cold-start guess: the state held, hover thrust."""
         return np.repeat(x0[None, :], self.n + 1, axis=0), np.repeat(self.hover[None, :], self.n, axis=0)
@@ -221,6 +227,16 @@ class LocalOcp:
         lam = (self._lam_x, self._lam_g) if warm else None
         t0 = time.perf_counter()
         res = self._solver.solve(w0, p, lam, cold=guess is None)
+        if self._consistency_yields(res, consistency_mask):  # the separation rows against (10): solve without it
+            sc = self.cfg.solver
+            deadline = None if sc.budget_s is None or guess is None else t0 + sc.budget_s
+            without = self._solver.solve(w0, self.parameters(x0, reference, previous_positions,
+                                                             np.zeros_like(consistency_mask), disturbance, separation),
+                                         None, cold=guess is None, deadline=deadline)
+            log.warning("%s failed with the separation rows and (10) (%s); without (10): %s", sc.name, res.status,
+                        without.status)
+            res = dataclasses.replace(without, iterations=res.iterations + without.iterations, fallback=True,
+                                      status=f"{res.status} -> without (10): {without.status}")
         solve_ms = (time.perf_counter() - t0) * 1e3
         w = res.w
         success = res.success and bool(np.all(np.isfinite(w)))

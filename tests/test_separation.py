@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -209,6 +210,27 @@ def test_an_infeasible_separation_uses_the_counted_slack(ocp: LocalOcp) -> None:
     assert sol.success
     rep = sep.report(CFG, block, sol.states[1:CFG.steps + 1][:, [0, 2, 4]], sol.separation_slacks, obs, 1e-4)
     assert rep.slack_m > 0 and rep.active > 0
+
+
+@pytest.mark.parametrize("yields", [False, True])
+def test_a_solve_the_rows_and_the_consistency_constraint_cannot_share_is_solved_without_it(yields: bool) -> None:
+    """Follower 4's solve at 9.4 s of an edmpc-safe flight on PX4 (tests/data, captured 2026-12-24): with the
+    separation rows and (10) neither the SQP (150 iterations) nor IPOPT converged and the agent flew its shifted
+    plan; without (10) the same instance converges (SeparationConfig.consistency_yields, docs/px4.md)."""
+    data = np.load(Path(__file__).parent / "data" / "px4-separation-against-consistency.npz")
+    cfg = resolve(load_scenario("paper", controller="edmpc-safe", plant="px4")).agents[3].ocp
+    assert cfg.separation is not None and cfg.separation.consistency_yields  # the preset's default
+    cfg = dataclasses.replace(cfg, separation=dataclasses.replace(cfg.separation, consistency_yields=yields),
+                              solver=dataclasses.replace(cfg.solver, fallback="none"))  # the rung, not IPOPT
+    sol = LocalOcp(cfg, AF, 0.2, 2).solve(data["x0"], data["reference"], data["previous_positions"],
+                                         data["consistency_mask"], (data["guess_states"], data["guess_thrusts"]),
+                                         data["disturbance"], data["separation"])
+    if not yields:
+        assert not sol.success and not sol.fallback and sol.status == "Maximum_Iterations_Exceeded"
+        return
+    assert sol.success and sol.fallback  # counted by the node as solver_fallbacks
+    assert sol.status == "Maximum_Iterations_Exceeded -> without (10): Solve_Succeeded"
+    assert sol.consistency_slack == 0.0 and np.all(np.isfinite(sol.states))
 
 
 def test_a_conflict_is_the_closest_predicted_approach_below_the_distance() -> None:
