@@ -376,16 +376,10 @@ class HilPlant:
             if v.link_cut or len(v.prediction) == 0:
                 continue
             state, accel = sample_prediction(v.prediction, steps - v.command_k, self.cfg.dt_s)
-            if not v.lifted:  # climb first, then move (px4.liftoff_height_m); the estimate is the step's
-                start, estimate = self.cfg.vehicles[v.index].initial_state, self._estimates.get(v.id)
-                v.lifted = estimate is not None and estimate[POS[2]] - start[POS[2]] >= px4.liftoff_height_m
-                if not v.lifted:
-                    state, accel = climb_only(state, accel, (start[POS[0]], start[POS[1]]))
-                    v.climb_only_setpoints += 1
-                else:
-                    log.info("px4 hil: vehicle %d lifted off at step %d, %.2f m up: its whole plan from now (%d "
-                             "setpoints of its climb only before)", v.id, self._k, estimate[POS[2]] - start[POS[2]],
-                             v.climb_only_setpoints)
+            if not v.lifted:  # climb first, then move (px4.liftoff_height_m)
+                start = self.cfg.vehicles[v.index].initial_state
+                state, accel = climb_only(state, accel, (start[POS[0]], start[POS[1]]))
+                v.climb_only_setpoints += 1
             yaw = float(self.cfg.vehicles[v.index].initial_state[10]) if px4.yaw == "initial" else None
             p = position_setpoint(state, accel, v.origin, yaw)
             try:
@@ -429,6 +423,12 @@ class HilPlant:
             self._yaw[i] = float(xi[10])
             self._estimates[i] = xi
             self.estimate_age_us[i] = now - int(o.time_usec)
+            if not v.lifted:  # decided once a step, on the estimate the agents get (px4.liftoff_height_m)
+                height = xi[POS[2]] - self.cfg.vehicles[v.index].initial_state[POS[2]]
+                v.lifted = height >= self.cfg.px4.liftoff_height_m
+                if v.lifted:
+                    log.info("px4 hil: vehicle %d lifted off at step %d, %.2f m up: its whole plan from now (%d "
+                             "setpoints of its climb only before)", i, self._k + 1, height, v.climb_only_setpoints)
 
     def _check_modes(self) -> None:
         for v in self._vehicles.values():
