@@ -1,6 +1,6 @@
 """Compiled solver parts: CasADi functions generated as C, compiled once per machine into a shared cache.
 
-Both compiled parts of the OCP come from here: the compiled Jacobian (``agents.ocp.compiled_jacobian``) and the
+Both compiled parts of the OCP come from here: the compiled Jacobian (``agents.solvers.compiled_jacobian``) and the
 ``sqp-native`` library (``agents.sqp``). Each is keyed by a hash of everything it is made from, built under a
 file lock (the agents of a run start together: one compiles, the others wait and then load it) in a temporary
 folder of the cache, and moved into place atomically, so a reader sees no library or a whole one.

@@ -1,7 +1,7 @@
 """``sqp-native``: the testbed's own Gauss–Newton SQP of the stage-wise OCP, in C, on hpipm's own interface.
 
 The same iteration as ``sqp-hpipm`` (casadi's ``sqpmethod`` with hpipm): the Gauss–Newton Hessian of
-:func:`agents.ocp.gauss_newton_hessian`, the L1 merit, the Armijo backtracking and the convergence test on the
+:func:`agents.solvers.gauss_newton_hessian`, the L1 merit, the Armijo backtracking and the convergence test on the
 primal and dual infeasibility. What differs is where it runs: ``agents/sqp_native.c`` is compiled once per OCP
 together with the casadi-generated Jacobian, Hessian and (f, g) functions, and reads and writes the stage
 blocks of hpipm's QP in place. ``sqpmethod`` converts its sparse QP into hpipm's stages on every QP (about
@@ -101,8 +101,8 @@ class NativeResult:
     qp_warm_redone: int = 0
 
 
-def _functions(pb) -> list[ca.Function]:  # noqa: ANN001 (agents.ocp.StagedProblem; ocp imports this module)
-    from agents.ocp import gauss_newton_hessian
+def _functions(pb) -> list[ca.Function]:  # noqa: ANN001 (agents.ocp.StagedProblem; solvers imports this module)
+    from agents.solvers import gauss_newton_hessian
 
     w, p, f, g = pb.nlp["x"], pb.nlp["p"], pb.nlp["f"], pb.nlp["g"]
     jac = ca.Function("sqp_jac", [w, p], [f, ca.gradient(f, w), g, ca.jacobian(g, w)])
@@ -121,7 +121,7 @@ def _key(pb, hp: HpipmBuild) -> str:  # noqa: ANN001
     The Jacobian and the Hessian are derived from (f, g) and the equality rows by this module and
     ``gauss_newton_hessian``, so (f, g) is hashed, not them: serialising those graphs took 0.46 s an agent, and
     a run builds an OCP per agent (the stress sweep 540)."""
-    from agents.ocp import gauss_newton_hessian
+    from agents.solvers import gauss_newton_hessian
 
     fg = ca.Function("sqp_fg", [pb.nlp["x"], pb.nlp["p"]], [pb.nlp["f"], pb.nlp["g"]])
     structure = repr((pb.n, list(pb.nx), list(pb.nu), list(pb.ng), list(pb.equality)))
@@ -291,7 +291,7 @@ class NativeSqp:
             log.warning("sqp-native cannot link the %s hpipm (%s); linking casadi's wheel's", self.build.name, exc)
             self.build = hpipm.wheel_build()
             self._load(pb)
-        # hpipm in speed mode with casadi's residual tolerances of sqp-hpipm (agents.ocp.solver_options)
+        # hpipm in speed mode with casadi's residual tolerances of sqp-hpipm (agents.solvers.solver_options)
         self._handle = self._new(ctypes.byref(self._problem), 1, 50, 1e-5, 1e-6, 1e-5, 1e-5,
                                  QP_WARM_START_BELOW if qp_warm_start else 0.0)
         if not self._handle:

@@ -16,7 +16,8 @@ import pytest
 import agents.sqp as sqp_module
 from agents import hpipm
 from agents.config import OcpConfig, SolverConfig
-from agents.ocp import BufferedCall, LocalOcp, OcpSolution, StagedProblem, compiled_jacobian, recording_instances
+from agents.ocp import LocalOcp, OcpSolution, StagedProblem, recording_instances
+from agents.solvers import BufferedCall, compiled_jacobian
 from agents.sqp import NativeSqp
 from common.config import ConfigError
 from orchestrator.scenarios import load_scenario
