@@ -288,6 +288,8 @@ def test_hil_paper_scenario_flies_on_five_px4_autopilots_in_lockstep(cli, tmp_pa
     # the two others 1.6 s after theirs
     delays = _liftoff_delays(run_dir)
     assert sorted(delays) == [1, 2, 3, 4, 5] and max(delays.values()) - min(delays.values()) <= 0.4, delays
+    # and PX4's take-off ramp at hil_params.toml's 0.5 s: 0.4 s after the first plan (1.6-1.8 s at PX4's 3 s)
+    assert max(delays.values()) <= 1.0, delays
     # every vehicle down and disarmed before the autopilots were stopped: the landing takes about 7 s of simulated
     # time, 8.4-11.8 s of wall time here (px4.land_wall_timeout_s; 8 s, the bound before, cut such landings short)
     plant_log = (run_dir / "logs" / "plant-0.log").read_text(errors="replace")
