@@ -228,7 +228,7 @@ class LocalOcp:
         res = self._solver.solve(w0, p, lam, cold=guess is None)
         if self._consistency_yields(res, consistency_mask):  # the separation rows against (10): solve without it
             sc = self.cfg.solver
-            deadline = None if sc.budget_s is None or guess is None else t0 + sc.budget_s
+            deadline = None if sc.budget_s is None else t0 + sc.budget_s  # the same budget; a cold solve has none
             without = self._solver.solve(w0, self.parameters(x0, reference, previous_positions,
                                                              np.zeros_like(consistency_mask), disturbance, separation),
                                          None, cold=guess is None, deadline=deadline)
