@@ -22,6 +22,7 @@ from typing import Any, Protocol
 import zenoh
 
 from common.config import ConfigError
+from common.stacks import dump_stacks_on_signal
 from network import wire
 from network.bus import (
     KeySpace,
@@ -179,6 +180,7 @@ def run_process(opts: ProcessOptions, make_node: Callable[[dict[str, Any], Zenoh
     """
     logging.basicConfig(level=opts.log_level, stream=sys.stderr,
                         format=f"%(asctime)s {opts.role}-{opts.id} %(levelname)s %(name)s: %(message)s")
+    dump_stacks_on_signal()
     stop = _StopFlag()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, _frame: stop.set(signal.Signals(signum).name, True))

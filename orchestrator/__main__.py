@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from common.config import ConfigError, build, check
+from common.stacks import dump_stacks_on_signal
 from network.runtime import EXIT_CONFIG, EXIT_FAILED, EXIT_OK
 from orchestrator.scenarios import (
     CONTROLLER_HELP,
@@ -314,6 +315,7 @@ def main(argv: list[str] | None = None) -> int:
     """Parse the command line and run the command; configuration errors exit 2 naming the field."""
     ns = _parser().parse_args(argv)
     logging.basicConfig(level=ns.log_level, format="%(levelname)s %(name)s: %(message)s")
+    dump_stacks_on_signal()
     try:
         return COMMANDS[ns.command](ns)
     except ConfigError as exc:

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from common.config import ConfigError, build
+from common.stacks import dump_stacks_on_signal
 from network import wire
 from network.bus import KeySpace, ZenohBus
 from network.runtime import (
@@ -159,6 +160,7 @@ def main(opts: ProcessOptions, sitl: Path, work: Path) -> int:
     """
     logging.basicConfig(level=opts.log_level, stream=sys.stderr,
                         format=f"%(asctime)s px4-{opts.id} %(levelname)s %(name)s: %(message)s")
+    dump_stacks_on_signal()
     stopped: list[str] = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, _frame: stopped.append(signal.Signals(signum).name))

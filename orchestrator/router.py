@@ -27,6 +27,7 @@ from pathlib import Path
 import zenoh
 
 from common.config import ConfigError
+from common.stacks import dump_stacks_on_signal
 from network.bus import KeySpace, ZenohBus, identity, start_router, tls_files
 from network.runtime import EXIT_CONFIG, EXIT_FAILED, POLL_S
 from orchestrator.processes.secure import read_policy
@@ -45,6 +46,7 @@ def main(listen: str, run_id: str, grace_s: float, tls_dir: Path | None = None,
     """Run the router until stopped or orphaned (secure with ``tls_dir`` and ``access_control``), linked with the
     routers of ``connect``; its liveliness token is ``alive/router/<router_id>``."""
     logging.basicConfig(level="INFO", stream=sys.stderr, format="%(asctime)s router %(levelname)s: %(message)s")
+    dump_stacks_on_signal()
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

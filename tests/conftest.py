@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import os
@@ -15,6 +16,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+
+from common.stacks import DUMP_SIGNAL
 
 # The CLI tests send SIGINT as a terminal's Ctrl-C does. A shell without job control starts a background command
 # with SIGINT ignored, and every child inherits that (a sweep started so rightly keeps ignoring it, and such a test
@@ -77,6 +80,11 @@ def wait_for(condition: Callable[[], Any], timeout_s: float, what: str, every_s:
         time.sleep(every_s)  # a bounded poll of a condition, not a synchronising sleep
 
 
+# How long an interrupted run may take to end: a hil run lands its vehicles first (px4.land_wall_timeout_s)
+INTERRUPT_TIMEOUT_S = 60.0
+STACK_HEADER = "(most recent call first)"  # faulthandler's line above each thread's stack
+
+
 @dataclass
 class Cli:
     """A ``python -m orchestrator ...`` (or any module) process in its own process group."""
@@ -85,11 +93,50 @@ class Cli:
     out_dir: Path | None
 
     def wait(self, timeout_s: float) -> int:
-        """Wait for the exit code; fail the test if it does not come."""
+        """Wait for the exit code; if it does not come, stop the run as a terminal's Ctrl-C does (so that it stops
+        its own processes and writes its run folder) and fail the test with what it printed and its logs' ends."""
         try:
             return self.proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
-            pytest.fail(f"{self.proc.args} did not finish within {timeout_s:.0f} s")
+            self.dump_stacks()
+            self.interrupt()
+            pytest.fail(f"{self.proc.args} did not finish within {timeout_s:.0f} s; interrupted, it printed:\n"
+                        f"{self.output()[-4000:]}\n{self.log_tails()}")
+
+    def interrupt(self, timeout_s: float = INTERRUPT_TIMEOUT_S) -> None:
+        """SIGINT to its process group, as Ctrl-C; SIGKILL to the group if it has not ended within ``timeout_s``
+        (bounded: a hil run lands its vehicles first)."""
+        if self.proc.poll() is not None:
+            return
+        os.killpg(self.proc.pid, signal.SIGINT)
+        try:
+            self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait()
+
+    def dump_stacks(self, timeout_s: float = 10.0) -> list[Path]:
+        """SIGUSR1 to it and to each Python process of its run (common.stacks): each writes its threads' stacks to
+        its stderr and goes on. Returns the logs that show them (waited for, bounded)."""
+        python = [(p["role"], p["id"], p["pid"]) for p in (self.manifest() or {}).get("processes", [])
+                  if p.get("pid") and p.get("command", [""])[0] == sys.executable]
+        for pid in [self.proc.pid, *(pid for _, _, pid in python)]:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, DUMP_SIGNAL)
+        logs = [self.out_dir / "logs" / f"{role}-{id_}.log" for role, id_, _ in python] if self.out_dir else []
+
+        def dumped() -> list[Path]:
+            return [log for log in logs if log.exists() and STACK_HEADER in log.read_text(errors="replace")]
+        deadline = time.monotonic() + timeout_s
+        while len(dumped()) < len(logs) and time.monotonic() < deadline:
+            time.sleep(0.05)  # a bounded poll of the logs
+        return dumped()
+
+    def log_tails(self, lines: int = 40) -> str:
+        """The last lines of every log in the run folder, for a failure's message."""
+        logs = sorted((self.out_dir / "logs").glob("*.log")) if self.out_dir else []
+        return "\n".join(f"--- {log.name}:\n" + "\n".join(log.read_text(errors="replace").splitlines()[-lines:])
+                         for log in logs)
 
     def output(self) -> str:
         """Everything it printed."""
@@ -131,9 +178,7 @@ def cli(tmp_path: Path) -> Iterator[Callable[..., Cli]]:
     leftovers = []
     for c in started:
         pids = c.child_pids()
-        if c.proc.poll() is None:
-            os.killpg(c.proc.pid, signal.SIGKILL)
-            c.proc.wait()
+        c.interrupt()  # as a user stops it: the processes it started must end with it
         for pid in pids:
             if pid_alive(pid):
                 leftovers.append(pid)

@@ -24,7 +24,7 @@ from network import wire
 from network.bus import KeySpace, ZenohBus, ZenohOptions, free_tcp_port, open_session
 from orchestrator.processes.launch import _Group
 from orchestrator.results.progress import PLAIN_EVERY_S
-from tests.conftest import harness_run, pid_alive, wait_for, without_timing
+from tests.conftest import STACK_HEADER, harness_run, pid_alive, wait_for, without_timing
 
 pytestmark = pytest.mark.integration
 
@@ -354,6 +354,23 @@ def test_ctrl_c_stops_the_run_and_keeps_what_was_recorded(cli, tmp_path: Path) -
     m = _metrics(run_dir)
     assert 0 < m["steps"] < 300  # the recorder may trail the test's own view of step 20 by a step or two
     assert (run_dir / "timeseries.csv").exists()
+
+
+def test_sigusr1_writes_every_process_stack_to_its_log_and_the_run_goes_on(cli, tmp_path: Path) -> None:
+    """``kill -USR1 PID`` on a run that seems to hang (common.stacks): each process says where its threads are,
+    in its log (the orchestrator on its stderr), and none of them stops for it."""
+    run_dir = tmp_path / "usr1"
+    run = cli("up", "--quiet", out=run_dir)
+    _wait_until_step(run, 20)
+    dumped = run.dump_stacks()
+    assert sorted(log.name for log in dumped) == sorted(f"{p['role']}-{p['id']}.log"
+                                                        for p in run.manifest()["processes"]), dumped
+    agent = (run_dir / "logs" / "agent-1.log").read_text()
+    assert "agents/node.py" in agent.split(STACK_HEADER, 1)[1], agent[-3000:]  # its own frames, not only Zenoh's
+    assert run.wait(120) == 0
+    out = run.output()
+    assert STACK_HEADER in out and "orchestrator/processes/launch.py" in out, out[-3000:]
+    _check_completed_run(run_dir)
 
 
 @pytest.mark.parametrize(
