@@ -82,6 +82,9 @@ def wait_for(condition: Callable[[], Any], timeout_s: float, what: str, every_s:
 
 # How long an interrupted run may take to end: a hil run lands its vehicles first (px4.land_wall_timeout_s)
 INTERRUPT_TIMEOUT_S = 60.0
+# How long a killed orchestrator's processes may take to end by themselves: 2 s of grace after its token went,
+# then their own stop (a hil plant lands its vehicles first)
+ORPHAN_END_S = 40.0
 STACK_HEADER = "(most recent call first)"  # faulthandler's line above each thread's stack
 
 
@@ -179,6 +182,10 @@ def cli(tmp_path: Path) -> Iterator[Callable[..., Cli]]:
     for c in started:
         pids = c.child_pids()
         c.interrupt()  # as a user stops it: the processes it started must end with it
+        # killed (its interrupt not served), its children end by themselves once its liveliness token is gone
+        deadline = time.monotonic() + ORPHAN_END_S
+        while any(pid_alive(pid) for pid in pids) and time.monotonic() < deadline:
+            time.sleep(0.05)  # a bounded poll of the pids
         for pid in pids:
             if pid_alive(pid):
                 leftovers.append(pid)
