@@ -102,9 +102,10 @@ class Cli:
             return self.proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             self.dump_stacks()
+            tails = self.log_tails()  # before the interrupt: their ends are the stacks, not the stop
             self.interrupt()
             pytest.fail(f"{self.proc.args} did not finish within {timeout_s:.0f} s; interrupted, it printed:\n"
-                        f"{self.output()[-4000:]}\n{self.log_tails()}")
+                        f"{self.output()[-6000:]}\n{tails}")
 
     def interrupt(self, timeout_s: float = INTERRUPT_TIMEOUT_S) -> None:
         """SIGINT to its process group, as Ctrl-C; SIGKILL to the group if it has not ended within ``timeout_s``
@@ -135,7 +136,7 @@ class Cli:
             time.sleep(0.05)  # a bounded poll of the logs
         return dumped()
 
-    def log_tails(self, lines: int = 40) -> str:
+    def log_tails(self, lines: int = 30) -> str:
         """The last lines of every log in the run folder, for a failure's message."""
         logs = sorted((self.out_dir / "logs").glob("*.log")) if self.out_dir else []
         return "\n".join(f"--- {log.name}:\n" + "\n".join(log.read_text(errors="replace").splitlines()[-lines:])

@@ -373,6 +373,19 @@ def test_sigusr1_writes_every_process_stack_to_its_log_and_the_run_goes_on(cli, 
     _check_completed_run(run_dir)
 
 
+def test_a_run_past_a_tests_time_limit_fails_it_with_every_process_stack(cli, tmp_path: Path) -> None:
+    """What a CLI test says when the run it waits for does not end in time (tests/conftest.py ``Cli.wait``): the
+    stacks of the run's processes and its logs' ends, the run interrupted as Ctrl-C does."""
+    run = cli("up", "--quiet", out=tmp_path / "late")
+    _wait_until_step(run, 5)
+    with pytest.raises(pytest.fail.Exception) as failed:
+        run.wait(0.01)
+    message = str(failed.value)
+    assert "did not finish within 0 s" in message and "--- agent-1.log:" in message, message[-3000:]
+    assert message.count(STACK_HEADER) >= 2, message[-3000:]  # the orchestrator's own and its processes'
+    assert run.proc.returncode == 130
+
+
 @pytest.mark.parametrize(
     ("args", "field"),
     [
