@@ -18,6 +18,12 @@ x-image: &image
     args:
       BASE_IMAGE: ${EDMPC_BASE_IMAGE:-python:3.11-slim}
   image: edmpc-sil:latest
+  # OpenBLAS's kernels as the host's, where the host names them (set there, passed on; unset, left unset): with
+  # another kernel numpy's products round differently, the Riccati terminal weight P_f differs in its last bits,
+  # and so does every figure of the run (CI's machine of 2026-12-24 had OPENBLAS_CORETYPE=Haswell on an AVX-512
+  # CPU: the container's OpenBLAS, choosing SkylakeX, made P_f[0, 0] 527.964974918933 against 527.9649749189329)
+  environment:
+    - OPENBLAS_CORETYPE
 
 # A process of the run: it joins the router once the router answers, and asks the orchestrator for its slice.
 x-process: &process

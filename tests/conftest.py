@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import json
+import math
 import os
 import signal
 import subprocess
@@ -57,6 +58,35 @@ def assert_hil_paper_flight(m: dict, max_error_m: float = 3.0, rms_m: float = 0.
     assert f["distance_error_rms_m"] <= rms_m, f
     est = m["estimation"]  # PX4's EKF against the plant's truth, recorded and scored apart
     assert est["position_error_rms_m"] < 0.15 and est["position_error_max_m"] < 0.5, est  # 0.05 and 0.19 m seen
+
+
+# How far a run's figures may lie from the same run's on another machine: their last bits follow the CPU's kernels
+# (numpy's AVX-512 loops, the OpenBLAS kernel OPENBLAS_CORETYPE names or the CPU gets). On an AVX-512 machine with
+# OPENBLAS_CORETYPE=Haswell (2026-12-24) the golden runs moved by 1.0e-11 m at most, every count unchanged.
+FLOAT_ROUNDING = 1e-9
+
+
+def figures(tree: object, path: str = "") -> dict[str, object]:
+    """A metrics tree flattened to {".formation.distance_error_max_m": value, ...}."""
+    if isinstance(tree, dict):
+        return {k: v for key, sub in tree.items() for k, v in figures(sub, f"{path}.{key}").items()}
+    if isinstance(tree, list):
+        return {k: v for i, sub in enumerate(tree) for k, v in figures(sub, f"{path}[{i}]").items()}
+    return {path: tree}
+
+
+def assert_same_run(got: dict[str, Any], expected: dict[str, Any], float_tol: float = FLOAT_ROUNDING) -> None:
+    """Two metrics trees of one run: the same keys, every count, flag and name equal, every float within
+    ``float_tol`` (a float that is not finite, or is where the other is not, must be equal)."""
+    got_f, exp_f = figures(json.loads(json.dumps(got))), figures(json.loads(json.dumps(expected)))
+    assert got_f.keys() == exp_f.keys(), sorted(got_f.keys() ^ exp_f.keys())
+    floats = [k for k, v in exp_f.items() if isinstance(v, float) and isinstance(got_f[k], float)
+              and math.isfinite(v) and math.isfinite(got_f[k])]
+    def exact(tree: dict[str, object]) -> dict[str, object]:  # NaN as a word, so that NaN equals NaN
+        return {k: repr(v) if isinstance(v, float) else v for k, v in tree.items() if k not in floats}
+    assert exact(got_f) == exact(exp_f)
+    worst = max(((abs(got_f[k] - exp_f[k]), k) for k in floats), default=(0.0, ""))
+    assert worst[0] <= float_tol, worst
 
 
 def pid_alive(pid: int) -> bool:

@@ -28,7 +28,7 @@ from typing import Any
 import pytest
 
 from orchestrator.px4_sitl import default_build
-from tests.conftest import assert_hil_paper_flight
+from tests.conftest import assert_hil_paper_flight, assert_same_run
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
@@ -142,7 +142,8 @@ def test_sim_compose_run_equals_the_plain_run(project, cli, tmp_path: Path) -> N
     """``docker compose -f docker/compose.sim.yaml up --build --exit-code-from orchestrator`` (from another
     directory than the repository's, to show that the file's paths are its own) runs the paper scenario to the
     end; its metrics equal ``python -m orchestrator up``'s on the same hpipm, timing aside: lockstep makes the run
-    exact."""
+    exact (every count; the figures to float rounding, bit for bit where the container runs the host's OpenBLAS
+    kernel: the compose files pass OPENBLAS_CORETYPE on, and without it an AVX-512 CPU moved them by 1e-14)."""
     sim = project("compose.sim.yaml")
     t0 = time.monotonic()
     up = sim.compose("up", "--build", "--exit-code-from", "orchestrator", timeout_s=1800)
@@ -162,7 +163,7 @@ def test_sim_compose_run_equals_the_plain_run(project, cli, tmp_path: Path) -> N
     docker_m, plain_m = _json(run / "metrics.json"), _json(tmp_path / "plain" / "metrics.json")
     timing = docker_m.pop("timing")
     plain_m.pop("timing")
-    assert docker_m == plain_m
+    assert_same_run(docker_m, plain_m)  # exact where both run the same kernels (the compose files pass OpenBLAS's)
     print(f"\ncompose.sim.yaml: {wall:.0f} s from `up --build` to exit, start-up {timing['startup_s']:.1f} s, "
           f"run {timing['wall_s']:.1f} s")
 

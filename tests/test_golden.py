@@ -1,4 +1,6 @@
-"""EDMPC and its presets reproduce, exactly, the metrics they had before the controller interface (controllers/).
+"""EDMPC and its presets reproduce the metrics they had before the controller interface (controllers/): every
+count, trigger and event exactly, every figure to float rounding (the last bits follow the CPU's kernels,
+tests/conftest.py FLOAT_ROUNDING).
 
 The golden files (metrics.json minus ``timing``) were written by ``python -m tests.golden.make`` from the code
 before the refactoring; the in-memory harness gives the same metrics as the processes (docs/processes.md).
@@ -11,6 +13,7 @@ import json
 import pytest
 
 from agents import hpipm
+from tests.conftest import assert_same_run
 from tests.golden.make import CASES, CONTROLLERS, golden_metrics, golden_path
 
 pytestmark = pytest.mark.closed_loop
@@ -18,18 +21,9 @@ pytestmark = pytest.mark.closed_loop
 
 @pytest.mark.parametrize("controller", CONTROLLERS)
 @pytest.mark.parametrize(("case", "scenario", "profile"), CASES)
-def test_metrics_identical_to_the_golden_files(case: str, scenario: str, profile: str | None,
-                                               controller: str) -> None:
+def test_metrics_equal_the_golden_files(case: str, scenario: str, profile: str | None, controller: str) -> None:
     expected = json.loads(golden_path(case, controller).read_text())
-    assert golden_metrics(scenario, profile, controller) == expected
-
-
-def _figures(tree: object, path: str = "") -> dict[str, object]:
-    if isinstance(tree, dict):
-        return {k: v for key, sub in tree.items() for k, v in _figures(sub, f"{path}.{key}").items()}
-    if isinstance(tree, list):
-        return {k: v for i, sub in enumerate(tree) for k, v in _figures(sub, f"{path}[{i}]").items()}
-    return {path: tree}
+    assert_same_run(golden_metrics(scenario, profile, controller), expected)
 
 
 def test_the_haswell_hpipm_flies_the_golden_dmpc_run_to_float_rounding() -> None:
@@ -44,11 +38,15 @@ def test_the_haswell_hpipm_flies_the_golden_dmpc_run_to_float_rounding() -> None
 
     sc = load_scenario("paper", ('ocp.solver.hpipm="auto"',), controller="dmpc")
     assert hpipm.select(sc.ocp.solver.hpipm)[0].name == "haswell"
-    got = _figures(json.loads(json.dumps({k: v for k, v in compute_metrics(run_in_memory(resolve(sc))).items()
-                                          if k != "timing"})))
-    expected = _figures(json.loads(golden_path("paper", "dmpc").read_text()))
-    assert got.keys() == expected.keys()
-    floats = [k for k, v in expected.items() if isinstance(v, float)]
-    assert floats and all(abs(got[k] - expected[k]) <= 1e-5 for k in floats), \
-        max((abs(got[k] - expected[k]), k) for k in floats)
-    assert {k: got[k] for k in expected if k not in floats} == {k: v for k, v in expected.items() if k not in floats}
+    got = {k: v for k, v in compute_metrics(run_in_memory(resolve(sc))).items() if k != "timing"}
+    assert_same_run(got, json.loads(golden_path("paper", "dmpc").read_text()), float_tol=1e-5)
+
+
+def test_the_comparison_takes_every_count_exactly_and_every_figure_to_float_rounding() -> None:
+    run = {"solves": 215, "min_separation_m": 0.0593539584756667, "diverged": False, "rms": float("nan")}
+    assert_same_run({**run, "min_separation_m": 0.059353958475664985}, run)  # an AVX-512 CPU's last bits
+    for other in ({"solves": 216}, {"min_separation_m": 0.0594}, {"diverged": True}, {"rms": 0.0}):
+        with pytest.raises(AssertionError):
+            assert_same_run({**run, **other}, run)
+    with pytest.raises(AssertionError):
+        assert_same_run({k: v for k, v in run.items() if k != "solves"}, run)
