@@ -98,16 +98,19 @@ def pid_alive(pid: int) -> bool:
         return False
 
 
+def poll(condition: Callable[[], Any], timeout_s: float, every_s: float = 0.05) -> Any:
+    """Poll ``condition`` until it is truthy or ``timeout_s`` has passed; its last value."""
+    deadline = time.monotonic() + timeout_s
+    while not (value := condition()) and time.monotonic() <= deadline:
+        time.sleep(every_s)  # a bounded poll of a condition, not a synchronising sleep
+    return value
+
+
 def wait_for(condition: Callable[[], Any], timeout_s: float, what: str, every_s: float = 0.05) -> Any:
     """Poll ``condition`` until it is truthy (bounded); fail the test naming ``what`` otherwise."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = condition()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout_s:.0f} s waiting for {what}")
-        time.sleep(every_s)  # a bounded poll of a condition, not a synchronising sleep
+    if not (value := poll(condition, timeout_s, every_s)):
+        pytest.fail(f"timed out after {timeout_s:.0f} s waiting for {what}")
+    return value
 
 
 # How long an interrupted run may take to end: a hil run lands its vehicles first (px4.land_wall_timeout_s)
@@ -161,9 +164,7 @@ class Cli:
 
         def dumped() -> list[Path]:
             return [log for log in logs if log.exists() and STACK_HEADER in log.read_text(errors="replace")]
-        deadline = time.monotonic() + timeout_s
-        while len(dumped()) < len(logs) and time.monotonic() < deadline:
-            time.sleep(0.05)  # a bounded poll of the logs
+        poll(lambda: len(dumped()) == len(logs), timeout_s)
         return dumped()
 
     def log_tails(self, lines: int = 30) -> str:
@@ -214,9 +215,7 @@ def cli(tmp_path: Path) -> Iterator[Callable[..., Cli]]:
         pids = c.child_pids()
         c.interrupt()  # as a user stops it: the processes it started must end with it
         # killed (its interrupt not served), its children end by themselves once its liveliness token is gone
-        deadline = time.monotonic() + ORPHAN_END_S
-        while any(pid_alive(pid) for pid in pids) and time.monotonic() < deadline:
-            time.sleep(0.05)  # a bounded poll of the pids
+        poll(lambda pids=pids: not any(pid_alive(pid) for pid in pids), ORPHAN_END_S)
         for pid in pids:
             if pid_alive(pid):
                 leftovers.append(pid)
